@@ -1,0 +1,85 @@
+"""Response models of the REST API (shared with the planner client)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ApiModel(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Bounds(ApiModel):
+    """Axis-aligned extent in map metres of the cells that hold data (empty map: all zeros)."""
+
+    x_min_m: float
+    y_min_m: float
+    x_max_m: float
+    y_max_m: float
+
+
+class MapSummary(ApiModel):
+    map_id: str
+    resolution_m: float
+    tile_cells: int
+    model: str = Field(description="sensor model of the update: halting | simplified")
+    version: int = Field(description="increases with every integrated scan")
+    bounds: Bounds
+    tiles: int
+    robots: list[str]
+    scans_integrated: int
+    readings_integrated: int
+
+
+class MapList(ApiModel):
+    maps: list[MapSummary]
+
+
+class PoseOut(ApiModel):
+    x_m: float
+    y_m: float
+    yaw_rad: float
+
+
+class IngestCounts(ApiModel):
+    accepted: int = 0
+    duplicates: int = 0
+    refused: dict[str, int] = Field(default_factory=dict)
+
+
+class RobotState(ApiModel):
+    robot_id: str
+    map_id: str | None
+    sensors: int
+    epoch: int | None
+    last_seq: int | None = Field(description="highest seq accepted in the current epoch")
+    acked_seq: int | None = Field(description="seq watermark: every seq up to it is settled")
+    last_stamp_ns: int | None
+    last_pose: PoseOut | None
+    last_seen_unix_s: float | None
+    counts: IngestCounts
+
+
+class RobotList(ApiModel):
+    robots: list[RobotState]
+
+
+class Health(ApiModel):
+    status: str
+    zenoh: str
+    journal_jseq: int
+    mapper_jseq: int
+    mapper_lag: int
+    maps: int
+    robots: int
+    uptime_s: float
+
+
+class Problem(ApiModel):
+    """RFC 9457 problem details."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str | None = None
+    instance: str | None = None

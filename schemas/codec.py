@@ -1,0 +1,86 @@
+"""JSON codecs for wire messages: encode a model, decode bytes into a model or a WireError.
+
+Decoding never raises anything but WireError, whatever the bytes (deep nesting, NaN literals,
+huge numbers, wrong types), so the ingest can turn every failure into a reject with a reason.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, TypeVar
+
+from pydantic import ValidationError
+
+from schemas.errors import WireError
+from schemas.wire import MAX_PAYLOAD_BYTES, RejectReason, WireModel
+
+M = TypeVar("M", bound=WireModel)
+
+
+def encode(message: WireModel) -> bytes:
+    return message.model_dump_json(by_alias=True, exclude_none=False).encode()
+
+
+def _refuse_constant(name: str) -> Any:
+    # json.loads accepts NaN / Infinity / -Infinity literals; the wire format does not.
+    msg = f"non-finite literal {name}"
+    raise WireError(RejectReason.NON_FINITE, msg)
+
+
+def _as_u63(value: Any) -> int | None:
+    if isinstance(value, int) and not isinstance(value, bool) and 0 <= value < 2**63:
+        return value
+    return None
+
+
+def _reason_of(err: dict[str, Any], data: dict[str, Any]) -> RejectReason:
+    kind = err.get("type", "")
+    loc = err.get("loc", ())
+    if kind == "finite_number":
+        return RejectReason.NON_FINITE
+    if kind in ("greater_than_equal", "greater_than"):
+        value = err.get("input")
+        if isinstance(value, int | float) and value < 0:
+            return RejectReason.NEGATIVE_VALUE
+    if loc and loc[0] == "ranges_m" and kind in ("too_long", "too_short"):
+        return RejectReason.WRONG_RANGE_COUNT
+    return RejectReason.INVALID_FIELD
+
+
+def decode(payload: bytes, model: type[M], *, max_bytes: int = MAX_PAYLOAD_BYTES) -> M:
+    """Decode one JSON message of the given schema; raise WireError naming the reason otherwise."""
+    if len(payload) > max_bytes:
+        msg = f"payload of {len(payload)} bytes exceeds {max_bytes}"
+        raise WireError(RejectReason.OVERSIZED, msg)
+    try:
+        data = json.loads(payload, parse_constant=_refuse_constant)
+    except WireError as exc:
+        # Parse once more, tolerating the literal, only to tell the robot which scan was refused.
+        loose = json.loads(payload, parse_constant=lambda _name: None)
+        if isinstance(loose, dict):
+            exc.epoch, exc.seq = _as_u63(loose.get("epoch")), _as_u63(loose.get("seq"))
+        raise
+    except (ValueError, RecursionError, UnicodeDecodeError) as exc:
+        msg = f"not JSON: {type(exc).__name__}: {str(exc)[:200]}"
+        raise WireError(RejectReason.MALFORMED_JSON, msg) from None
+    if not isinstance(data, dict):
+        msg = f"top level must be an object, got {type(data).__name__}"
+        raise WireError(RejectReason.MALFORMED_JSON, msg)
+    epoch, seq = _as_u63(data.get("epoch")), _as_u63(data.get("seq"))
+    expected = model.model_fields["schema_"].default
+    if data.get("schema") != expected:
+        msg = f"schema must be {expected!r}, got {str(data.get('schema'))[:80]!r}"
+        raise WireError(RejectReason.UNKNOWN_SCHEMA, msg, epoch=epoch, seq=seq)
+    if data.get("version") != model.model_fields["version"].default:
+        msg = f"version {str(data.get('version'))[:20]} of {expected} is not supported (supported: 1)"
+        raise WireError(RejectReason.UNSUPPORTED_VERSION, msg, epoch=epoch, seq=seq)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        errors = exc.errors(include_url=False)
+        first = errors[0]
+        reason = _reason_of(dict(first), data)
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        # Never echo the offending value: it may be huge or non-finite.
+        msg = f"{where}: {first.get('msg', 'invalid')}"
+        raise WireError(reason, msg, epoch=epoch, seq=seq) from None

@@ -1,0 +1,56 @@
+"""Zenoh key space (ARCHITECTURE.md section 3). One place builds and parses every key."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+DEFAULT_PREFIX = "sonarmap"
+API_VERSION = "v1"
+
+RobotKeyKind = Literal["config", "scan", "odom", "ack", "reject"]
+ROBOT_KEY_KINDS: tuple[RobotKeyKind, ...] = ("config", "scan", "odom", "ack", "reject")
+
+# Robot and map ids appear inside key expressions, so they must not contain key-expression syntax.
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
+_ID_RE = re.compile(ID_PATTERN)
+
+
+def is_valid_id(value: str) -> bool:
+    """True for ids usable as one chunk of a key expression (no '/', '*', '$', '?', '#')."""
+    return bool(_ID_RE.match(value))
+
+
+@dataclass(frozen=True)
+class KeySpace:
+    """Key expressions under one deployment prefix, e.g. ``sonarmap/v1/robots/r1/scan``."""
+
+    prefix: str = DEFAULT_PREFIX
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{API_VERSION}"
+
+    def robot(self, robot_id: str, kind: RobotKeyKind) -> str:
+        return f"{self.root}/robots/{robot_id}/{kind}"
+
+    def all_robots(self, kind: RobotKeyKind) -> str:
+        """Wildcard over every robot, e.g. the ingest's subscription to all scans."""
+        return f"{self.root}/robots/*/{kind}"
+
+    def tile(self, map_id: str, tx: int, ty: int) -> str:
+        return f"{self.root}/maps/{map_id}/tiles/{tx}/{ty}"
+
+    def parse_robot_key(self, key: str) -> tuple[str, RobotKeyKind] | None:
+        """(robot_id, kind) of a robot key under this prefix, or None if the key is not one."""
+        head = f"{self.root}/robots/"
+        if not key.startswith(head):
+            return None
+        parts = key[len(head) :].split("/")
+        if len(parts) != 2:
+            return None
+        robot_id, kind = parts
+        if kind not in ROBOT_KEY_KINDS or not is_valid_id(robot_id):
+            return None
+        return robot_id, kind  # type: ignore[return-value]

@@ -1,0 +1,1 @@
+"""sonarmap server: ingest, mapper and api services, their CLI and settings."""

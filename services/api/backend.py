@@ -1,0 +1,58 @@
+"""What the api needs from the rest of the server: a read-only backend over maps and robots.
+
+The embedded server (``sonarmap serve``) implements it in-process over the mapper and ingest
+services; a multi-process deployment implements it with zenoh queries to mappers. Routes only ever
+see this protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from schemas.api import Health, MapSummary, RobotState
+
+# Largest region one request may read: 16.7 M cells = 64 MiB of float32.
+MAX_REGION_CELLS = 4096 * 4096
+
+
+@dataclass(frozen=True)
+class Region:
+    """A dense copy of part of a map.
+
+    log_odds: (height, width) float32, row 0 at the lowest y; 0.0 exactly means never observed.
+    origin_x_m, origin_y_m: map coordinates of the lower-left corner of cell [0, 0].
+    """
+
+    map_id: str
+    log_odds: np.ndarray
+    origin_x_m: float
+    origin_y_m: float
+    resolution_m: float
+    version: int
+
+
+class MapBackend(Protocol):
+    def list_maps(self) -> list[MapSummary]: ...
+
+    def map_summary(self, map_id: str) -> MapSummary:
+        """Raises NotFoundError for an unknown map."""
+        ...
+
+    def read_region(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> Region:
+        """Cells intersecting bbox (x_min, y_min, x_max, y_max in map metres), or the map's bounds if None.
+
+        Raises NotFoundError (unknown map), BadRequestError (empty or inverted bbox),
+        RegionTooLargeError (more than MAX_REGION_CELLS cells).
+        """
+        ...
+
+    def list_robots(self) -> list[RobotState]: ...
+
+    def robot_state(self, robot_id: str) -> RobotState:
+        """Raises NotFoundError for a robot never seen."""
+        ...
+
+    def health(self) -> Health: ...
