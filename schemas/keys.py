@@ -9,8 +9,9 @@ from typing import Literal
 DEFAULT_PREFIX = "sonarmap"
 API_VERSION = "v1"
 
-RobotKeyKind = Literal["config", "scan", "odom", "ack", "reject"]
-ROBOT_KEY_KINDS: tuple[RobotKeyKind, ...] = ("config", "scan", "odom", "ack", "reject")
+# "alive" is a liveliness token a robot client declares while it is connected.
+RobotKeyKind = Literal["config", "scan", "odom", "ack", "reject", "alive"]
+ROBOT_KEY_KINDS: tuple[RobotKeyKind, ...] = ("config", "scan", "odom", "ack", "reject", "alive")
 
 # Robot and map ids appear inside key expressions, so they must not contain key-expression syntax.
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"

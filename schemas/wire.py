@@ -150,7 +150,8 @@ class RejectReason(StrEnum):
     TIME_BACKWARDS = "time_backwards"
     ROBOT_ID_MISMATCH = "robot_id_mismatch"
     SEQ_TOO_FAR_AHEAD = "seq_too_far_ahead"
-    MAP_CHANGE_REFUSED = "map_change_refused"
+    STALE_EPOCH = "stale_epoch"
+    OVERLOADED = "overloaded"
 
 
 class Reject(WireModel):

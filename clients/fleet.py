@@ -1,0 +1,101 @@
+"""Drive simulated robots against a sonarmap server over zenoh, in real time.
+
+Each robot is a SimRobot (clients/sim) publishing through its own RobotClient, so the server sees
+exactly what a real fleet would send: configs, scans with seq and epoch, resends of unacked scans.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from clients.robot import OutboxFullError, RobotClient
+from clients.sim.robot import SimRobot
+from clients.sim.worlds import get_world
+from schemas.keys import KeySpace
+from schemas.zenoh_conf import zenoh_config_json5
+
+log = logging.getLogger("sonarmap.fleet")
+
+
+@dataclass(frozen=True)
+class FleetSettings:
+    connect: tuple[str, ...]
+    robots: int = 3
+    world: str = "office"
+    map_id: str = "default"
+    rate_hz: float = 10.0
+    speed_m_s: float = 0.4
+    seed: int = 1
+    duration_s: float | None = None
+    preset: str = "p3dx16"
+    key_prefix: str = "sonarmap"
+    robot_prefix: str = "sim"
+
+
+def make_robots(settings: FleetSettings) -> list[SimRobot]:
+    world = get_world(settings.world)
+    routes = world.routes
+    return [
+        SimRobot(
+            robot_id=f"{settings.robot_prefix}{k + 1}", world=world, route=routes[k % len(routes)],
+            sensors=settings.preset, map_id=settings.map_id, seed=settings.seed * 1000 + k,
+            rate_hz=settings.rate_hz, speed_m_s=settings.speed_m_s,
+        )
+        for k in range(settings.robots)
+    ]
+
+
+class Fleet:
+    """Runs the robots on one thread, one zenoh client session shared by their RobotClients."""
+
+    def __init__(self, settings: FleetSettings) -> None:
+        self.settings = settings
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.sent = 0
+        self.clients: list[RobotClient] = []
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self.run, name="fleet", daemon=True)
+        self._thread.start()
+
+    def stop(self, flush_s: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=flush_s + 10.0)
+
+    def run(self) -> None:
+        s = self.settings
+        conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(s.connect)))
+        keys = KeySpace(s.key_prefix)
+        with zenoh.open(conf) as session:
+            robots = make_robots(s)
+            self.clients = [RobotClient(session, r.config(), keys=keys) for r in robots]
+            for r in robots:
+                log.info("simulated robot %s driving in world %s (map %s)", r.robot_id, s.world, s.map_id)
+            period = 1.0 / s.rate_hz
+            start = time.monotonic()
+            tick = 0
+            while not self._stop.is_set():
+                if s.duration_s is not None and tick * period >= s.duration_s:
+                    break
+                for robot, client in zip(robots, self.clients, strict=True):
+                    scan = robot.next_scan()
+                    try:
+                        client.send_scan(scan)
+                        self.sent += 1
+                    except OutboxFullError:
+                        log.warning("robot %s: outbox full, scan dropped at the robot", robot.robot_id)
+                tick += 1
+                delay = start + tick * period - time.monotonic()
+                if delay > 0:
+                    self._stop.wait(delay)
+            for client in self.clients:
+                client.flush(timeout_s=5.0)
+            for client in self.clients:
+                client.close()

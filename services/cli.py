@@ -1,0 +1,191 @@
+"""``sonarmap`` command line: one subcommand per runnable, every flag documented in --help."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+from schemas.keys import DEFAULT_PREFIX
+from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
+from services.logs import setup_logging
+
+log = logging.getLogger("sonarmap")
+
+
+def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("serve", help="run ingest, mapper and api in one process (optionally with a simulated fleet)",
+                       description="Run the embedded server: zenoh ingest with a durable journal, the jitted "
+                       "Bayesian mapper and the REST API, on one zenoh session. On start the journal is "
+                       "replayed, so maps survive restarts.")
+    p.add_argument("--http-host", default="127.0.0.1", help="HTTP bind address (default 127.0.0.1: loopback only)")
+    p.add_argument("--http-port", type=int, default=8080, help="HTTP port; 0 picks a free one (default 8080)")
+    p.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
+                   help=f"zenoh endpoint to listen on, repeatable (default {DEFAULT_SERVER_LISTEN})")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint (router or peer) to connect to, repeatable")
+    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
+                   help="directory of the journal (default ./sonarmap-data)")
+    p.add_argument("--resolution", type=float, default=0.05, help="cell size of new maps in metres (default 0.05)")
+    p.add_argument("--model", choices=["halting", "simplified"], default="halting",
+                   help="sensor model of the update: the exact halting-probability model or the simplified "
+                   "log-odds baseline (default halting)")
+    p.add_argument("--simulate", type=int, default=0, metavar="N", help="also drive N simulated robots (default 0)")
+    p.add_argument("--world", default="office", help="world of the simulated robots: office, room, min1997_g1, "
+                   "min1997_g2 (default office)")
+    p.add_argument("--sim-rate", type=float, default=10.0, help="scan rate of each simulated robot in Hz")
+    p.add_argument("--seed", type=int, default=1, help="seed of the simulated fleet")
+    p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    p.add_argument("--status-every", type=float, default=10.0, help="seconds between status lines")
+    p.add_argument("--log-json", action="store_true", help="log one JSON object per line")
+    p.set_defaults(func=cmd_serve)
+
+
+def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("sim", help="drive simulated robots against a running server over zenoh",
+                       description="Simulated robots with sonar rings and odometry error, publishing "
+                       "configs and scans like a real fleet (acks, resends).")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"zenoh endpoint of the server or router (default {DEFAULT_SERVER_LISTEN})")
+    p.add_argument("--robots", type=int, default=3, help="number of robots (default 3)")
+    p.add_argument("--world", default="office", help="office, room, min1997_g1, min1997_g2 (default office)")
+    p.add_argument("--map-id", default="default", help="map the robots write into (default 'default')")
+    p.add_argument("--rate-hz", type=float, default=10.0, help="scans per second per robot")
+    p.add_argument("--speed", type=float, default=0.4, help="robot speed in m/s")
+    p.add_argument("--preset", default="p3dx16", choices=["p3dx16", "ring24"], help="sonar ring")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run)")
+    p.add_argument("--seed", type=int, default=1, help="seed (robots, odometry error and sonar noise)")
+    p.add_argument("--robot-prefix", default="sim", help="robot ids are PREFIX1, PREFIX2, ...")
+    p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    p.set_defaults(func=cmd_sim)
+
+
+def _add_schema(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("schema", help="print the JSON Schemas of the wire messages",
+                       description="Print the JSON Schema of every wire message (or one: config, scan, ack, reject).")
+    p.add_argument("name", nargs="?", choices=["config", "scan", "ack", "reject"], help="one message only")
+    p.set_defaults(func=cmd_schema)
+
+
+def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("groundtruth", help="export a simulator world's ground-truth grid (npy + PGM/YAML)")
+    p.add_argument("--world", default="office")
+    p.add_argument("--resolution", type=float, default=0.05)
+    p.add_argument("--out", type=Path, required=True, help="output path without extension")
+    p.set_defaults(func=cmd_groundtruth)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sonarmap",
+        description="sonarmap: mapping server for fleets of sonar robots (zenoh in, occupancy maps out over HTTP).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_serve(sub)
+    _add_sim(sub)
+    _add_schema(sub)
+    _add_groundtruth(sub)
+    return parser
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from services.server import EmbeddedServer
+    from services.settings import ServerSettings
+
+    settings = ServerSettings(
+        http_host=args.http_host, http_port=args.http_port,
+        zenoh_listen=tuple(args.zenoh_listen or [DEFAULT_SERVER_LISTEN]),
+        zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
+        resolution_m=args.resolution, model=args.model, simulate=args.simulate, world=args.world,
+        sim_rate_hz=args.sim_rate, sim_seed=args.seed, status_every_s=args.status_every, log_json=args.log_json,
+    )
+    setup_logging(settings.log_json)
+    server = EmbeddedServer(settings)
+
+    def progress(done: int, total: int) -> None:
+        log.info("journal replay: %d / %d entries", done, total)
+
+    server.start_services(progress)
+    http = server.make_http()
+    fleet = None
+
+    def announce() -> None:
+        nonlocal fleet
+        deadline = time.monotonic() + 60.0
+        while not http.started and not http.should_exit and time.monotonic() < deadline:
+            time.sleep(0.05)
+        port = server.bound_port()
+        if port is None:
+            return
+        print(f"sonarmap: API listening on http://{settings.http_host}:{port} (OpenAPI at /docs)", flush=True)
+        if settings.simulate > 0:
+            from clients.fleet import Fleet, FleetSettings
+
+            fleet = Fleet(FleetSettings(connect=(settings.zenoh_listen[0],), robots=settings.simulate,
+                                        world=settings.world, rate_hz=settings.sim_rate_hz, seed=settings.sim_seed,
+                                        key_prefix=settings.key_prefix))
+            fleet.start()
+
+    threading.Thread(target=announce, name="announce", daemon=True).start()
+    threading.Thread(target=server.run_status, name="status", daemon=True).start()
+    try:
+        http.run()
+    finally:
+        if fleet is not None:
+            fleet.stop()
+        server.stop_services()
+        log.info("stopped")
+    return 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from clients.fleet import Fleet, FleetSettings
+
+    setup_logging(False)
+    fleet = Fleet(FleetSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), robots=args.robots,
+                                world=args.world, map_id=args.map_id, rate_hz=args.rate_hz, speed_m_s=args.speed,
+                                seed=args.seed, duration_s=args.duration, preset=args.preset,
+                                key_prefix=args.key_prefix, robot_prefix=args.robot_prefix))
+    try:
+        fleet.run()
+    except KeyboardInterrupt:
+        pass
+    print(f"sonarmap sim: sent {fleet.sent} scans", flush=True)
+    return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from schemas.wire import SCHEMA_OF_KIND
+
+    names = [args.name] if args.name else list(SCHEMA_OF_KIND)
+    out = {name: SCHEMA_OF_KIND[name].model_json_schema(by_alias=True) for name in names}
+    print(json.dumps(out if len(out) > 1 else out[names[0]], indent=2))
+    return 0
+
+
+def cmd_groundtruth(args: argparse.Namespace) -> int:
+    from clients.sim.groundtruth import ground_truth
+    from clients.sim.worlds import get_world
+
+    truth = ground_truth(get_world(args.world), args.resolution)
+    truth.save_npy(args.out.with_suffix(".npy"))
+    truth.save_pgm(args.out.with_suffix(".pgm"))
+    print(f"wrote {args.out.with_suffix('.npy')} and {args.out.with_suffix('.pgm')} (+ sidecars)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

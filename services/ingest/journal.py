@@ -1,0 +1,118 @@
+"""The durable journal: every accepted config and scan, and every scan refused for good, in order.
+
+One SQLite file in WAL mode with ``synchronous=FULL``: a row is on disk when ``commit`` returns, so
+the ingest may ack it. ``jseq`` (the row id) is the journal order, which is the replay order: a
+restart reads the rows back in ``jseq`` order and rebuilds exactly the same state and maps.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+EntryKind = Literal["config", "scan", "refused"]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS journal (
+    jseq     INTEGER PRIMARY KEY,
+    robot_id TEXT    NOT NULL,
+    kind     TEXT    NOT NULL CHECK (kind IN ('config', 'scan', 'refused')),
+    epoch    INTEGER,
+    seq      INTEGER,
+    payload  BLOB    NOT NULL
+);
+-- At most one settled entry per (robot, epoch, seq): duplicates are impossible even across restarts.
+CREATE UNIQUE INDEX IF NOT EXISTS journal_robot_epoch_seq
+    ON journal (robot_id, epoch, seq) WHERE kind != 'config';
+"""
+
+
+@dataclass(frozen=True)
+class JournalEntry:
+    """One row. ``payload`` is the message JSON as received (config, scan) or the reason (refused)."""
+
+    jseq: int
+    robot_id: str
+    kind: EntryKind
+    epoch: int | None
+    seq: int | None
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class PendingEntry:
+    robot_id: str
+    kind: EntryKind
+    epoch: int | None
+    seq: int | None
+    payload: bytes
+
+
+class Journal:
+    """Append-only journal. Not shared between threads except ``last_jseq`` (read under a lock)."""
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(_SCHEMA)
+        self._lock = threading.Lock()
+        row = self._db.execute("SELECT COALESCE(MAX(jseq), 0) FROM journal").fetchone()
+        self._last_jseq: int = int(row[0])
+
+    @property
+    def last_jseq(self) -> int:
+        with self._lock:
+            return self._last_jseq
+
+    def append(self, entries: list[PendingEntry]) -> list[int]:
+        """Append entries in one transaction and commit (fsync); return their jseqs in order."""
+        if not entries:
+            return []
+        with self._lock:
+            first = self._last_jseq + 1
+            rows = [
+                (first + k, e.robot_id, e.kind, e.epoch, e.seq, e.payload) for k, e in enumerate(entries)
+            ]
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.executemany(
+                    "INSERT INTO journal (jseq, robot_id, kind, epoch, seq, payload) VALUES (?, ?, ?, ?, ?, ?)",
+                    rows,
+                )
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._last_jseq = first + len(entries) - 1
+            return list(range(first, first + len(entries)))
+
+    def entries(self, after_jseq: int = 0, batch: int = 4096) -> Iterator[JournalEntry]:
+        """Rows with jseq > after_jseq in journal order, read in batches (bounded memory)."""
+        cursor = after_jseq
+        while True:
+            with self._lock:
+                rows = self._db.execute(
+                    "SELECT jseq, robot_id, kind, epoch, seq, payload FROM journal"
+                    " WHERE jseq > ? ORDER BY jseq LIMIT ?",
+                    (cursor, batch),
+                ).fetchall()
+            if not rows:
+                return
+            for jseq, robot_id, kind, epoch, seq, payload in rows:
+                yield JournalEntry(int(jseq), str(robot_id), kind, epoch, seq, bytes(payload))
+            cursor = int(rows[-1][0])
+
+    def count(self) -> int:
+        with self._lock:
+            return int(self._db.execute("SELECT COUNT(*) FROM journal").fetchone()[0])
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()

@@ -1,0 +1,219 @@
+"""The ingest service: zenoh subscriptions -> validation -> journal commit -> acks, rejects, mapper.
+
+Zenoh callbacks only hand samples to a bounded queue (they never block and never call zenoh). One
+worker thread drains the queue in batches: it validates every message (IngestState), appends the
+batch to the journal in one transaction, commits, and only then publishes acks and rejects and hands
+the released observations to the mapper sink, in journal order.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from schemas.api import IngestCounts, PoseOut, RobotState
+from schemas.codec import encode
+from schemas.keys import KeySpace
+from schemas.wire import Ack, RejectReason
+from services.ingest.journal import Journal
+from services.ingest.state import IngestState, Outcome
+from services.observation import Observation
+
+log = logging.getLogger("sonarmap.ingest")
+
+ObservationSink = Callable[[list[Observation]], None]
+
+
+@dataclass(frozen=True)
+class IngestSettings:
+    queue_capacity: int = 200_000
+    batch_max: int = 4096
+    # A robot silent this long is logged as gone (robot clients also hold a liveliness token).
+    silent_after_s: float = 15.0
+
+
+class IngestService:
+    def __init__(
+        self, session: zenoh.Session, keys: KeySpace, journal: Journal, sink: ObservationSink,
+        settings: IngestSettings | None = None,
+    ) -> None:
+        self._session = session
+        self._keys = keys
+        self._journal = journal
+        self._sink = sink
+        self._settings = settings or IngestSettings()
+        self._state = IngestState()
+        self._lock = threading.Lock()
+        self._queue: queue.Queue[tuple[str, str, bytes]] = queue.Queue(self._settings.queue_capacity)
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._subscribers: list[object] = []
+        self._overloaded = 0
+        self._present: set[str] = set()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def replay(self, progress: Callable[[int, int], None] | None = None) -> int:
+        """Rebuild ingest state from the journal and feed the released scans to the sink, in order."""
+        total = self._journal.last_jseq
+        done = 0
+        chunk: list[Observation] = []
+        with self._lock:
+            for entry in self._journal.entries():
+                chunk.extend(self._state.replay(entry))
+                done += 1
+                if len(chunk) >= 1024:
+                    self._sink(chunk)
+                    chunk = []
+                if progress is not None and done % 10_000 == 0:
+                    progress(done, total)
+        if chunk:
+            self._sink(chunk)
+        if progress is not None:
+            progress(done, total)
+        return done
+
+    def start(self) -> None:
+        for kind in ("config", "scan"):
+            sub = self._session.declare_subscriber(self._keys.all_robots(kind), self._on_sample)
+            self._subscribers.append(sub)
+        alive = self._session.liveliness().declare_subscriber(
+            self._keys.all_robots("alive"), self._on_alive, history=True
+        )
+        self._subscribers.append(alive)
+        self._worker = threading.Thread(target=self._run, name="ingest", daemon=True)
+        self._worker.start()
+
+    def stop(self) -> None:
+        for sub in self._subscribers:
+            sub.undeclare()  # type: ignore[attr-defined]
+        self._subscribers.clear()
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=10.0)
+
+    # ------------------------------------------------------------------ zenoh callbacks (no blocking)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        parsed = self._keys.parse_robot_key(key)
+        if parsed is None:
+            return
+        try:
+            self._queue.put_nowait((parsed[0], parsed[1], sample.payload.to_bytes()))
+        except queue.Full:
+            # Not acked, so the robot client sends it again; counted so operators see the overload.
+            self._overloaded += 1
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parsed = self._keys.parse_robot_key(str(sample.key_expr))
+        if parsed is None:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            log.info("robot %s joined", parsed[0], extra={"robot_id": parsed[0]})
+            self._present.add(parsed[0])
+        else:
+            log.info("robot %s left", parsed[0], extra={"robot_id": parsed[0]})
+            self._present.discard(parsed[0])
+
+    # ------------------------------------------------------------------ worker
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                first = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            batch = [first]
+            while len(batch) < self._settings.batch_max:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                self._process(batch)
+            except Exception:
+                # A journal failure (disk full, I/O error) must not be acked; stop taking input so the
+                # robots keep their outboxes, and let the operator restart.
+                log.exception("ingest batch failed; ingest stops accepting scans")
+                self._stop.set()
+
+    def _process(self, batch: list[tuple[str, str, bytes]]) -> None:
+        now = time.time()
+        with self._lock:
+            outcomes = [self._state.handle(robot_id, kind, payload, now) for robot_id, kind, payload in batch]
+            entries = self._state.pending_entries
+        jseqs = self._journal.append(entries)  # commit (fsync) before any ack
+        with self._lock:
+            released = self._state.commit(jseqs)
+            acks = self._acks(outcomes)
+        for outcome in outcomes:
+            if outcome.reject is not None:
+                self._log_reject(outcome)
+                self._session.put(self._keys.robot(outcome.robot_id, "reject"), encode(outcome.reject))
+        for robot_id, ack in acks:
+            self._session.put(self._keys.robot(robot_id, "ack"), encode(ack))
+        if released:
+            self._sink(released)
+
+    def _acks(self, outcomes: list[Outcome]) -> list[tuple[str, Ack]]:
+        wanted = {(o.robot_id, o.ack_epoch) for o in outcomes if o.ack_epoch is not None}
+        out = []
+        for robot_id, epoch in sorted(wanted):  # type: ignore[type-var]
+            progress = self._state.robots[robot_id].epochs.get(epoch)  # type: ignore[arg-type]
+            if progress is not None:
+                out.append((robot_id, Ack(robot_id=robot_id, epoch=epoch, acked_seq=progress.watermark)))  # type: ignore[arg-type]
+        return out
+
+    @staticmethod
+    def _log_reject(outcome: Outcome) -> None:
+        reject = outcome.reject
+        assert reject is not None
+        level = logging.DEBUG if reject.reason == RejectReason.UNKNOWN_ROBOT else logging.WARNING
+        log.log(level, "refused %s seq=%s from %s: %s", reject.reason.value, reject.seq, outcome.robot_id,
+                reject.detail, extra={"robot_id": outcome.robot_id, "seq": reject.seq})
+
+    # ------------------------------------------------------------------ views for the api
+
+    def totals(self) -> dict[str, int]:
+        with self._lock:
+            out = dict(self._state.totals)
+        out["overloaded"] = self._overloaded
+        out["queued"] = self._queue.qsize()
+        return out
+
+    @property
+    def journal_jseq(self) -> int:
+        return self._journal.last_jseq
+
+    def robot_ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._state.robots)
+
+    def robot_state(self, robot_id: str) -> RobotState | None:
+        with self._lock:
+            rec = self._state.robots.get(robot_id)
+            if rec is None:
+                return None
+            epoch = rec.newest_epoch
+            progress = rec.epochs.get(epoch) if epoch is not None else None
+            last = rec.last_scan
+            return RobotState(
+                robot_id=rec.robot_id,
+                map_id=rec.config.map_id if rec.config else None,
+                sensors=len(rec.config.sensors) if rec.config else 0,
+                epoch=epoch,
+                last_seq=last.seq if last is not None and last.epoch == epoch else None,
+                acked_seq=progress.watermark if progress is not None else None,
+                last_stamp_ns=last.stamp_ns if last is not None else None,
+                last_pose=PoseOut(x_m=last.odom.x_m, y_m=last.odom.y_m, yaw_rad=last.odom.yaw_rad)
+                if last is not None else None,
+                last_seen_unix_s=rec.last_seen_unix_s,
+                counts=IngestCounts(accepted=rec.accepted, duplicates=rec.duplicates, refused=dict(rec.refused)),
+            )

@@ -1,0 +1,258 @@
+"""The mapper service: applies released observations, in order, to the maps they name.
+
+One worker thread owns the updates. Each batch is grouped by map (order kept within a map) and each
+map's readings go to the jitted kernel in one call, under the map's lock; the kernel releases the
+GIL, so zenoh and uvicorn threads keep serving meanwhile. Readers copy regions under the same lock.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from schemas.api import Bounds, MapSummary
+from schemas.grid import TILE_CELLS
+from schemas.wire import RobotConfig
+from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
+from services.mapper.sensor_model import SonarModelParams
+from services.mapper.tiles import TileMap
+from services.mapper.update import integrate_readings, sensor_world_poses
+from services.observation import Observation
+
+log = logging.getLogger("sonarmap.mapper")
+
+SensorModelName = Literal["halting", "simplified"]
+
+
+@dataclass(frozen=True)
+class MapperSettings:
+    resolution_m: float = 0.05
+    model: SensorModelName = "halting"
+    params: SonarModelParams = field(default_factory=SonarModelParams)
+    # Rate limit of ALGORITHMS.md 2.6: readings of a sensor that has not moved a cell or turned 5 deg
+    # since its last integrated reading are not independent evidence; skip them.
+    min_move_cells: float = 1.0
+    min_turn_deg: float = 5.0
+    queue_capacity: int = 100_000
+    batch_max: int = 512
+
+
+@dataclass
+class _SensorTable:
+    """Per-config arrays: mounts (m, 3) [x_m, y_m, yaw_rad], beam width, range limits, sonar mask."""
+
+    config: RobotConfig
+    mounts: np.ndarray
+    beam_rad: np.ndarray
+    rmin: np.ndarray
+    rmax: np.ndarray
+    is_sonar: np.ndarray
+    last_pose: np.ndarray  # (m, 3) last integrated sensor pose; NaN = never
+
+
+class MapState:
+    def __init__(self, map_id: str, resolution_m: float, model: SensorModelName) -> None:
+        self.map_id = map_id
+        self.model = model
+        self.tiles = TileMap(resolution_m)
+        self.lock = threading.Lock()
+        self.version = 0
+        self.robots: set[str] = set()
+        self.scans_integrated = 0
+        self.readings_integrated = 0
+
+    def summary(self) -> MapSummary:
+        with self.lock:
+            res = self.tiles.resolution_m
+            cb = self.tiles.touched_cell_bounds()
+            bounds = (
+                Bounds(x_min_m=cb[0] * res, y_min_m=cb[1] * res, x_max_m=(cb[2] + 1) * res, y_max_m=(cb[3] + 1) * res)
+                if cb is not None else Bounds(x_min_m=0.0, y_min_m=0.0, x_max_m=0.0, y_max_m=0.0)
+            )
+            return MapSummary(
+                map_id=self.map_id, resolution_m=res, tile_cells=self.tiles.tile_cells, model=self.model,
+                version=self.version, bounds=bounds, tiles=self.tiles.n_tiles, robots=sorted(self.robots),
+                scans_integrated=self.scans_integrated, readings_integrated=self.readings_integrated,
+            )
+
+    def read_region(self, bbox_m: tuple[float, float, float, float] | None, max_cells: int) -> tuple[
+        np.ndarray, float, float, int
+    ]:
+        """(log_odds (h, w) float32 copy, origin_x_m, origin_y_m, version) of the cells meeting bbox."""
+        res = self.tiles.resolution_m
+        with self.lock:
+            if bbox_m is None:
+                cb = self.tiles.touched_cell_bounds()
+                ix0, iy0, ix1, iy1 = cb if cb is not None else (0, 0, 0, 0)
+            else:
+                x0, y0, x1, y1 = bbox_m
+                if not all(math.isfinite(v) for v in bbox_m) or x1 <= x0 or y1 <= y0:
+                    msg = "bbox must be finite with x_max > x_min and y_max > y_min"
+                    raise BadRequestError(msg)
+                ix0, iy0 = math.floor(x0 / res), math.floor(y0 / res)
+                ix1, iy1 = math.ceil(x1 / res) - 1, math.ceil(y1 / res) - 1
+            width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
+            if width * height > max_cells:
+                msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
+                raise RegionTooLargeError(msg)
+            data = self.tiles.read_cells(ix0, iy0, width, height)
+            return data, ix0 * res, iy0 * res, self.version
+
+
+class MapperService:
+    def __init__(self, settings: MapperSettings | None = None) -> None:
+        self.settings = settings or MapperSettings()
+        self._maps: dict[str, MapState] = {}
+        self._maps_lock = threading.Lock()
+        self._queue: queue.Queue[list[Observation]] = queue.Queue(max(1, self.settings.queue_capacity // 64))
+        self._tables: dict[str, _SensorTable] = {}
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._submitted = 0
+        self._applied = 0
+        self._idle = threading.Condition()
+        self.readings_skipped = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        self._worker = threading.Thread(target=self._run, name="mapper", daemon=True)
+        self._worker.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=30.0)
+
+    def submit(self, observations: list[Observation]) -> None:
+        """Queue observations (blocks when the queue is full: backpressure to the ingest worker)."""
+        if not observations:
+            return
+        with self._idle:
+            self._submitted += len(observations)
+        self._queue.put(observations)
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block until every submitted observation is applied (or the timeout passes)."""
+        with self._idle:
+            return self._idle.wait_for(lambda: self._applied >= self._submitted, timeout=timeout_s)
+
+    @property
+    def lag(self) -> int:
+        with self._idle:
+            return self._submitted - self._applied
+
+    @property
+    def applied(self) -> int:
+        with self._idle:
+            return self._applied
+
+    # ------------------------------------------------------------------ maps
+
+    def map_ids(self) -> list[str]:
+        with self._maps_lock:
+            return sorted(self._maps)
+
+    def get_map(self, map_id: str) -> MapState:
+        with self._maps_lock:
+            state = self._maps.get(map_id)
+        if state is None:
+            msg = f"map {map_id!r} does not exist"
+            raise NotFoundError(msg)
+        return state
+
+    def _map_for(self, map_id: str) -> MapState:
+        with self._maps_lock:
+            state = self._maps.get(map_id)
+            if state is None:
+                state = self._maps[map_id] = MapState(map_id, self.settings.resolution_m, self.settings.model)
+                log.info("map %s created (%.3f m cells, %s model)", map_id, self.settings.resolution_m,
+                         self.settings.model, extra={"map_id": map_id})
+            return state
+
+    # ------------------------------------------------------------------ worker
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                batch = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            while len(batch) < self.settings.batch_max:
+                try:
+                    batch.extend(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                self.apply(batch)
+            except Exception:
+                log.exception("mapper failed on a batch of %d observations", len(batch))
+            with self._idle:
+                self._applied += len(batch)
+                self._idle.notify_all()
+
+    def apply(self, observations: list[Observation]) -> None:
+        """Integrate observations in order (public for replay tools and tests; not thread-safe)."""
+        by_map: dict[str, list[Observation]] = {}
+        for obs in observations:
+            by_map.setdefault(obs.map_id, []).append(obs)
+        for map_id, group in by_map.items():
+            self._apply_map(self._map_for(map_id), group)
+
+    def _table(self, obs: Observation) -> _SensorTable:
+        table = self._tables.get(obs.robot_id)
+        if table is None or table.config is not obs.config and table.config != obs.config:
+            sensors = obs.config.sensors
+            m = len(sensors)
+            table = _SensorTable(
+                config=obs.config,
+                mounts=np.array([[s.mount.x_m, s.mount.y_m, math.radians(s.mount.yaw_deg)] for s in sensors]),
+                beam_rad=np.array([math.radians(s.beam_width_deg) for s in sensors]),
+                rmin=np.array([s.min_range_m for s in sensors]),
+                rmax=np.array([s.max_range_m for s in sensors]),
+                is_sonar=np.array([s.kind == "sonar" for s in sensors]),
+                last_pose=np.full((m, 3), np.nan),
+            )
+            self._tables[obs.robot_id] = table
+        return table
+
+    def _apply_map(self, state: MapState, group: list[Observation]) -> None:
+        res = state.tiles.resolution_m
+        min_move = self.settings.min_move_cells * res
+        min_turn = math.radians(self.settings.min_turn_deg)
+        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        for obs in group:
+            table = self._table(obs)
+            scan = obs.scan
+            pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
+            poses = sensor_world_poses(pose, table.mounts)
+            ranges = np.array([np.nan if r is None else r for r in scan.ranges_m])
+            echo = ~np.isnan(ranges)
+            # Rate limit per sensor: moved at least one cell or turned at least min_turn since last use.
+            moved = np.hypot(poses[:, 0] - table.last_pose[:, 0], poses[:, 1] - table.last_pose[:, 1])
+            turned = np.abs(np.angle(np.exp(1j * (poses[:, 2] - table.last_pose[:, 2]))))
+            fresh = np.isnan(moved) | (moved >= min_move) | (turned >= min_turn)
+            use = fresh & table.is_sonar & (echo | (self.settings.params.no_echo == "free"))
+            self.readings_skipped += int(len(ranges) - use.sum())
+            table.last_pose[use] = poses[use]
+            if use.any():
+                parts.append((poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
+                              table.beam_rad[use], table.rmin[use], table.rmax[use]))
+        with state.lock:
+            if parts:
+                cat = [np.concatenate([p[k] for p in parts]) for k in range(6)]
+                integrate_readings(state.tiles, self.settings.model, cat[0], cat[1], cat[2].astype(bool),
+                                   cat[3], cat[4], cat[5], self.settings.params)
+                state.readings_integrated += len(cat[1])
+            state.version += len(group)
+            state.scans_integrated += len(group)
+            state.robots.update(obs.robot_id for obs in group)
+
+
+__all__ = ["TILE_CELLS", "MapState", "MapperService", "MapperSettings"]

@@ -1,0 +1,99 @@
+"""The embedded server: ingest, mapper and api in one process on one zenoh session."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import uvicorn
+import zenoh
+
+from schemas.keys import KeySpace
+from schemas.zenoh_conf import zenoh_config_json5
+from services.api.app import ApiSettings, create_app
+from services.embedded import EmbeddedBackend
+from services.ingest.journal import Journal
+from services.ingest.service import IngestService
+from services.mapper.service import MapperService, MapperSettings
+from services.settings import ServerSettings
+
+log = logging.getLogger("sonarmap.server")
+
+
+class EmbeddedServer:
+    """Starts the services in order (journal replay first), serves HTTP, stops them in reverse."""
+
+    def __init__(self, settings: ServerSettings) -> None:
+        self.settings = settings
+        self.keys = KeySpace(settings.key_prefix)
+        self.session: zenoh.Session | None = None
+        self.mapper = MapperService(MapperSettings(resolution_m=settings.resolution_m, model=settings.model))
+        self.journal = Journal(settings.journal_path)
+        self.ingest: IngestService | None = None
+        self.http: uvicorn.Server | None = None
+        self.http_port: int | None = None
+        self._status_stop = threading.Event()
+
+    def start_services(self, progress: Callable[[int, int], None] | None = None) -> None:
+        conf = zenoh.Config.from_json5(
+            zenoh_config_json5("peer", list(self.settings.zenoh_listen), list(self.settings.zenoh_connect))
+        )
+        self.session = zenoh.open(conf)
+        self.mapper.start()
+        self.ingest = IngestService(self.session, self.keys, self.journal, self.mapper.submit)
+        t0 = time.monotonic()
+        replayed = self.ingest.replay(progress)
+        self.mapper.wait_idle(timeout_s=3600.0)
+        if replayed:
+            log.info("replayed %d journal entries in %.1f s", replayed, time.monotonic() - t0)
+        self.ingest.start()
+        log.info("zenoh listening on %s (key prefix %s)", ", ".join(self.settings.zenoh_listen) or "-",
+                 self.keys.root)
+
+    def make_http(self) -> uvicorn.Server:
+        assert self.ingest is not None
+        backend = EmbeddedBackend(self.mapper, self.ingest)
+        app = create_app(ApiSettings(), backend)
+        config = uvicorn.Config(app, host=self.settings.http_host, port=self.settings.http_port,
+                                log_config=None, access_log=False, lifespan="on")
+        self.http = uvicorn.Server(config)
+        return self.http
+
+    def bound_port(self) -> int | None:
+        if self.http is None or not self.http.started:
+            return None
+        for server in self.http.servers:
+            for sock in server.sockets:
+                return int(sock.getsockname()[1])
+        return None
+
+    def status_line(self, window: tuple[float, int]) -> tuple[str, tuple[float, int]]:
+        assert self.ingest is not None
+        now = time.monotonic()
+        totals = self.ingest.totals()
+        accepted = totals.get("accepted", 0)
+        rate = (accepted - window[1]) / max(1e-9, now - window[0])
+        line = (
+            f"status: {rate:.1f} scans/s, maps={len(self.mapper.map_ids())}, robots={len(self.ingest.robot_ids())},"
+            f" accepted={accepted}, duplicates={totals.get('duplicates', 0)}, refused={totals.get('refused', 0)},"
+            f" mapper_lag={self.mapper.lag}, queued={totals.get('queued', 0)}"
+        )
+        return line, (now, accepted)
+
+    def run_status(self) -> None:
+        window = (time.monotonic(), 0)
+        while not self._status_stop.wait(self.settings.status_every_s):
+            line, window = self.status_line(window)
+            log.info(line)
+
+    def stop_services(self) -> None:
+        self._status_stop.set()
+        if self.ingest is not None:
+            self.ingest.stop()
+        self.mapper.wait_idle(timeout_s=30.0)
+        self.mapper.stop()
+        self.journal.close()
+        if self.session is not None:
+            self.session.close()

@@ -1,0 +1,32 @@
+"""Server settings, built once at the edge (cli.py) and passed down; nothing reads os.environ."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from schemas.keys import DEFAULT_PREFIX
+from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
+from services.mapper.service import SensorModelName
+
+
+@dataclass(frozen=True)
+class ServerSettings:
+    http_host: str = "127.0.0.1"
+    http_port: int = 8080
+    zenoh_listen: tuple[str, ...] = (DEFAULT_SERVER_LISTEN,)
+    zenoh_connect: tuple[str, ...] = ()
+    data_dir: Path = field(default_factory=lambda: Path("sonarmap-data"))
+    key_prefix: str = DEFAULT_PREFIX
+    resolution_m: float = 0.05
+    model: SensorModelName = "halting"
+    simulate: int = 0
+    world: str = "office"
+    sim_rate_hz: float = 10.0
+    sim_seed: int = 1
+    status_every_s: float = 10.0
+    log_json: bool = False
+
+    @property
+    def journal_path(self) -> Path:
+        return self.data_dir / "journal.sqlite3"

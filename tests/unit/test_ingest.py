@@ -1,0 +1,111 @@
+"""Ingest bookkeeping and journal: refusals, duplicates, watermark, release order, replay."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from schemas.codec import encode
+from schemas.wire import Pose2D, RejectReason, RobotConfig, Scan
+from services.ingest.journal import Journal
+from services.ingest.state import IngestState
+
+CONFIG = RobotConfig(robot_id="r1", preset="p3dx16")
+
+
+def scan_bytes(seq: int, *, epoch: int = 1, stamp: int | None = None, ranges: list[float | None] | None = None,
+               robot_id: str = "r1") -> bytes:
+    return encode(Scan(robot_id=robot_id, epoch=epoch, seq=seq, stamp_ns=1000 + seq if stamp is None else stamp,
+                       odom=Pose2D(x_m=0.1 * seq, y_m=0.0, yaw_rad=0.0),
+                       ranges_m=ranges if ranges is not None else [1.0] * 15 + [None]))
+
+
+def run(state: IngestState, journal: Journal, messages: list[tuple[str, str, bytes]]):
+    outcomes = [state.handle(r, k, p, 0.0) for r, k, p in messages]
+    released = state.commit(journal.append(state.pending_entries))
+    return outcomes, released
+
+
+def test_unknown_robot_is_retryable_and_not_settled(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    outcomes, released = run(state, journal, [("r1", "scan", scan_bytes(0))])
+    assert outcomes[0].reject is not None and outcomes[0].reject.reason == RejectReason.UNKNOWN_ROBOT
+    assert outcomes[0].reject.retry and not released
+    outcomes, released = run(state, journal, [("r1", "config", encode(CONFIG)), ("r1", "scan", scan_bytes(0))])
+    assert outcomes[1].reject is None and [o.scan.seq for o in released] == [0]
+
+
+def test_every_bad_message_is_refused_and_good_ones_flow(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG))])
+    bad = {
+        RejectReason.MALFORMED_JSON: b"{oops",
+        RejectReason.OVERSIZED: b" " * 70_000,
+        RejectReason.WRONG_RANGE_COUNT: scan_bytes(1, ranges=[1.0] * 3),
+        RejectReason.RANGE_OUT_OF_LIMITS: scan_bytes(2, ranges=[1.0] * 15 + [7.5]),
+        RejectReason.ROBOT_ID_MISMATCH: scan_bytes(3, robot_id="r2"),
+        RejectReason.NON_FINITE: json.dumps(json.loads(scan_bytes(4))).replace('"x_m": 0.4', '"x_m": NaN').encode(),
+    }
+    msgs = [("r1", "scan", scan_bytes(0))] + [("r1", "scan", p) for p in bad.values()] + [("r1", "scan", scan_bytes(5))]
+    outcomes, released = run(state, journal, msgs)
+    reasons = [o.reject.reason for o in outcomes if o.reject is not None]
+    assert reasons == list(bad)
+    # Refused-for-good seqs 2 and 4 are settled, so seq 5 is released after 0; 1 and 3 were refused
+    # with readable seqs too (1) or not settled at all (3: the key and payload disagree).
+    assert [o.scan.seq for o in released] == [0]
+    rec = state.robots["r1"]
+    assert rec.accepted == 2 and sum(rec.refused.values()) == len(bad)
+    # seq 3 (robot id mismatch) was never settled: a correct resend of it releases 3..5 at once.
+    _, released = run(state, journal, [("r1", "scan", scan_bytes(3))])
+    assert [o.scan.seq for o in released] == [3, 5]
+    assert rec.epochs[1].watermark == 5
+
+
+def test_duplicates_dropped_and_out_of_order_released_in_seq_order(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    msgs = [("r1", "config", encode(CONFIG))] + [("r1", "scan", scan_bytes(s)) for s in (2, 0, 0, 3, 1, 2)]
+    outcomes, released = run(state, journal, msgs)
+    assert [o.scan.seq for o in released] == [0, 1, 2, 3]
+    assert state.robots["r1"].duplicates == 2
+    assert journal.count() == 5  # config + 4 scans
+
+
+def test_time_backwards(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    msgs = [("r1", "config", encode(CONFIG)), ("r1", "scan", scan_bytes(0, stamp=100)),
+            ("r1", "scan", scan_bytes(2, stamp=300)), ("r1", "scan", scan_bytes(1, stamp=350)),
+            ("r1", "scan", scan_bytes(3, stamp=250))]
+    outcomes, released = run(state, journal, msgs)
+    assert [o.reject.reason for o in outcomes if o.reject] == [RejectReason.TIME_BACKWARDS] * 2
+    assert [o.scan.seq for o in released] == [0, 2]
+
+
+def test_identical_config_not_journaled_twice(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG))] * 3)
+    assert journal.count() == 1
+
+
+def test_replay_rebuilds_same_state_and_release_order(tmp_path: Path) -> None:
+    path = tmp_path / "j.sqlite3"
+    state, journal = IngestState(), Journal(path)
+    live: list[tuple[int, str, int]] = []
+    batches = [
+        [("r1", "config", encode(CONFIG)), ("r1", "scan", scan_bytes(1)), ("r1", "scan", scan_bytes(0))],
+        [("r2", "config", encode(RobotConfig(robot_id="r2", preset="p3dx16"))),
+         ("r2", "scan", scan_bytes(0, robot_id="r2")), ("r1", "scan", scan_bytes(2, ranges=[9.0] * 16))],
+        [("r1", "scan", scan_bytes(3)), ("r2", "scan", scan_bytes(1, robot_id="r2"))],
+    ]
+    for batch in batches:
+        _, released = run(state, journal, batch)
+        live += [(o.jseq, o.robot_id, o.scan.seq) for o in released]
+    journal.close()
+    again = IngestState()
+    replayed = []
+    for entry in Journal(path).entries():
+        replayed += [(o.jseq, o.robot_id, o.scan.seq) for o in again.replay(entry)]
+    assert replayed == live
+    assert again.robots["r1"].epochs[1].watermark == state.robots["r1"].epochs[1].watermark == 3
+    # After the restart a resend is a duplicate.
+    outcome = again.handle("r1", "scan", scan_bytes(1), 0.0)
+    assert outcome.reject is None and outcome.slot is None and again.robots["r1"].duplicates == 1
