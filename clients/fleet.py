@@ -35,6 +35,8 @@ class FleetSettings:
     preset: str = "p3dx16"
     key_prefix: str = "sonarmap"
     robot_prefix: str = "sim"
+    # Simulated seconds per wall-clock second (scans keep their simulated stamps).
+    speedup: float = 1.0
 
 
 def make_robots(settings: FleetSettings) -> list[SimRobot]:
@@ -78,11 +80,11 @@ class Fleet:
             self.clients = [RobotClient(session, r.config(), keys=keys) for r in robots]
             for r in robots:
                 log.info("simulated robot %s driving in world %s (map %s)", r.robot_id, s.world, s.map_id)
-            period = 1.0 / s.rate_hz
+            period = 1.0 / (s.rate_hz * s.speedup)
             start = time.monotonic()
             tick = 0
             while not self._stop.is_set():
-                if s.duration_s is not None and tick * period >= s.duration_s:
+                if s.duration_s is not None and tick / s.rate_hz >= s.duration_s:
                     break
                 for robot, client in zip(robots, self.clients, strict=True):
                     scan = robot.next_scan()
@@ -96,6 +98,6 @@ class Fleet:
                 if delay > 0:
                     self._stop.wait(delay)
             for client in self.clients:
-                client.flush(timeout_s=5.0)
+                client.flush(timeout_s=30.0)
             for client in self.clients:
                 client.close()

@@ -67,9 +67,9 @@ class RobotList(ApiModel):
 class Health(ApiModel):
     status: str
     zenoh: str
-    journal_jseq: int
-    mapper_jseq: int
-    mapper_lag: int
+    journal_jseq: int = Field(description="last journal position written")
+    mapper_jseq: int = Field(description="journal position of the last observation integrated")
+    mapper_lag: int = Field(description="observations released to the mapper and not yet integrated")
     maps: int
     robots: int
     uptime_s: float

@@ -57,7 +57,9 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--rate-hz", type=float, default=10.0, help="scans per second per robot")
     p.add_argument("--speed", type=float, default=0.4, help="robot speed in m/s")
     p.add_argument("--preset", default="p3dx16", choices=["p3dx16", "ring24"], help="sonar ring")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="stop after this many simulated seconds, then wait for the acks (default: run)")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall-clock second")
     p.add_argument("--seed", type=int, default=1, help="seed (robots, odometry error and sonar noise)")
     p.add_argument("--robot-prefix", default="sim", help="robot ids are PREFIX1, PREFIX2, ...")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
@@ -149,12 +151,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
     fleet = Fleet(FleetSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), robots=args.robots,
                                 world=args.world, map_id=args.map_id, rate_hz=args.rate_hz, speed_m_s=args.speed,
                                 seed=args.seed, duration_s=args.duration, preset=args.preset,
-                                key_prefix=args.key_prefix, robot_prefix=args.robot_prefix))
+                                key_prefix=args.key_prefix, robot_prefix=args.robot_prefix,
+                                speedup=args.speedup))
     try:
         fleet.run()
     except KeyboardInterrupt:
         pass
-    print(f"sonarmap sim: sent {fleet.sent} scans", flush=True)
+    unacked = sum(c.unacked for c in fleet.clients)
+    refused = sum(len(c.rejects) for c in fleet.clients)
+    print(f"sonarmap sim: sent {fleet.sent} scans, {unacked} unacked, {refused} refused", flush=True)
     return 0
 
 

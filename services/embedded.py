@@ -50,7 +50,7 @@ class EmbeddedBackend:
             status="ok" if lag < 10_000 else "degraded",
             zenoh=self.zenoh_state,
             journal_jseq=self._ingest.journal_jseq,
-            mapper_jseq=self._mapper.applied,
+            mapper_jseq=self._mapper.last_jseq,
             mapper_lag=lag,
             maps=len(self._mapper.map_ids()),
             robots=len(self._ingest.robot_ids()),

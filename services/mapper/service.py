@@ -11,6 +11,7 @@ import logging
 import math
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -106,8 +107,14 @@ class MapState:
 
 
 class MapperService:
-    def __init__(self, settings: MapperSettings | None = None) -> None:
+    def __init__(
+        self, settings: MapperSettings | None = None,
+        on_applied: Callable[[list[Observation]], None] | None = None,
+    ) -> None:
         self.settings = settings or MapperSettings()
+        # Called on the mapper thread after each batch is integrated (benchmarks measure latency here).
+        self._on_applied = on_applied
+        self.last_jseq = 0
         self._maps: dict[str, MapState] = {}
         self._maps_lock = threading.Lock()
         self._queue: queue.Queue[list[Observation]] = queue.Queue(max(1, self.settings.queue_capacity // 64))
@@ -191,6 +198,8 @@ class MapperService:
                     break
             try:
                 self.apply(batch)
+                if self._on_applied is not None:
+                    self._on_applied(batch)
             except Exception:
                 log.exception("mapper failed on a batch of %d observations", len(batch))
             with self._idle:
@@ -204,6 +213,8 @@ class MapperService:
             by_map.setdefault(obs.map_id, []).append(obs)
         for map_id, group in by_map.items():
             self._apply_map(self._map_for(map_id), group)
+        if observations:
+            self.last_jseq = observations[-1].jseq
 
     def _table(self, obs: Observation) -> _SensorTable:
         table = self._tables.get(obs.robot_id)

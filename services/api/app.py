@@ -1,0 +1,53 @@
+"""The app factory: composes routers, error mapping and middleware around one MapBackend."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from services.api import routes_health, routes_maps, routes_robots
+from services.api.backend import MapBackend
+from services.api.cache import RenderCache
+from services.api.errors import BodyLimitMiddleware, install_error_handlers
+
+_EXPOSED_HEADERS = ("ETag", "X-Origin-X-M", "X-Origin-Y-M", "X-Resolution-M", "X-Map-Version")
+
+
+@dataclass(frozen=True)
+class ApiSettings:
+    """What the API needs to know; built once at the edge (cli) and passed in.
+
+    render_cache_entries / render_cache_bytes bound the cache of encoded grids and exports (all
+    formats); cors_origins empty means no CORS headers at all.
+    """
+
+    title: str = "sonarmap"
+    version: str = "0.1.0"
+    max_body_bytes: int = 1 << 20
+    render_cache_entries: int = 256
+    render_cache_bytes: int = 256 << 20
+    cors_origins: tuple[str, ...] = ()
+
+
+def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
+    app = FastAPI(title=settings.title, version=settings.version, docs_url="/docs", redoc_url=None)
+    app.state.settings = settings
+    app.state.backend = backend
+    app.state.render_cache = RenderCache(settings.render_cache_entries, settings.render_cache_bytes)
+    install_error_handlers(app)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    if settings.cors_origins:
+        # Added last so it is outermost: error responses (413 included) carry CORS headers too.
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.cors_origins),
+            allow_methods=["GET"],
+            allow_headers=["If-None-Match"],
+            expose_headers=list(_EXPOSED_HEADERS),
+        )
+    app.include_router(routes_health.router)
+    app.include_router(routes_maps.router)
+    app.include_router(routes_robots.router)
+    return app

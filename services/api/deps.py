@@ -1,0 +1,68 @@
+"""Named dependencies of the routes: the backend, the render cache, and parsed query parameters.
+
+create_app stores the backend and cache on ``app.state``; nothing here is a module-level singleton.
+The dependencies are ``async def`` because they never block: FastAPI would run a plain ``def``
+dependency in the threadpool, one thread hop each per request.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+from fastapi import Depends, Path, Query, Request
+
+from schemas.keys import ID_PATTERN
+from services.api.backend import MapBackend
+from services.api.cache import Bbox, RenderCache
+from services.errors import BadRequestError
+
+_BBOX_MAX_CHARS = 200
+_BBOX_HELP = (
+    "x_min,y_min,x_max,y_max in map metres (four finite numbers, min < max); default: the map's bounds"
+)
+
+
+async def get_backend(request: Request) -> MapBackend:
+    backend: MapBackend = request.app.state.backend
+    return backend
+
+
+async def get_render_cache(request: Request) -> RenderCache:
+    cache: RenderCache = request.app.state.render_cache
+    return cache
+
+
+def parse_bbox(text: str | None) -> Bbox | None:
+    """The bbox of a query string, None when absent. Raises BadRequestError, never echoing input."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    if len(parts) != 4:
+        msg = f"bbox must have 4 comma-separated numbers, got {len(parts)} fields"
+        raise BadRequestError(msg)
+    try:
+        x_min, y_min, x_max, y_max = (float(part) for part in parts)
+    except ValueError:
+        msg = "bbox fields must be numbers"
+        raise BadRequestError(msg) from None
+    if not all(math.isfinite(v) for v in (x_min, y_min, x_max, y_max)):
+        msg = "bbox fields must be finite"
+        raise BadRequestError(msg)
+    if not (x_min < x_max and y_min < y_max):
+        msg = "bbox must have x_min < x_max and y_min < y_max"
+        raise BadRequestError(msg)
+    return (x_min, y_min, x_max, y_max)
+
+
+async def get_bbox(
+    bbox: Annotated[str | None, Query(max_length=_BBOX_MAX_CHARS, description=_BBOX_HELP)] = None,
+) -> Bbox | None:
+    return parse_bbox(bbox)
+
+
+BackendDep = Annotated[MapBackend, Depends(get_backend)]
+RenderCacheDep = Annotated[RenderCache, Depends(get_render_cache)]
+BboxDep = Annotated[Bbox | None, Depends(get_bbox)]
+MapIdPath = Annotated[str, Path(pattern=ID_PATTERN, description="map id")]
+RobotIdPath = Annotated[str, Path(pattern=ID_PATTERN, description="robot id")]

@@ -1,0 +1,213 @@
+"""Routes of /v1/maps: summaries, grids (png | npy | occupancy_grid) and the Nav2 export.
+
+Map responses carry a strong ETag and ``Cache-Control: no-cache``: clients revalidate with
+If-None-Match and get a 304 while the map version is unchanged. Grid bodies are rendered in the
+threadpool (plain ``def`` routes) and cached by (map_id, version, format, bbox), so repeated
+requests for an unchanged map cost no encoding.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query, Request
+from starlette.responses import Response
+
+from schemas.api import MapList, MapSummary, Problem
+from services.api import render
+from services.api.backend import MAX_REGION_CELLS, MapBackend, Region
+from services.api.cache import Bbox, RenderCache, Rendered, RenderKey
+from services.api.deps import BackendDep, BboxDep, MapIdPath, RenderCacheDep
+from services.errors import BadRequestError, RegionTooLargeError
+
+router = APIRouter(prefix="/v1/maps", tags=["maps"])
+
+GridFormat = Literal["png", "npy", "occupancy_grid"]
+Nav2Part = Literal["zip", "yaml", "pgm"]
+
+CACHE_CONTROL = "no-cache"
+_JSON = "application/json"
+_PROBLEMS: dict[int | str, dict[str, Any]] = {
+    404: {"model": Problem, "description": "unknown map"},
+    422: {"model": Problem, "description": "bad bbox, format or part; region too large or empty"},
+    503: {"model": Problem, "description": "backend unavailable"},
+}
+_NOT_MODIFIED: dict[int | str, dict[str, Any]] = {304: {"description": "If-None-Match matched"}}
+
+
+def etag_of(key: RenderKey) -> str:
+    """Strong ETag of one rendering of one map version (the version is kept readable)."""
+    digest = hashlib.blake2b(repr(key).encode(), digest_size=12).hexdigest()
+    return f'"v{key.version}-{digest}"'
+
+
+def _content_etag(body: bytes) -> str:
+    return f'"{hashlib.blake2b(body, digest_size=12).hexdigest()}"'
+
+
+def if_none_match(header: str | None, etag: str) -> bool:
+    """RFC 9110 If-None-Match, which compares weakly: W/"x" matches "x"."""
+    if not header:
+        return False
+    for candidate in header.split(","):
+        tag = candidate.strip()
+        if tag == "*" or tag.removeprefix("W/") == etag:
+            return True
+    return False
+
+
+def _conditional(
+    request: Request, body: bytes, media_type: str, etag: str, extra: dict[str, str]
+) -> Response:
+    headers = {"ETag": etag, "Cache-Control": CACHE_CONTROL, **extra}
+    if if_none_match(request.headers.get("if-none-match"), etag):
+        return Response(status_code=304, headers=headers)
+    return Response(content=body, media_type=media_type, headers=headers)
+
+
+def _check_region_size(bbox: Bbox, resolution_m: float) -> None:
+    # A bbox of w x h metres covers at least (w / s) * (h / s) cells; refusing above the limit here
+    # means absurd boxes (1e300 m) never reach the backend's integer cell arithmetic.
+    if resolution_m <= 0.0:
+        return
+    cells = ((bbox[2] - bbox[0]) / resolution_m) * ((bbox[3] - bbox[1]) / resolution_m)
+    if cells > MAX_REGION_CELLS:
+        msg = f"bbox covers more than {MAX_REGION_CELLS} cells; ask for a smaller one"
+        raise RegionTooLargeError(msg)
+
+
+def _region_headers(region: Region) -> tuple[tuple[str, str], ...]:
+    return (
+        ("X-Origin-X-M", repr(float(region.origin_x_m))),
+        ("X-Origin-Y-M", repr(float(region.origin_y_m))),
+        ("X-Resolution-M", repr(float(region.resolution_m))),
+        ("X-Map-Version", str(region.version)),
+    )
+
+
+def _nonempty(region: Region) -> Region:
+    if region.log_odds.size == 0:
+        msg = "the region has no cells (the map holds no data yet, or bbox is empty)"
+        raise BadRequestError(msg)
+    return region
+
+
+# format key -> (encoder, media type, Content-Disposition filename or None)
+_ENCODERS: dict[str, tuple[Callable[[Region], bytes], str, str | None]] = {
+    "png": (lambda r: render.render_png(_nonempty(r)), "image/png", None),
+    "npy": (render.render_npy, "application/octet-stream", None),
+    "occupancy_grid": (render.render_occupancy_grid, _JSON, None),
+    "nav2-zip": (lambda r: render.render_nav2_zip(_nonempty(r)), "application/zip", "{map_id}-nav2.zip"),
+    "nav2-yaml": (render.render_nav2_yaml, "application/yaml", "map.yaml"),
+    "nav2-pgm": (lambda r: render.render_pgm(_nonempty(r)), "image/x-portable-graymap", "map.pgm"),
+}
+
+
+def _serve(
+    request: Request,
+    *,
+    backend: MapBackend,
+    cache: RenderCache,
+    map_id: str,
+    fmt: str,
+    bbox: Bbox | None,
+) -> Response:
+    summary = backend.map_summary(map_id)
+    if bbox is not None:
+        _check_region_size(bbox, summary.resolution_m)
+    key = RenderKey(map_id, summary.version, fmt, bbox)
+    if if_none_match(request.headers.get("if-none-match"), etag_of(key)):
+        return Response(status_code=304, headers={"ETag": etag_of(key), "Cache-Control": CACHE_CONTROL})
+    encode, media_type, filename = _ENCODERS[fmt]
+
+    def produce() -> Rendered:
+        region = backend.read_region(map_id, bbox)
+        headers = _region_headers(region)
+        if filename is not None:
+            disposition = f'attachment; filename="{filename.format(map_id=map_id)}"'
+            headers = (*headers, ("Content-Disposition", disposition))
+        return Rendered(encode(region), media_type, region.version, headers)
+
+    rendered = cache.get_or_render(key, produce)
+    etag = etag_of(replace(key, version=rendered.version))
+    return _conditional(request, rendered.body, rendered.media_type, etag, dict(rendered.headers))
+
+
+@router.get("", response_model=MapList, summary="List maps")
+def list_maps(request: Request, backend: BackendDep) -> Response:
+    body = MapList(maps=backend.list_maps()).model_dump_json().encode()
+    return _conditional(request, body, _JSON, _content_etag(body), {})
+
+
+@router.get(
+    "/{map_id}", response_model=MapSummary, responses={**_NOT_MODIFIED, **_PROBLEMS}, summary="One map"
+)
+def get_map(request: Request, map_id: MapIdPath, backend: BackendDep) -> Response:
+    body = backend.map_summary(map_id).model_dump_json().encode()
+    return _conditional(request, body, _JSON, _content_etag(body), {})
+
+
+@router.get(
+    "/{map_id}/grid",
+    response_class=Response,
+    summary="A map region as png, npy or occupancy_grid",
+    responses={
+        200: {
+            "description": "the region in the asked format",
+            "content": {"image/png": {}, "application/octet-stream": {}, _JSON: {}},
+        },
+        **_NOT_MODIFIED,
+        **_PROBLEMS,
+    },
+)
+def get_grid(
+    *,
+    request: Request,
+    map_id: MapIdPath,
+    backend: BackendDep,
+    cache: RenderCacheDep,
+    bbox: BboxDep,
+    fmt: Annotated[GridFormat, Query(alias="format")] = "png",
+) -> Response:
+    """Cells intersecting bbox (default: the map's bounds).
+
+    - **png**: 8-bit greyscale, +y up (top row = highest y), shade round(255 * (1 - p)), so
+      occupied is dark; cells never observed (log-odds exactly 0) are 205.
+    - **npy**: `np.save` of (height, width) float32 probabilities p = 1 / (1 + exp(-L)), row 0 at the
+      lowest y. Headers X-Origin-X-M, X-Origin-Y-M (lower-left corner of cell [0, 0]),
+      X-Resolution-M, X-Map-Version.
+    - **occupancy_grid**: JSON shaped like ROS nav_msgs/OccupancyGrid; data row-major from the
+      origin cell, -1 unknown, else round(100 p). The stamp is 0 (ROS: "latest").
+    """
+    return _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=fmt, bbox=bbox)
+
+
+@router.get(
+    "/{map_id}/export/nav2",
+    response_class=Response,
+    summary="Nav2 map_server export (zip of map.yaml + map.pgm, or one part)",
+    responses={
+        200: {
+            "description": "the export",
+            "content": {"application/zip": {}, "application/yaml": {}, "image/x-portable-graymap": {}},
+        },
+        **_NOT_MODIFIED,
+        **_PROBLEMS,
+    },
+)
+def export_nav2(
+    *,
+    request: Request,
+    map_id: MapIdPath,
+    backend: BackendDep,
+    cache: RenderCacheDep,
+    bbox: BboxDep,
+    part: Annotated[Nav2Part, Query(description="zip (both files), yaml or pgm")] = "zip",
+) -> Response:
+    """Trinary map for nav2_map_server: map.pgm (P5, +y up, occupied 0, free 254, unknown 205) and
+    map.yaml (mode trinary, occupied_thresh 0.65, free_thresh 0.196, origin at the lower-left pixel).
+    """
+    return _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=f"nav2-{part}", bbox=bbox)
