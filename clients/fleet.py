@@ -47,6 +47,9 @@ def make_robots(settings: FleetSettings) -> list[SimRobot]:
             robot_id=f"{settings.robot_prefix}{k + 1}", world=world, route=routes[k % len(routes)],
             sensors=settings.preset, map_id=settings.map_id, seed=settings.seed * 1000 + k,
             rate_hz=settings.rate_hz, speed_m_s=settings.speed_m_s,
+            # The robots follow their routes exactly and the Table 1 error goes into their odometry:
+            # the same drift between odometry and truth, without robots driving into door frames.
+            error_on="odom", start_index=k // len(routes),
         )
         for k in range(settings.robots)
     ]

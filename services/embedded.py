@@ -29,6 +29,9 @@ class EmbeddedBackend:
         data, ox, oy, version = state.read_region(bbox_m, MAX_REGION_CELLS)
         return Region(map_id, data, ox, oy, state.tiles.resolution_m, version)
 
+    def region_version(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> int:
+        return self._mapper.get_map(map_id).region_version(bbox_m)
+
     def list_robots(self) -> list[RobotState]:
         out = []
         for robot_id in self._ingest.robot_ids():

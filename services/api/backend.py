@@ -31,7 +31,7 @@ class Region:
     origin_x_m: float
     origin_y_m: float
     resolution_m: float
-    version: int
+    version: int = 0  # region_version at the time of the copy
 
 
 class MapBackend(Protocol):
@@ -46,6 +46,14 @@ class MapBackend(Protocol):
 
         Raises NotFoundError (unknown map), BadRequestError (empty or inverted bbox),
         RegionTooLargeError (more than MAX_REGION_CELLS cells).
+        """
+        ...
+
+    def region_version(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> int:
+        """Version of the region's content: it changes whenever a cell of the region may have changed.
+
+        Cheap (no copy); the api keys its render cache and ETags on it, so a region nobody maps
+        keeps its cached encodings while the rest of the map changes. Raises NotFoundError.
         """
         ...
 

@@ -150,6 +150,11 @@ class MemoryBackend:
             readings_integrated=stored.readings_integrated,
         )
 
+    def region_version(self, map_id: str, bbox_m: Bbox | None) -> int:
+        self._check_available()
+        with self._lock:
+            return self._stored(map_id).version
+
     def read_region(self, map_id: str, bbox_m: Bbox | None) -> Region:
         self._check_available()
         with self._lock:

@@ -118,7 +118,7 @@ def _serve(
     summary = backend.map_summary(map_id)
     if bbox is not None:
         _check_region_size(bbox, summary.resolution_m)
-    key = RenderKey(map_id, summary.version, fmt, bbox)
+    key = RenderKey(map_id, backend.region_version(map_id, bbox), fmt, bbox)
     if if_none_match(request.headers.get("if-none-match"), etag_of(key)):
         return Response(status_code=304, headers={"ETag": etag_of(key), "Cache-Control": CACHE_CONTROL})
     encode, media_type, filename = _ENCODERS[fmt]

@@ -67,6 +67,8 @@ class MapState:
         self.robots: set[str] = set()
         self.scans_integrated = 0
         self.readings_integrated = 0
+        # Map version at which each tile was last (possibly) changed; region versions derive from it.
+        self.tile_versions: dict[tuple[int, int], int] = {}
 
     def summary(self) -> MapSummary:
         with self.lock:
@@ -82,28 +84,55 @@ class MapState:
                 scans_integrated=self.scans_integrated, readings_integrated=self.readings_integrated,
             )
 
+    def _cell_range(self, bbox_m: tuple[float, float, float, float] | None) -> tuple[int, int, int, int] | None:
+        """Inclusive cell range of bbox (None: the touched bounds; None result: the map is empty)."""
+        if bbox_m is None:
+            return self.tiles.touched_cell_bounds()
+        x0, y0, x1, y1 = bbox_m
+        if not all(math.isfinite(v) for v in bbox_m) or x1 <= x0 or y1 <= y0:
+            msg = "bbox must be finite with x_max > x_min and y_max > y_min"
+            raise BadRequestError(msg)
+        res = self.tiles.resolution_m
+        return math.floor(x0 / res), math.floor(y0 / res), math.ceil(x1 / res) - 1, math.ceil(y1 / res) - 1
+
+    def _version_of(self, cells: tuple[int, int, int, int] | None) -> int:
+        if cells is None:
+            return 0
+        t = self.tiles.tile_cells
+        tx0, ty0, tx1, ty1 = cells[0] // t, cells[1] // t, cells[2] // t, cells[3] // t
+        if (tx1 - tx0 + 1) * (ty1 - ty0 + 1) > len(self.tile_versions):
+            return max((v for (tx, ty), v in self.tile_versions.items()
+                        if tx0 <= tx <= tx1 and ty0 <= ty <= ty1), default=0)
+        return max((self.tile_versions.get((tx, ty), 0) for tx in range(tx0, tx1 + 1)
+                    for ty in range(ty0, ty1 + 1)), default=0)
+
+    def region_version(self, bbox_m: tuple[float, float, float, float] | None) -> int:
+        with self.lock:
+            return self._version_of(self._cell_range(bbox_m))
+
     def read_region(self, bbox_m: tuple[float, float, float, float] | None, max_cells: int) -> tuple[
         np.ndarray, float, float, int
     ]:
-        """(log_odds (h, w) float32 copy, origin_x_m, origin_y_m, version) of the cells meeting bbox."""
+        """(log_odds (h, w) float32 copy, origin_x_m, origin_y_m, region version) of the cells meeting bbox."""
         res = self.tiles.resolution_m
         with self.lock:
-            if bbox_m is None:
-                cb = self.tiles.touched_cell_bounds()
-                ix0, iy0, ix1, iy1 = cb if cb is not None else (0, 0, 0, 0)
-            else:
-                x0, y0, x1, y1 = bbox_m
-                if not all(math.isfinite(v) for v in bbox_m) or x1 <= x0 or y1 <= y0:
-                    msg = "bbox must be finite with x_max > x_min and y_max > y_min"
-                    raise BadRequestError(msg)
-                ix0, iy0 = math.floor(x0 / res), math.floor(y0 / res)
-                ix1, iy1 = math.ceil(x1 / res) - 1, math.ceil(y1 / res) - 1
+            cells = self._cell_range(bbox_m)
+            if cells is None:
+                return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
+            ix0, iy0, ix1, iy1 = cells
             width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
             if width * height > max_cells:
                 msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
                 raise RegionTooLargeError(msg)
             data = self.tiles.read_cells(ix0, iy0, width, height)
-            return data, ix0 * res, iy0 * res, self.version
+            return data, ix0 * res, iy0 * res, self._version_of(cells)
+
+    def mark_changed(self, x0_m: float, y0_m: float, x1_m: float, y1_m: float) -> None:
+        """Give every tile meeting the box the current map version (caller holds the lock)."""
+        res, t = self.tiles.resolution_m, self.tiles.tile_cells
+        for tx in range(math.floor(x0_m / res) // t, math.floor(x1_m / res) // t + 1):
+            for ty in range(math.floor(y0_m / res) // t, math.floor(y1_m / res) // t + 1):
+                self.tile_versions[(tx, ty)] = self.version
 
 
 class MapperService:
@@ -256,12 +285,18 @@ class MapperService:
                 parts.append((poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
                               table.beam_rad[use], table.rmin[use], table.rmax[use]))
         with state.lock:
+            state.version += len(group)
             if parts:
                 cat = [np.concatenate([p[k] for p in parts]) for k in range(6)]
                 integrate_readings(state.tiles, self.settings.model, cat[0], cat[1], cat[2].astype(bool),
                                    cat[3], cat[4], cat[5], self.settings.params)
                 state.readings_integrated += len(cat[1])
-            state.version += len(group)
+                # Every cell a reading touches lies within its max range (plus the range window) of
+                # the sensor; per scan, so robots far apart do not invalidate everything between them.
+                for p in parts:
+                    reach = float(p[5].max()) + 0.5
+                    state.mark_changed(float(p[0][:, 0].min()) - reach, float(p[0][:, 1].min()) - reach,
+                                       float(p[0][:, 0].max()) + reach, float(p[0][:, 1].max()) + reach)
             state.scans_integrated += len(group)
             state.robots.update(obs.robot_id for obs in group)
 
