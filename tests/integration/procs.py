@@ -1,0 +1,128 @@
+"""Real processes for integration tests: a ``sonarmap serve`` subprocess on free loopback ports."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class ServeProcess:
+    """``sonarmap serve`` in a subprocess; ``start`` waits for the API line, ``stop`` sends SIGINT."""
+
+    def __init__(self, data_dir: Path, zenoh_port: int | None = None, extra: list[str] | None = None) -> None:
+        self.data_dir = data_dir
+        self.zenoh_port = zenoh_port or free_port()
+        self.extra = extra or []
+        self.proc: subprocess.Popen[str] | None = None
+        self.base_url = ""
+        self.lines: list[str] = []
+
+    @property
+    def zenoh_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def start(self, timeout_s: float = 180.0) -> ServeProcess:
+        cmd = [sys.executable, "-m", "services.cli", "serve", "--http-port", "0", "--zenoh-listen",
+               self.zenoh_endpoint, "--data-dir", str(self.data_dir), "--status-every", "2", *self.extra]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        found = threading.Event()
+
+        def reader() -> None:
+            assert self.proc is not None and self.proc.stdout is not None
+            for line in self.proc.stdout:
+                self.lines.append(line.rstrip())
+                if "API listening on" in line:
+                    self.base_url = line.split("API listening on ")[1].split()[0]
+                    found.set()
+
+        self._reader = threading.Thread(target=reader, daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + timeout_s
+        while not found.wait(0.2):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.kill()
+                raise RuntimeError("sonarmap serve did not start:\n" + "\n".join(self.lines[-40:]))
+        return self
+
+    def stop(self, timeout_s: float = 30.0) -> int:
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._close()
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown code runs (crash tests)."""
+        if self.proc is not None:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait(10)
+            self._close()
+
+    def _close(self) -> None:
+        assert self.proc is not None
+        self._reader.join(timeout=5)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+    def get_json(self, path: str) -> Any:
+        with urllib.request.urlopen(self.base_url + path, timeout=10) as resp:
+            return json.loads(resp.read())
+
+    def get_bytes(self, path: str) -> tuple[int, dict[str, str], bytes]:
+        try:
+            with urllib.request.urlopen(self.base_url + path, timeout=30) as resp:
+                return resp.status, dict(resp.headers), resp.read()
+        except urllib.error.HTTPError as err:
+            return err.code, dict(err.headers), err.read()
+
+
+@contextlib.contextmanager
+def serving(data_dir: Path, **kw: Any) -> Iterator[ServeProcess]:
+    server = ServeProcess(data_dir, **kw).start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def wait_until(predicate: Any, timeout_s: float, interval_s: float = 0.2) -> bool:
+    """Poll predicate until true or timeout (bounded; tests assert the result)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return bool(predicate())
+
+
+def run_sim(endpoint: str, *args: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, *args]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False)
