@@ -1,0 +1,155 @@
+"""Sparse, unbounded float32 log-odds map made of square tiles (conventions: schemas/grid.py).
+
+Tiles live in one preallocated pool ndarray (capacity, T, T) that grows by doubling, plus a dict
+(tx, ty) -> slot. Kernels address cells of several tiles through ``window``'s slot table and write the
+pool in place, without copying tiles. A tile is allocated (zero-filled: 0.0 = unknown) the first time a
+window covers it; reading never allocates.
+
+Not thread safe: the caller (the mapper) serialises every call with its own lock, and must not keep a
+pool from ``window`` across calls (growth replaces it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+
+import numpy as np
+
+from schemas.grid import TILE_CELLS
+from services.errors import BadRequestError
+
+_INITIAL_CAPACITY = 4
+
+
+class TileMap:
+    def __init__(self, resolution_m: float, tile_cells: int = TILE_CELLS) -> None:
+        if not (resolution_m > 0.0 and np.isfinite(resolution_m)):
+            msg = f"resolution_m must be a positive finite number, got {resolution_m!r}"
+            raise BadRequestError(msg)
+        if tile_cells < 1:
+            msg = f"tile_cells must be >= 1, got {tile_cells!r}"
+            raise BadRequestError(msg)
+        self._res = float(resolution_m)
+        self._tc = int(tile_cells)
+        self._pool = np.zeros((_INITIAL_CAPACITY, self._tc, self._tc), dtype=np.float32)
+        self._slots: dict[tuple[int, int], int] = {}
+        self._touched: tuple[int, int, int, int] | None = None
+
+    @property
+    def resolution_m(self) -> float:
+        return self._res
+
+    @property
+    def tile_cells(self) -> int:
+        return self._tc
+
+    @property
+    def n_tiles(self) -> int:
+        return len(self._slots)
+
+    def tile_keys(self) -> list[tuple[int, int]]:
+        return sorted(self._slots)
+
+    def get_tile(self, tx: int, ty: int) -> np.ndarray | None:
+        """(T, T) float32 view of tile (tx, ty), rows = y; None if never allocated."""
+        slot = self._slots.get((tx, ty))
+        return None if slot is None else self._pool[slot]
+
+    def _allocate(self, key: tuple[int, int]) -> int:
+        slot = self._slots.get(key)
+        if slot is not None:
+            return slot
+        slot = len(self._slots)
+        if slot == self._pool.shape[0]:
+            grown = np.zeros((2 * self._pool.shape[0], self._tc, self._tc), dtype=np.float32)
+            grown[:slot] = self._pool
+            self._pool = grown
+        self._slots[key] = slot
+        return slot
+
+    def ensure_tiles(self, keys: list[tuple[int, int]]) -> None:
+        for key in keys:
+            self._allocate((int(key[0]), int(key[1])))
+
+    def window(
+        self, ix0: int, iy0: int, ix1: int, iy1: int, *, allocate: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Pool, slot table lut[ty - ty0, tx - tx0] (int32; -1 = no tile) and (tx0, ty0) of a cell range.
+
+        The range is inclusive. With ``allocate`` (the default) every tile it touches exists afterwards;
+        without, missing tiles stay -1 in the table and kernels skip their cells.
+        """
+        tc = self._tc
+        tx0, tx1 = ix0 // tc, ix1 // tc
+        ty0, ty1 = iy0 // tc, iy1 // tc
+        lut = np.full((max(ty1 - ty0 + 1, 0), max(tx1 - tx0 + 1, 0)), -1, dtype=np.int32)
+        for ty in range(ty0, ty1 + 1):
+            for tx in range(tx0, tx1 + 1):
+                slot = self._allocate((tx, ty)) if allocate else self._slots.get((tx, ty), -1)
+                lut[ty - ty0, tx - tx0] = slot
+        return self._pool, lut, tx0, ty0
+
+    def read_cells(self, ix0: int, iy0: int, width: int, height: int) -> np.ndarray:
+        """(height, width) float32 copy of cells [ix0, ix0 + width) x [iy0, iy0 + height); 0 where no tile."""
+        out = np.zeros((height, width), dtype=np.float32)
+        if width <= 0 or height <= 0:
+            return out
+        tc = self._tc
+        ix1, iy1 = ix0 + width - 1, iy0 + height - 1
+        for ty in range(iy0 // tc, iy1 // tc + 1):
+            for tx in range(ix0 // tc, ix1 // tc + 1):
+                slot = self._slots.get((tx, ty))
+                if slot is None:
+                    continue
+                cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+                cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
+                out[cy0 - iy0 : cy1 - iy0 + 1, cx0 - ix0 : cx1 - ix0 + 1] = self._pool[
+                    slot, cy0 - ty * tc : cy1 - ty * tc + 1, cx0 - tx * tc : cx1 - tx * tc + 1
+                ]
+        return out
+
+    def mark_touched(self, ix0: int, iy0: int, ix1: int, iy1: int) -> None:
+        """Grow the touched bounds by an inclusive cell box (the update wrapper calls this)."""
+        if self._touched is None:
+            self._touched = (ix0, iy0, ix1, iy1)
+        else:
+            a, b, c, d = self._touched
+            self._touched = (min(a, ix0), min(b, iy0), max(c, ix1), max(d, iy1))
+
+    def touched_cell_bounds(self) -> tuple[int, int, int, int] | None:
+        """Inclusive (ix0, iy0, ix1, iy1) covering every updated cell (a superset: footprint boxes)."""
+        return self._touched
+
+    def digest(self) -> str:
+        """sha256 over the sorted (tx, ty, tile bytes): equal digests mean bit-identical maps."""
+        h = hashlib.sha256()
+        for tx, ty in self.tile_keys():
+            h.update(struct.pack("<qq", tx, ty))
+            h.update(np.ascontiguousarray(self._pool[self._slots[(tx, ty)]]).tobytes())
+        return h.hexdigest()
+
+    def to_arrays(self) -> dict[tuple[int, int], np.ndarray]:
+        """Copies of every tile, keyed by (tx, ty)."""
+        return {key: self._pool[slot].copy() for key, slot in sorted(self._slots.items())}
+
+    @classmethod
+    def from_arrays(
+        cls,
+        resolution_m: float,
+        tiles: dict[tuple[int, int], np.ndarray],
+        tile_cells: int = TILE_CELLS,
+        touched: tuple[int, int, int, int] | None = None,
+    ) -> TileMap:
+        """Inverse of ``to_arrays`` (plus the touched bounds, which the snapshot keeps separately)."""
+        tm = cls(resolution_m, tile_cells)
+        for key in sorted(tiles):
+            arr = np.asarray(tiles[key], dtype=np.float32)
+            if arr.shape != (tile_cells, tile_cells):
+                msg = f"tile {key} has shape {arr.shape}, expected {(tile_cells, tile_cells)}"
+                raise BadRequestError(msg)
+            slot = tm._allocate((int(key[0]), int(key[1])))  # may replace the pool: index after
+            tm._pool[slot] = arr
+        if touched is not None:
+            tm.mark_touched(*touched)
+        return tm

@@ -1,0 +1,72 @@
+"""MapperService: several maps side by side, determinism, rate limiting, region versions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from clients.sim.robot import SimRobot
+from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
+from services.mapper.service import MapperService, MapperSettings
+from services.observation import Observation
+
+
+def observations(map_id: str, robot_id: str, n: int, seed: int) -> list[Observation]:
+    sim = SimRobot(robot_id, "room", route=seed % 3, sensors="p3dx16", map_id=map_id, seed=seed)
+    config = sim.config()
+    return [Observation(k + 1, robot_id, map_id, config, sim.next_scan()) for k in range(n)]
+
+
+def test_maps_coexist_and_replay_is_bit_for_bit() -> None:
+    obs = observations("a", "r1", 120, 1) + observations("b", "r2", 120, 2)
+    obs.sort(key=lambda o: o.scan.seq)  # interleave the two robots
+    first, second = MapperService(), MapperService()
+    first.apply(obs)
+    for k in range(0, len(obs), 37):  # different batching, same order
+        second.apply(obs[k : k + 37])
+    assert first.map_ids() == ["a", "b"]
+    for map_id in ("a", "b"):
+        m1, m2 = first.get_map(map_id), second.get_map(map_id)
+        assert m1.tiles.digest() == m2.tiles.digest()
+        assert m1.summary().scans_integrated == 120 and m1.summary().robots == [f"r{1 if map_id == 'a' else 2}"]
+    assert first.get_map("a").tiles.digest() != first.get_map("b").tiles.digest()
+    with pytest.raises(NotFoundError):
+        first.get_map("c")
+
+
+def test_rate_limit_skips_readings_of_a_standing_robot() -> None:
+    obs = observations("a", "r1", 1, 3)
+    standing = [Observation(k + 1, "r1", "a", obs[0].config, obs[0].scan.model_copy(update={"seq": k}))
+                for k in range(20)]
+    limited, unlimited = MapperService(), MapperService(MapperSettings(min_move_cells=0.0, min_turn_deg=0.0))
+    limited.apply(standing)
+    unlimited.apply(standing)
+    echoes = sum(r is not None for r in obs[0].scan.ranges_m)
+    assert limited.get_map("a").readings_integrated == echoes
+    assert unlimited.get_map("a").readings_integrated == 20 * echoes
+
+
+def test_simplified_model_differs_from_halting() -> None:
+    obs = observations("a", "r1", 60, 4)
+    halting, simplified = MapperService(), MapperService(MapperSettings(model="simplified"))
+    halting.apply(obs)
+    simplified.apply(obs)
+    assert halting.get_map("a").tiles.digest() != simplified.get_map("a").tiles.digest()
+    assert simplified.get_map("a").summary().model == "simplified"
+
+
+def test_region_reads_and_versions() -> None:
+    service = MapperService()
+    obs = observations("a", "r1", 50, 5)
+    service.apply(obs[:25])
+    state = service.get_map("a")
+    whole, ox, oy, version = state.read_region(None, 10**8)
+    assert whole.dtype == np.float32 and whole.size > 0 and version == 25
+    far = (500.0, 500.0, 501.0, 501.0)
+    assert state.region_version(far) == 0
+    service.apply(obs[25:])
+    assert state.region_version(None) == 50 and state.region_version(far) == 0
+    with pytest.raises(BadRequestError):
+        state.read_region((1.0, 1.0, 0.0, 2.0), 10**8)
+    with pytest.raises(RegionTooLargeError):
+        state.read_region((0.0, 0.0, 1000.0, 1000.0), 10**6)

@@ -1,0 +1,132 @@
+"""TileMap: allocation on demand, pool growth, windows, reads across tiles and negative indices, digest."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas.grid import TILE_CELLS
+from services.errors import BadRequestError
+from services.mapper.tiles import TileMap
+
+
+def _fill(tm: TileMap, ix0: int, iy0: int, values: np.ndarray) -> None:
+    """Write a (h, w) block at cell (ix0, iy0) through a window, the way kernels do."""
+    h, w = values.shape
+    pool, lut, tx0, ty0 = tm.window(ix0, iy0, ix0 + w - 1, iy0 + h - 1)
+    t = tm.tile_cells
+    for j in range(h):
+        for i in range(w):
+            ix, iy = ix0 + i, iy0 + j
+            slot = lut[iy // t - ty0, ix // t - tx0]
+            pool[slot, iy % t, ix % t] = values[j, i]
+
+
+def test_defaults_and_empty_map() -> None:
+    tm = TileMap(0.05)
+    assert tm.resolution_m == 0.05
+    assert tm.tile_cells == TILE_CELLS
+    assert tm.n_tiles == 0
+    assert tm.tile_keys() == []
+    assert tm.get_tile(0, 0) is None
+    assert tm.touched_cell_bounds() is None
+    assert (tm.read_cells(-10, -10, 20, 20) == 0.0).all()
+    assert tm.n_tiles == 0, "reading must not allocate"
+
+
+def test_window_allocates_zeroed_tiles_and_lut() -> None:
+    tm = TileMap(0.1, 8)
+    pool, lut, tx0, ty0 = tm.window(-9, -1, 8, 0)
+    assert (tx0, ty0) == (-2, -1)
+    assert lut.shape == (2, 4) and lut.dtype == np.int32
+    assert tm.n_tiles == 8
+    assert sorted(lut.ravel().tolist()) == list(range(8))
+    assert tm.tile_keys() == sorted((tx, ty) for tx in range(-2, 2) for ty in range(-1, 1))
+    assert pool.dtype == np.float32 and (pool[lut.ravel()] == 0.0).all()
+    tile = tm.get_tile(-2, -1)
+    assert tile is not None and tile.shape == (8, 8)
+    # Same window again: no new tiles, same slots.
+    _, lut2, _, _ = tm.window(-9, -1, 8, 0)
+    assert (lut2 == lut).all() and tm.n_tiles == 8
+
+
+def test_window_without_allocation_marks_missing_tiles() -> None:
+    tm = TileMap(0.1, 8)
+    tm.ensure_tiles([(0, 0)])
+    _, lut, tx0, ty0 = tm.window(0, 0, 15, 7, allocate=False)
+    assert (tx0, ty0) == (0, 0)
+    assert lut.tolist() == [[0, -1]]
+    assert tm.n_tiles == 1
+
+
+def test_pool_grows_by_doubling_and_keeps_data() -> None:
+    tm = TileMap(0.1, 4)
+    rng = np.random.default_rng(0)
+    block = rng.normal(size=(4 * 5, 4 * 7)).astype(np.float32)
+    _fill(tm, -8, -12, block)
+    assert tm.n_tiles == 35
+    pool, _, _, _ = tm.window(-8, -12, -8, -12)
+    assert pool.shape[0] >= 35 and pool.shape[0] & (pool.shape[0] - 1) == 0
+    np.testing.assert_array_equal(tm.read_cells(-8, -12, 28, 20), block)
+
+
+def test_read_cells_across_tiles_negative_indices_and_holes() -> None:
+    tm = TileMap(0.1, 8)
+    values = np.arange(12 * 10, dtype=np.float32).reshape(10, 12) + 1.0
+    _fill(tm, -5, -3, values)
+    out = tm.read_cells(-7, -4, 16, 13)
+    assert out.shape == (13, 16) and out.dtype == np.float32
+    np.testing.assert_array_equal(out[1:11, 2:14], values)
+    # Cells of allocated tiles outside the block, and cells of tiles that do not exist, read as 0.
+    assert (out[0, :] == 0).all() and (out[:, :2] == 0).all() and (out[11:, :] == 0).all()
+    n = tm.n_tiles
+    far = tm.read_cells(1000, -1000, 5, 5)
+    assert (far == 0).all() and tm.n_tiles == n
+    # A read is a copy.
+    out[1, 2] = -99.0
+    assert tm.read_cells(-5, -3, 1, 1)[0, 0] == 1.0
+    assert tm.read_cells(0, 0, 0, 3).shape == (3, 0)
+
+
+def test_digest_tracks_content_not_allocation_order() -> None:
+    a = TileMap(0.1, 8)
+    b = TileMap(0.1, 8)
+    assert a.digest() == b.digest()
+    vals = np.full((3, 3), 0.5, dtype=np.float32)
+    _fill(a, 0, 0, vals)
+    _fill(a, -20, 5, vals)
+    _fill(b, -20, 5, vals)
+    _fill(b, 0, 0, vals)
+    assert a.digest() == b.digest()
+    _fill(b, 1, 1, np.full((1, 1), np.nextafter(np.float32(0.5), np.float32(1.0))))
+    assert a.digest() != b.digest()
+
+
+def test_arrays_round_trip() -> None:
+    tm = TileMap(0.05, 8)
+    # 3 x 3 tiles: more than the initial pool, so from_arrays has to grow it.
+    _fill(tm, -3, -3, np.random.default_rng(1).normal(size=(17, 17)).astype(np.float32))
+    tm.mark_touched(-3, -3, 5, 5)
+    arrays = tm.to_arrays()
+    assert sorted(arrays) == tm.tile_keys()
+    back = TileMap.from_arrays(0.05, arrays, 8, touched=tm.touched_cell_bounds())
+    assert back.digest() == tm.digest()
+    assert back.touched_cell_bounds() == (-3, -3, 5, 5)
+    # Snapshots are copies.
+    arrays[(0, 0)][:] = 3.0
+    assert tm.digest() == back.digest()
+    with pytest.raises(BadRequestError, match="shape"):
+        TileMap.from_arrays(0.05, {(0, 0): np.zeros((4, 4))}, 8)
+
+
+def test_touched_bounds_union() -> None:
+    tm = TileMap(0.05)
+    tm.mark_touched(0, 0, 3, 3)
+    tm.mark_touched(-5, 2, 1, 9)
+    assert tm.touched_cell_bounds() == (-5, 0, 3, 9)
+
+
+@pytest.mark.parametrize(("res", "tc"), [(0.0, 8), (-1.0, 8), (float("nan"), 8), (0.1, 0)])
+def test_rejects_bad_geometry(res: float, tc: int) -> None:
+    with pytest.raises(BadRequestError):
+        TileMap(res, tc)
