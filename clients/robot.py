@@ -47,6 +47,7 @@ class RobotClient:
         outbox_capacity: int = 20_000,
         resend_after_s: float = 2.0,
         on_reject: Callable[[Reject], None] | None = None,
+        connect_timeout_s: float = 2.0,
     ) -> None:
         self.config = config
         self.robot_id = config.robot_id
@@ -80,6 +81,12 @@ class RobotClient:
             session.declare_subscriber(self._keys.robot(self.robot_id, "reject"), self._on_reject_sample),
         ]
         self._token = session.liveliness().declare_token(self._keys.robot(self.robot_id, "alive"))
+        # A put made before zenoh has a route to the server's subscriber is dropped: wait (bounded) for
+        # one, and let the pump re-send the config until the first ack shows the server knows us.
+        deadline = time.monotonic() + connect_timeout_s
+        while not self._config_pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        self._acked_once = threading.Event()
         self._pump = threading.Thread(target=self._run_pump, name=f"robot-{self.robot_id}", daemon=True)
         self._pump.start()
         self.publish_config()
@@ -152,6 +159,7 @@ class RobotClient:
             return
         if ack.epoch != self.epoch:
             return
+        self._acked_once.set()
         with self._changed:
             if ack.acked_seq > self.acked_seq:
                 self.acked_seq = ack.acked_seq
@@ -186,7 +194,11 @@ class RobotClient:
     # ------------------------------------------------------------------ resend pump
 
     def _run_pump(self) -> None:
+        ticks = 0
         while not self._stop.wait(0.1):
+            ticks += 1
+            if not self._acked_once.is_set() and ticks % 10 == 0:
+                self.publish_config()
             if self._config_wanted.is_set():
                 self._config_wanted.clear()
                 self.publish_config()

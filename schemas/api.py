@@ -83,3 +83,28 @@ class Problem(ApiModel):
     status: int
     detail: str | None = None
     instance: str | None = None
+
+
+class QualityReport(ApiModel):
+    """A stored map scored against an uploaded ground truth (Min et al. 1997 Eq. 21-23 and more)."""
+
+    map_id: str
+    map_version: int
+    resolution_m: float
+    origin_x_m: float
+    origin_y_m: float
+    width: int
+    height: int
+    eps: float = Field(description="probabilities clamped to [eps, 1 - eps] in the weighted match")
+    weighted_match: float
+    match_occupied: float
+    match_empty: float
+    n_occupied: int
+    n_empty: int
+    blank_weighted_match: float = Field(description="the weighted match of an all-unknown map (-2H)")
+    precision: float
+    recall: float
+    f1: float
+    mcc: float
+    occ_thresh: float
+    coverage: float = Field(description="share of scored truth cells the map has observed")

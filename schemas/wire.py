@@ -58,6 +58,20 @@ class SensorSpec(WireModel):
         return self
 
 
+class MotionModelSpec(WireModel):
+    """How the server grows the robot's pose covariance from its odometry (ALGORITHMS.md 1.3-1.4).
+
+    ``random_walk``: C_u = |ds| Q_move + |dtheta| Q_turn per increment (streaming odometry).
+    ``segment``: the paper's model, once per commanded straight move or turn, variance growing
+    with the amount squared (segments are found from the odometry stream).
+    ``preset``: Table 1 of Min et al. 1997 (the simulation's error) or Table 3 (measured on AMROYS-II).
+    A scan's own ``pose_covariance`` (from the robot's localiser) always takes precedence.
+    """
+
+    kind: Literal["random_walk", "segment"] = "random_walk"
+    preset: Literal["table1_sim", "table3_measured"] = "table1_sim"
+
+
 class RobotConfig(WireModel):
     """Published (retained by the server's journal) on ``.../robots/{robot_id}/config``.
 
@@ -71,6 +85,7 @@ class RobotConfig(WireModel):
     map_id: MapId = "default"
     preset: Literal["p3dx16", "ring24"] | None = None
     sensors: Annotated[list[SensorSpec], Field(min_length=1, max_length=MAX_SENSORS)]
+    motion_model: MotionModelSpec = Field(default_factory=MotionModelSpec)
 
     model_config = ConfigDict(
         extra="forbid", frozen=True, strict=True, allow_inf_nan=False, populate_by_name=True
@@ -116,6 +131,25 @@ class Scan(WireModel):
     model_config = ConfigDict(
         extra="forbid", frozen=True, strict=True, allow_inf_nan=False, populate_by_name=True
     )
+
+    @model_validator(mode="after")
+    def _check_covariance(self) -> Self:
+        c = self.pose_covariance
+        if c is None:
+            return self
+        tol = 1e-9 * max(1.0, max(abs(v) for v in c))
+        if any(abs(c[3 * i + j] - c[3 * j + i]) > tol for i in range(3) for j in range(i)):
+            msg = "pose_covariance must be symmetric"
+            raise ValueError(msg)
+        # Positive semi-definite <=> every principal minor >= 0.
+        d = (c[0], c[4], c[8])
+        minors2 = (c[0] * c[4] - c[1] ** 2, c[0] * c[8] - c[2] ** 2, c[4] * c[8] - c[5] ** 2)
+        det = (c[0] * (c[4] * c[8] - c[5] * c[7]) - c[1] * (c[3] * c[8] - c[5] * c[6])
+               + c[2] * (c[3] * c[7] - c[4] * c[6]))
+        if min(d) < -tol or min(minors2) < -tol or det < -tol:
+            msg = "pose_covariance must be positive semi-definite"
+            raise ValueError(msg)
+        return self
 
 
 class Ack(WireModel):

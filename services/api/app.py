@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
-from services.api import routes_health, routes_maps, routes_robots
+from services.api import routes_health, routes_maps, routes_quality, routes_robots
 from services.api.backend import MapBackend
 from services.api.cache import RenderCache
 from services.api.errors import BodyLimitMiddleware, install_error_handlers
@@ -25,7 +25,8 @@ class ApiSettings:
 
     title: str = "sonarmap"
     version: str = "0.1.0"
-    max_body_bytes: int = 1 << 20
+    # Ground-truth uploads (POST .../quality) are the largest bodies.
+    max_body_bytes: int = 16 << 20
     render_cache_entries: int = 256
     render_cache_bytes: int = 256 << 20
     cors_origins: tuple[str, ...] = ()
@@ -50,4 +51,5 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.include_router(routes_health.router)
     app.include_router(routes_maps.router)
     app.include_router(routes_robots.router)
+    app.include_router(routes_quality.router)
     return app

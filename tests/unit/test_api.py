@@ -29,31 +29,7 @@ RES_M = 0.25
 ORIGIN_M = (-4.0, -2.0)
 PROBLEM_JSON = "application/problem+json"
 
-
-class SyncClient:
-    """A blocking facade over httpx.AsyncClient + ASGITransport (the event loop runs in a portal thread)."""
-
-    def __init__(self, portal: Any, client: httpx.AsyncClient) -> None:
-        self._portal = portal
-        self._client = client
-
-    def get(self, url: str, **kwargs: Any) -> httpx.Response:
-        return self.request("GET", url, **kwargs)
-
-    def request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
-        response: httpx.Response = self._portal.call(partial(self._client.request, method, url, **kwargs))
-        return response
-
-
-@contextmanager
-def open_client(app: Any, *, raise_app_exceptions: bool = True) -> Iterator[SyncClient]:
-    transport = httpx.ASGITransport(app=app, raise_app_exceptions=raise_app_exceptions)
-    with anyio.from_thread.start_blocking_portal() as portal:
-        client = httpx.AsyncClient(transport=transport, base_url="http://testserver")
-        try:
-            yield SyncClient(portal, client)
-        finally:
-            portal.call(client.aclose)
+from tests.asgi import SyncClient, open_client  # noqa: E402
 
 
 def robot(robot_id: str, map_id: str | None) -> RobotState:
