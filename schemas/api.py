@@ -47,6 +47,15 @@ class IngestCounts(ApiModel):
     refused: dict[str, int] = Field(default_factory=dict)
 
 
+class Ellipse(ApiModel):
+    """Confidence ellipse of the position: semi-axes in metres, major-axis angle from +x."""
+
+    confidence: float
+    semi_major_m: float
+    semi_minor_m: float
+    angle_rad: float
+
+
 class RobotState(ApiModel):
     robot_id: str
     map_id: str | None
@@ -58,6 +67,10 @@ class RobotState(ApiModel):
     last_pose: PoseOut | None
     last_seen_unix_s: float | None
     counts: IngestCounts
+    pose_covariance: list[float] | None = Field(
+        default=None, description="row-major 3x3 covariance of (x, y, yaw) at the last integrated scan"
+    )
+    ellipse_90: Ellipse | None = Field(default=None, description="90% confidence ellipse of the position")
 
 
 class RobotList(ApiModel):

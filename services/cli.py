@@ -31,9 +31,14 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
                    help="directory of the journal (default ./sonarmap-data)")
     p.add_argument("--resolution", type=float, default=0.05, help="cell size of new maps in metres (default 0.05)")
-    p.add_argument("--model", choices=["halting", "simplified"], default="halting",
-                   help="sensor model of the update: the exact halting-probability model or the simplified "
-                   "log-odds baseline (default halting)")
+    p.add_argument("--model", choices=MODELS, default="halting",
+                   help="sensor model of new maps: halting (the conventional Bayesian update, exact O(N) per "
+                   "beam), simplified (log-odds baseline), uncertainty (Min et al. 1997: position-uncertainty "
+                   "aware), case4 (the paper's widened baseline) (default halting)")
+    p.add_argument("--map-model", action="append", default=[], metavar="MAP_ID=MODEL",
+                   help="model of one map, overriding --model, repeatable (e.g. lab=uncertainty)")
+    p.add_argument("--ordering", choices=["hard", "soft", "soft_pblk"], default="hard",
+                   help="cell ordering of the uncertainty model (default hard: it scored best, see docs)")
     p.add_argument("--simulate", type=int, default=0, metavar="N", help="also drive N simulated robots (default 0)")
     p.add_argument("--world", default="office", help="world of the simulated robots: office, room, min1997_g1, "
                    "min1997_g2 (default office)")
@@ -81,6 +86,36 @@ def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.set_defaults(func=cmd_groundtruth)
 
 
+MODELS = ["halting", "simplified", "uncertainty", "case4"]
+
+
+def _add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("reproduce", help="reproduce a source paper's experiment (min1997)",
+                       description="Reproduce a paper's simulation. min1997: the four cases of Min, Cho, Lee "
+                       "& Park (1997) on the synthetic scenario, G1 and G2; run 'sonarmap reproduce min1997 "
+                       "--help' for its options (--seeds N, --geometry, --ordering, --json, --out DIR).")
+    p.add_argument("paper", choices=["min1997"], help="which reproduction")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="options of the reproduction")
+    p.set_defaults(func=cmd_reproduce)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from services.reproduce.min1997 import main as reproduce_min1997
+
+    return int(reproduce_min1997(list(args.args)))
+
+
+def _map_models(items: list[str]) -> tuple[tuple[str, str], ...]:
+    out = []
+    for item in items:
+        map_id, sep, model = item.partition("=")
+        if not sep or model not in MODELS or not map_id:
+            msg = f"--map-model wants MAP_ID=MODEL with MODEL one of {', '.join(MODELS)}, got {item!r}"
+            raise SystemExit(msg)
+        out.append((map_id, model))
+    return tuple(out)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sonarmap",
@@ -91,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim(sub)
     _add_schema(sub)
     _add_groundtruth(sub)
+    _add_reproduce(sub)
     return parser
 
 
@@ -102,7 +138,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         http_host=args.http_host, http_port=args.http_port,
         zenoh_listen=tuple(args.zenoh_listen or [DEFAULT_SERVER_LISTEN]),
         zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
-        resolution_m=args.resolution, model=args.model, simulate=args.simulate, world=args.world,
+        resolution_m=args.resolution, model=args.model, map_models=_map_models(args.map_model),  # type: ignore[arg-type]
+        ordering=args.ordering, simulate=args.simulate, world=args.world,
         sim_rate_hz=args.sim_rate, sim_seed=args.seed, status_every_s=args.status_every, log_json=args.log_json,
     )
     setup_logging(settings.log_json)

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import time
 
-from schemas.api import Health, MapSummary, RobotState
+from schemas.api import Ellipse, Health, MapSummary, RobotState
 from services.api.backend import MAX_REGION_CELLS, Region
 from services.errors import NotFoundError
 from services.ingest.service import IngestService
+from services.mapper.pose import ellipse90
 from services.mapper.service import MapperService
 
 
@@ -37,7 +38,7 @@ class EmbeddedBackend:
         for robot_id in self._ingest.robot_ids():
             state = self._ingest.robot_state(robot_id)
             if state is not None:
-                out.append(state)
+                out.append(self._with_pose(state))
         return out
 
     def robot_state(self, robot_id: str) -> RobotState:
@@ -45,7 +46,18 @@ class EmbeddedBackend:
         if state is None:
             msg = f"robot {robot_id!r} has never been seen"
             raise NotFoundError(msg)
-        return state
+        return self._with_pose(state)
+
+    def _with_pose(self, state: RobotState) -> RobotState:
+        tracked = self._mapper.robot_pose(state.robot_id)
+        if tracked is None:
+            return state
+        _, cov = tracked
+        major, minor, angle = ellipse90(cov[:2, :2])
+        return state.model_copy(update={
+            "pose_covariance": [float(v) for v in cov.ravel()],
+            "ellipse_90": Ellipse(confidence=0.9, semi_major_m=major, semi_minor_m=minor, angle_rad=angle),
+        })
 
     def health(self) -> Health:
         lag = self._mapper.lag

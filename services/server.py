@@ -29,7 +29,10 @@ class EmbeddedServer:
         self.settings = settings
         self.keys = KeySpace(settings.key_prefix)
         self.session: zenoh.Session | None = None
-        self.mapper = MapperService(MapperSettings(resolution_m=settings.resolution_m, model=settings.model))
+        self.mapper = MapperService(MapperSettings(
+            resolution_m=settings.resolution_m, model=settings.model, map_models=settings.map_models,
+            ordering=settings.ordering,
+        ))
         self.journal = Journal(settings.journal_path)
         self.ingest: IngestService | None = None
         self.http: uvicorn.Server | None = None

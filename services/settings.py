@@ -7,7 +7,7 @@ from pathlib import Path
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
-from services.mapper.service import SensorModelName
+from services.mapper.service import OrderingName, SensorModelName
 
 
 @dataclass(frozen=True)
@@ -20,6 +20,8 @@ class ServerSettings:
     key_prefix: str = DEFAULT_PREFIX
     resolution_m: float = 0.05
     model: SensorModelName = "halting"
+    map_models: tuple[tuple[str, SensorModelName], ...] = ()
+    ordering: OrderingName = "hard"
     simulate: int = 0
     world: str = "office"
     sim_rate_hz: float = 10.0

@@ -21,14 +21,19 @@ from schemas.api import Bounds, MapSummary
 from schemas.grid import TILE_CELLS
 from schemas.wire import RobotConfig
 from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
+from services.mapper.pose import MotionModel, PoseTracker, ellipse90
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings, sensor_world_poses
+from services.mapper.update_uncertain import integrate_readings_uncertain
 from services.observation import Observation
 
 log = logging.getLogger("sonarmap.mapper")
 
-SensorModelName = Literal["halting", "simplified"]
+SensorModelName = Literal["halting", "simplified", "uncertainty", "case4"]
+OrderingName = Literal["hard", "soft", "soft_pblk"]
+# Models that need each reading's sensor-pose covariance (ALGORITHMS.md 3).
+UNCERTAIN_MODELS = ("uncertainty", "case4")
 
 
 @dataclass(frozen=True)
@@ -42,6 +47,29 @@ class MapperSettings:
     min_turn_deg: float = 5.0
     queue_capacity: int = 100_000
     batch_max: int = 512
+    # Per-map model overrides (map_id -> model); other maps use ``model``.
+    map_models: tuple[tuple[str, SensorModelName], ...] = ()
+    # Cell ordering of the uncertainty-aware update (ALGORITHMS.md 3.9: hard scored best).
+    ordering: OrderingName = "hard"
+    # A reading whose sensor position is this uncertain (90% semi-major axis) carries too little
+    # information for its cost (the expanded footprint grows with it): skip it.
+    max_position_ellipse_m: float = 1.0
+
+    def model_for(self, map_id: str) -> SensorModelName:
+        return dict(self.map_models).get(map_id, self.model)
+
+
+def sensor_covariances(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) covariances of sensor poses x_s = x_r (+) mount: J1 C J1^T (ALGORITHMS.md 1.5), batched.
+
+    J1 = [[1, 0, -(y_s - y_r)], [0, 1, x_s - x_r], [0, 0, 1]]: the lever arm of the heading error.
+    """
+    m = len(sensor_poses)
+    j = np.zeros((m, 3, 3))
+    j[:, 0, 0] = j[:, 1, 1] = j[:, 2, 2] = 1.0
+    j[:, 0, 2] = -(sensor_poses[:, 1] - robot_pose[1])
+    j[:, 1, 2] = sensor_poses[:, 0] - robot_pose[0]
+    return np.einsum("mij,jk,mlk->mil", j, cov, j)
 
 
 @dataclass
@@ -55,6 +83,7 @@ class _SensorTable:
     rmax: np.ndarray
     is_sonar: np.ndarray
     last_pose: np.ndarray  # (m, 3) last integrated sensor pose; NaN = never
+    tracker: PoseTracker
 
 
 class MapState:
@@ -154,6 +183,9 @@ class MapperService:
         self._applied = 0
         self._idle = threading.Condition()
         self.readings_skipped = 0
+        self.readings_too_uncertain = 0
+        self._poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._poses_lock = threading.Lock()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -207,9 +239,10 @@ class MapperService:
         with self._maps_lock:
             state = self._maps.get(map_id)
             if state is None:
-                state = self._maps[map_id] = MapState(map_id, self.settings.resolution_m, self.settings.model)
+                model = self.settings.model_for(map_id)
+                state = self._maps[map_id] = MapState(map_id, self.settings.resolution_m, model)
                 log.info("map %s created (%.3f m cells, %s model)", map_id, self.settings.resolution_m,
-                         self.settings.model, extra={"map_id": map_id})
+                         model, extra={"map_id": map_id})
             return state
 
     # ------------------------------------------------------------------ worker
@@ -246,7 +279,7 @@ class MapperService:
             self.last_jseq = observations[-1].jseq
 
     def _table(self, obs: Observation) -> _SensorTable:
-        table = self._tables.get(obs.robot_id)
+        previous = table = self._tables.get(obs.robot_id)
         if table is None or table.config is not obs.config and table.config != obs.config:
             sensors = obs.config.sensors
             m = len(sensors)
@@ -258,17 +291,46 @@ class MapperService:
                 rmax=np.array([s.max_range_m for s in sensors]),
                 is_sonar=np.array([s.kind == "sonar" for s in sensors]),
                 last_pose=np.full((m, 3), np.nan),
+                tracker=self._tracker_for(obs, previous),
             )
             self._tables[obs.robot_id] = table
         return table
+
+    @staticmethod
+    def _tracker_for(obs: Observation, previous: _SensorTable | None) -> PoseTracker:
+        spec = obs.config.motion_model
+        model = MotionModel(kind=spec.kind, preset=spec.preset)
+        if previous is not None and previous.tracker.model == model:
+            return previous.tracker  # a new sensor layout does not reset the pose chain
+        return PoseTracker(model)
+
+    def robot_pose(self, robot_id: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(pose (3,), covariance (3, 3)) of a robot at its last integrated scan, if any."""
+        with self._poses_lock:
+            return self._poses.get(robot_id)
+
+    def _track(self, table: _SensorTable, obs: Observation) -> np.ndarray:
+        scan = obs.scan
+        odom = (scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad)
+        if scan.pose_covariance is not None:
+            # The robot's localiser knows better than our odometry model: take it at its word.
+            table.tracker.set_external(odom, np.reshape(scan.pose_covariance, (3, 3)), odom)
+            cov = table.tracker.covariance
+        else:
+            _, cov = table.tracker.update(odom)
+        with self._poses_lock:
+            self._poses[obs.robot_id] = (np.array(odom), cov)
+        return cov
 
     def _apply_map(self, state: MapState, group: list[Observation]) -> None:
         res = state.tiles.resolution_m
         min_move = self.settings.min_move_cells * res
         min_turn = math.radians(self.settings.min_turn_deg)
-        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        uncertain = state.model in UNCERTAIN_MODELS
+        parts: list[tuple[np.ndarray, ...]] = []
         for obs in group:
             table = self._table(obs)
+            cov = self._track(table, obs)
             scan = obs.scan
             pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
             poses = sensor_world_poses(pose, table.mounts)
@@ -279,17 +341,31 @@ class MapperService:
             turned = np.abs(np.angle(np.exp(1j * (poses[:, 2] - table.last_pose[:, 2]))))
             fresh = np.isnan(moved) | (moved >= min_move) | (turned >= min_turn)
             use = fresh & table.is_sonar & (echo | (self.settings.params.no_echo == "free"))
+            covs = None
+            if uncertain and use.any():
+                if ellipse90(cov[:2, :2])[0] > self.settings.max_position_ellipse_m:
+                    self.readings_too_uncertain += int(use.sum())
+                    use[:] = False
+                else:
+                    covs = sensor_covariances(pose, cov, poses[use])
             self.readings_skipped += int(len(ranges) - use.sum())
             table.last_pose[use] = poses[use]
             if use.any():
-                parts.append((poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
-                              table.beam_rad[use], table.rmin[use], table.rmax[use]))
+                part: tuple[np.ndarray, ...] = (poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
+                                                table.beam_rad[use], table.rmin[use], table.rmax[use])
+                parts.append((*part, covs) if covs is not None else part)
         with state.lock:
             state.version += len(group)
             if parts:
-                cat = [np.concatenate([p[k] for p in parts]) for k in range(6)]
-                integrate_readings(state.tiles, self.settings.model, cat[0], cat[1], cat[2].astype(bool),
-                                   cat[3], cat[4], cat[5], self.settings.params)
+                cat = [np.concatenate([p[k] for p in parts]) for k in range(len(parts[0]))]
+                if uncertain:
+                    integrate_readings_uncertain(
+                        state.tiles, state.model, cat[0], cat[6], cat[1], cat[2].astype(bool), cat[3], cat[4],
+                        cat[5], self.settings.params, ordering=self.settings.ordering,
+                    )
+                else:
+                    integrate_readings(state.tiles, state.model, cat[0], cat[1], cat[2].astype(bool),
+                                       cat[3], cat[4], cat[5], self.settings.params)
                 state.readings_integrated += len(cat[1])
                 # Every cell a reading touches lies within its max range (plus the range window) of
                 # the sensor; per scan, so robots far apart do not invalidate everything between them.

@@ -70,3 +70,32 @@ def test_region_reads_and_versions() -> None:
         state.read_region((1.0, 1.0, 0.0, 2.0), 10**8)
     with pytest.raises(RegionTooLargeError):
         state.read_region((0.0, 0.0, 1000.0, 1000.0), 10**6)
+
+
+def test_pose_covariance_is_tracked_and_external_covariance_wins() -> None:
+    service = MapperService(MapperSettings(model="uncertainty"))
+    obs = observations("a", "r1", 40, 6)
+    service.apply(obs[:20])
+    tracked = service.robot_pose("r1")
+    assert tracked is not None
+    _, cov = tracked
+    assert cov[0, 0] > 0 and np.allclose(cov, cov.T)
+    service.apply(obs[20:30])
+    assert service.robot_pose("r1")[1][0, 0] > cov[0, 0]  # dead reckoning only grows
+    given = [1e-4, 0, 0, 0, 2e-4, 0, 0, 0, 1e-5]
+    ext = Observation(31, "r1", "a", obs[30].config, obs[30].scan.model_copy(update={"pose_covariance": given}))
+    service.apply([ext])
+    assert np.allclose(service.robot_pose("r1")[1].ravel(), given)
+    assert service.get_map("a").summary().model == "uncertainty"
+
+
+def test_uncertainty_model_maps_differ_and_too_uncertain_readings_are_skipped() -> None:
+    obs = observations("a", "r1", 80, 7)
+    halting, uncertain = MapperService(), MapperService(MapperSettings(model="uncertainty"))
+    halting.apply(obs)
+    uncertain.apply(obs)
+    assert uncertain.get_map("a").readings_integrated > 0
+    assert halting.get_map("a").tiles.digest() != uncertain.get_map("a").tiles.digest()
+    strict = MapperService(MapperSettings(model="uncertainty", max_position_ellipse_m=1e-6))
+    strict.apply(obs)
+    assert strict.readings_too_uncertain > 0

@@ -1,0 +1,493 @@
+"""Numba kernels of the position-uncertainty update (ALGORITHMS.md 3). Private: call
+services.mapper.update_uncertain.
+
+Same contract as services.mapper.kernels (arrays in, tile pool written in place, never raise, readings in
+order) and the same structure as its halting kernel, whose helpers it reuses. Per reading the wrapper
+passes a row of ``unc``: the kappa-scaled position block S and heading variance s_tt of the sensor pose
+(option B of 3.4), an extra range variance v0, lambda_max(S) and the unscaled position covariance (for
+the probit Pblk of 3.3). Case 4 (3.8) is the same kernel with S = 0, s_tt = 0 and v0 = a_maj^2.
+
+Per cell of the expanded footprint F' (r, phi at the nominal pose):
+    var_r = u^T S u + v0,  tau^2 = s_tt + u_perp^T S u_perp / max(r, 0.3)^2,  sigma_k^2 = sigma_r(R)^2 + var_r
+    in F'  <=>  |phi| <= beta/2 + 2 tau,  r >= r_min,  r - R <= W_k = window_sigmas sigma_k
+    a_k = a0 sigma_phi / sqrt(sigma_phi^2 + tau^2) exp(-phi^2 / (2 (sigma_phi^2 + tau^2)))
+    w_k = N(r - R; 0, sigma_k^2) on |r - R| <= W_k
+F' is scanned row by row over the hull of a few rings [r_j, 2 r_j): on a ring tau <= tau_max(r_j), so the
+ring lies in a wedge of half-angle beta/2 + 2 tau_max(r_j) (bounded analytically as in the conventional
+kernel); the exact per-cell test decides. Cells with r < R - W_max (W_max over every direction) have w = 0
+and precede every w > 0 cell, so lambda = (1 - a_k) / (1 - b) whatever the map holds (2.4, and 3.6 once
+the soft band is added); only the rest is collected, sorted and evaluated:
+- hard order: the S/E/U recursion of 2.4 on (r, |phi|, row-major index) order ("Case 3-hard", 3.9);
+- soft order: Eq. 20 via 3.6 steps 5-6, band-limited as in 3.7.1: B[k, c] = P(k blocks c) is P_ord (or
+  the probit Pblk within ``near_m`` of the sensor) for |r_k - r_c| <= band, else exactly 0 or 1, so cells
+  outside the band enter through prefix and suffix sums; all terms are scaled by their maximum (num and
+  den are linear in them), which plays the part of the cancelled reach probability S.
+"""
+
+# ruff: noqa: PLR0917, PLR0914  (numba kernels: arrays and scalars in, positionally)
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from services.mapper.kernels import (
+    _atan_small,
+    _cols,
+    _edge,
+    _exp_neg,
+    _halting_lambda_into,
+    _log_lambda,
+    _log_pos,
+    _padded,
+    _row_span,
+    _sector_cells,
+    _sigma_r,
+    _sort_band,
+)
+from services.mapper.sensor_model import (
+    P_A0,
+    P_B,
+    P_FREE_RANGE_FRAC,
+    P_FREE_WEIGHT,
+    P_L_MAX,
+    P_NO_ECHO_FREE,
+    P_Q_MAX,
+    P_SIGMA_PHI_FRAC,
+    P_WINDOW_SIGMAS,
+)
+
+ORDER_HARD = 0
+ORDER_SOFT = 1
+ORDER_SOFT_PBLK = 2
+# Columns of the per-reading ``unc`` array.
+U_SXX, U_SXY, U_SYY, U_STT, U_V0, U_LAM, U_PXX, U_PXY, U_PYY = range(9)
+N_UNC = 9
+# Entries of ``opts``: ordering code, K of P_ord, band half-width in cell diagonals, probit radius (m).
+O_ORDER, O_K, O_BAND, O_NEAR = range(4)
+N_OPTS = 4
+
+_kernel = njit(cache=True, nogil=True, error_model="numpy")
+_vec_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+# The soft-order sums over band cells: reassociation lets them vectorise (still one fixed code path).
+_sum_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "reassoc"})
+_R_FLOOR = 0.3
+_MAX_RINGS = 32
+_MARGIN = 1e-9  # spans and boxes slightly outside the exact test, so rounding never loses a cell
+_TAN_3PI_8 = 2.414213562373095
+# Range of the rational arctangent without reduction: |phi| = 2 atan(t) <= 2 atan(0.66) = 66.8 deg.
+_ATAN_T_MAX = 0.66
+_PHI_NARROW = 2.0 * math.atan(_ATAN_T_MAX) - 1e-6
+
+
+@_kernel
+def _atan_pos(t: float) -> float:
+    """atan(t) for t >= 0 (Cephes range reduction onto the rational atan of the conventional kernel)."""
+    big = t > _TAN_3PI_8
+    mid = t > 0.66
+    x = -1.0 / t if big else ((t - 1.0) / (t + 1.0) if mid else t)
+    y0 = 0.5 * math.pi if big else (0.25 * math.pi if mid else 0.0)
+    return y0 + _atan_small(x)
+
+
+@_kernel
+def _p_ord(d: float, k: float) -> float:
+    """Logistic 1 / (1 + exp(-k d)) of 3.2 (d in cell diagonals); exactly 0.5 at d = 0."""
+    e = _exp_neg(-k * abs(d))
+    return 1.0 / (1.0 + e) if d >= 0.0 else e / (1.0 + e)
+
+
+@_kernel
+def _pblk_probit(d0: float, gx: float, gy: float, pxx: float, pxy: float, pyy: float, k: float) -> float:
+    """Probit form of Eq. 18 (3.3 item 2): d linearised as d0 + g^T (x - mu), x ~ N(mu, P)."""
+    sd2 = max(gx * gx * pxx + 2.0 * gx * gy * pxy + gy * gy * pyy, 0.0)
+    return _p_ord(d0, k / math.sqrt(1.0 + math.pi * k * k * sd2 / 8.0))
+
+
+@_kernel
+def _blk(rk: float, rc: float, uxk: float, uyk: float, uxc: float, uyc: float, k: float, inv_diag: float,
+         pxx: float, pxy: float, pyy: float, near: float) -> float:  # fmt: skip
+    """B[k, c] = P(cell k blocks cell c) inside the band: probit Pblk where (r_k + r_c) / 2 <= near, else
+    P_ord at the nominal pose. u = unit vectors sensor -> cell; g = (u_k - u_c) / (s sqrt 2)."""
+    f = 1.0 if rk + rc <= 2.0 * near else 0.0
+    return _pblk_probit((rc - rk) * inv_diag, (uxk - uxc) * inv_diag, (uyk - uyc) * inv_diag,
+                        f * pxx, f * pxy, f * pyy, k)  # fmt: skip
+
+
+@_kernel
+def _rings(half: float, reach: float, stt: float, lam: float, rad: np.ndarray, hh: np.ndarray) -> int:
+    """Rings [rad[j-1], rad[j]) covering the expanded cone, each with a bound hh[j] on its half-angle."""
+    if lam <= 0.0:
+        rad[0] = reach
+        hh[0] = min(half + 2.0 * math.sqrt(stt), math.pi)
+        return 1
+    n = 0
+    r_in, r_out = 0.0, _R_FLOOR
+    while True:
+        f = max(r_in, _R_FLOOR)
+        hh[n] = min(half + 2.0 * math.sqrt(stt + lam / (f * f)), math.pi)
+        rad[n] = min(r_out, reach)
+        n += 1
+        if r_out >= reach or n == rad.shape[0]:
+            break
+        r_in, r_out = r_out, 2.0 * r_out
+    rad[n - 1] = reach
+    return n
+
+
+@_kernel
+def _reach_unc(rng: float, echo: bool, rmax: float, res_m: float, v0: float, lam: float,
+               params: np.ndarray) -> float:  # fmt: skip
+    """Outer radius of the expanded footprint of a reading; -1 if the reading is skipped."""
+    if (not echo) or rng >= rmax:
+        if params[P_NO_ECHO_FREE] != 0.0:
+            return float(params[P_FREE_RANGE_FRAC] * rmax)
+        return -1.0
+    sig = _sigma_r(rng, res_m, params)
+    return float(rng + params[P_WINDOW_SIGMAS] * math.sqrt(sig * sig + v0 + lam))
+
+
+@_kernel
+def _rings_box(sx: float, sy: float, th: float, rad: np.ndarray, hh: np.ndarray, nr: int,
+               res_m: float) -> tuple[int, int, int, int]:  # fmt: skip
+    ix0, iy0, ix1, iy1 = _sector_cells(sx, sy, th, hh[0] + _MARGIN, rad[0] + _MARGIN, res_m)
+    for j in range(1, nr):
+        a, b, c, d = _sector_cells(sx, sy, th, hh[j] + _MARGIN, rad[j] + _MARGIN, res_m)
+        ix0, iy0, ix1, iy1 = min(ix0, a), min(iy0, b), max(ix1, c), max(iy1, d)
+    return ix0, iy0, ix1, iy1
+
+
+@_kernel
+def _footprint_bboxes_unc(
+    res_m: float, poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
+    rmax: np.ndarray, unc: np.ndarray, params: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """(n, 5) int64 boxes of the expanded footprints, in the layout of kernels._footprint_bboxes."""
+    n = poses.shape[0]
+    out = np.zeros((n, 5), dtype=np.int64)
+    rad, hh = np.empty(_MAX_RINGS), np.empty(_MAX_RINGS)
+    for k in range(n):
+        reach = _reach_unc(ranges[k], echo[k] != 0, rmax[k], res_m, unc[k, U_V0], unc[k, U_LAM], params)
+        if reach >= 0.0:
+            nr = _rings(0.5 * beam_width_rad[k], reach, unc[k, U_STT], unc[k, U_LAM], rad, hh)
+            box = _rings_box(poses[k, 0], poses[k, 1], poses[k, 2], rad, hh, nr, res_m)
+            out[k, 0], out[k, 1], out[k, 2], out[k, 3] = box
+            out[k, 4] = 1
+    return out
+
+
+@njit(inline="always")
+def _cell_terms(
+    dx: float, dy: float, r2: float, r: float, phi: float, half: float, rin2: float, rng: float,
+    rcoll2: float, free2: float, has_echo: bool, sxx: float, sxy: float, syy: float, stt: float, v0: float,
+    sig_r2: float, ws2: float, sp2: float, a0: float, log1mb: float,
+) -> tuple[float, float, float, float]:  # fmt: skip
+    """(class, shortcut evidence, a, sigma_k^2) of one cell; see ``_seg_expanded``."""
+    ir2 = 1.0 / max(r2, 1e-300)
+    xx, xy, yy = dx * dx, dx * dy, dy * dy
+    var_r = max((sxx * xx + 2.0 * sxy * xy + syy * yy) * ir2, 0.0) + v0
+    lat = max((sxx * yy - 2.0 * sxy * xy + syy * xx) * ir2, 0.0)
+    tau2 = stt + lat * min(ir2, 1.0 / (_R_FLOOR * _R_FLOOR))
+    sig2 = sig_r2 + var_r
+    d = r - rng
+    okr = ((d <= 0.0) | (d * d <= ws2 * sig2)) if has_echo else (r2 < free2)
+    dphi = phi - half
+    foot = ((dphi <= 0.0) | (dphi * dphi <= 4.0 * tau2)) & (r2 >= rin2) & okr
+    ig2 = 1.0 / (sp2 + tau2)
+    a = a0 * math.sqrt(sp2 * ig2) * _exp_neg(-0.5 * phi * phi * ig2)
+    return (1.0 if r2 < rcoll2 else 2.0) if foot else 0.0, _log_pos(1.0 - a) - log1mb, a, sig2
+
+
+@_vec_kernel
+def _seg_expanded(
+    n: int, cls: np.ndarray, ev: np.ndarray, rr: np.ndarray, pp: np.ndarray, aa: np.ndarray,
+    vv: np.ndarray, dx0: float, res_m: float, dy: float, c: float, s: float, wide: bool, half: float,
+    rin2: float, rng: float, rcoll2: float, free2: float, has_echo: bool, sxx: float, sxy: float,
+    syy: float, stt: float, v0: float, sig_r2: float, ws2: float, sp2: float, a0: float, log1mb: float,
+) -> None:  # fmt: skip
+    """Option B on a row slice: cls 0 outside F', 1 shortcut cell (ev = ln((1 - a) / (1 - b))), 2 cell to
+    evaluate; rr = r, pp = |phi|, aa = a, vv = sigma_k^2. Unless ``wide`` (some cell of the slice may lie
+    in F' beyond |phi| = 66.8 deg) phi is clamped there, which saves the arctangent's range reduction."""
+    if wide:
+        for k in range(n):
+            dx = dx0 + k * res_m
+            dot = dx * c + dy * s
+            crs = dy * c - dx * s
+            r2 = dx * dx + dy * dy
+            r = math.sqrt(r2)
+            den = r + dot
+            phi = 2.0 * _atan_pos(abs(crs) / den if den > 0.0 else 1e300)
+            cls[k], ev[k], aa[k], vv[k] = _cell_terms(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2,
+                                                      has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2, sp2,
+                                                      a0, log1mb)  # fmt: skip
+            rr[k] = r
+            pp[k] = phi
+    else:
+        for k in range(n):
+            dx = dx0 + k * res_m
+            dot = dx * c + dy * s
+            crs = dy * c - dx * s
+            r2 = dx * dx + dy * dy
+            r = math.sqrt(r2)
+            den = r + dot
+            phi = 2.0 * _atan_small(min(abs(crs) / den if den > 0.0 else 1.0, _ATAN_T_MAX))
+            cls[k], ev[k], aa[k], vv[k] = _cell_terms(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2,
+                                                      has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2, sp2,
+                                                      a0, log1mb)  # fmt: skip
+            rr[k] = r
+            pp[k] = phi
+
+
+@_vec_kernel
+def _band_terms_unc(
+    r: np.ndarray, lv: np.ndarray, a: np.ndarray, v: np.ndarray, q: np.ndarray, w: np.ndarray,
+    rng: float, ws2: float, b: float, qmax: float,
+) -> None:  # fmt: skip
+    """q = P(H | A) from the map's log-odds lv and a; w = N(r - R; 0, v) inside the window, else 0."""
+    for j in range(r.shape[0]):
+        e = _exp_neg(-abs(lv[j]))
+        p = 1.0 / (1.0 + e) if lv[j] >= 0.0 else e / (1.0 + e)
+        q[j] = min(b + (a[j] - b) * p, qmax)
+        d = r[j] - rng
+        g = _exp_neg(-0.5 * d * d / v[j]) / math.sqrt(v[j])
+        w[j] = g if d * d <= ws2 * v[j] else 0.0
+
+
+@_sum_kernel
+def _soft_lambda_into(
+    r: np.ndarray, q: np.ndarray, a: np.ndarray, w: np.ndarray, ux: np.ndarray, uy: np.ndarray, n: int,
+    b: float, k: float, inv_diag: float, band: float, pxx: float, pxy: float, pyy: float, near: float,
+    lam: np.ndarray, work: np.ndarray,
+) -> None:  # fmt: skip
+    """lambda_i of Eq. 20 (3.6 steps 5-6, band-limited as in 3.7.1) for n cells sorted by r.
+
+    B[k, c] = _blk(...) for |r_k - r_c| <= band, 1 for r_k < r_c - band, 0 for r_k > r_c + band.
+    work: (4, >= n + 1) float64 scratch. 0/0 gives lambda = 1.
+    """
+    acc, wg, base, suf = work[0], work[1], work[2], work[3]
+    acc[0] = 0.0
+    for j in range(n):
+        acc[j + 1] = acc[j] + _log_pos(1.0 - q[j])
+    # Step 5 for c with w_c > 0: log G_c = (cells before the band) + (band cells, c excluded).
+    lo = hi = 0
+    top = -np.inf
+    for c in range(n):
+        if w[c] <= 0.0:
+            continue
+        while r[lo] < r[c] - band:
+            lo += 1
+        while hi < n and r[hi] <= r[c] + band:
+            hi += 1
+        rc, uxc, uyc = r[c], ux[c], uy[c]
+        g = acc[lo]
+        for j in range(lo, c):
+            g += _log_pos(1.0 - q[j] * _blk(r[j], rc, ux[j], uy[j], uxc, uyc, k, inv_diag, pxx, pxy, pyy, near))
+        for j in range(c + 1, hi):
+            g += _log_pos(1.0 - q[j] * _blk(r[j], rc, ux[j], uy[j], uxc, uyc, k, inv_diag, pxx, pxy, pyy, near))
+        wg[c] = math.log(w[c]) + g
+        top = max(top, wg[c] + math.log(q[c]))
+    if top == -np.inf:
+        lam[:n] = 1.0
+        return
+    for c in range(n):
+        wg[c] = math.exp(wg[c] - top) if w[c] > 0.0 else 0.0
+        base[c] = q[c] * wg[c]
+    acc[0] = 0.0
+    for j in range(n):
+        acc[j + 1] = acc[j] + base[j]
+    suf[n] = 0.0
+    for j in range(n - 1, -1, -1):
+        suf[j] = suf[j + 1] + base[j]
+    # Step 6: c before i's band do not see i (B = 0), c after it see i for sure (B = 1).
+    lo = hi = 0
+    for i in range(n):
+        ri, uxi, uyi, ai, qi = r[i], ux[i], uy[i], a[i], q[i]
+        while r[lo] < ri - band:
+            lo += 1
+        while hi < n and r[hi] <= ri + band:
+            hi += 1
+        num = acc[lo] + suf[hi] * (1.0 - ai) / (1.0 - qi)
+        den = acc[lo] + suf[hi] * (1.0 - b) / (1.0 - qi)
+        for c in range(lo, i):
+            bic = _blk(ri, r[c], uxi, uyi, ux[c], uy[c], k, inv_diag, pxx, pxy, pyy, near)
+            f = base[c] / (1.0 - qi * bic)
+            num += f * (1.0 - ai * bic)
+            den += f * (1.0 - b * bic)
+        for c in range(i + 1, hi):
+            bic = _blk(ri, r[c], uxi, uyi, ux[c], uy[c], k, inv_diag, pxx, pxy, pyy, near)
+            f = base[c] / (1.0 - qi * bic)
+            num += f * (1.0 - ai * bic)
+            den += f * (1.0 - b * bic)
+        num += wg[i] * ai
+        den += wg[i] * b
+        lam[i] = num / den if den > 0.0 else (np.inf if num > 0.0 else 1.0)
+
+
+@_kernel
+def _update_uncertain(
+    pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
+    poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
+    rmin: np.ndarray, rmax: np.ndarray, unc: np.ndarray, params: np.ndarray, opts: np.ndarray,
+) -> int:  # fmt: skip
+    """Expanded-footprint update (3.4-3.7) for every reading in order; returns the number of cell updates.
+
+    As kernels._update_halting: shortcut cells are written at once unless the geometry cannot promise a
+    w > 0 cell (then they wait), an echo without a w > 0 cell changes nothing, the rest is collected,
+    sorted and evaluated from the map as it was before the reading.
+    """
+    tc = tile_cells
+    nty, ntx = lut.shape
+    wx0, wy0 = tx0 * tc, ty0 * tc
+    wx1, wy1 = wx0 + ntx * tc - 1, wy0 + nty * tc - 1
+    inv_res = 1.0 / res_m
+    flat = pool.reshape(pool.size)
+    lmax, a0, b, qmax = params[P_L_MAX], params[P_A0], params[P_B], params[P_Q_MAX]
+    ws = params[P_WINDOW_SIGMAS]
+    ws2 = ws * ws
+    log1mb = math.log1p(-b)
+    order = int(opts[O_ORDER])
+    k_ord = opts[O_K]
+    inv_diag = 1.0 / (res_m * math.sqrt(2.0))
+    band = opts[O_BAND] * res_m * math.sqrt(2.0) if order != ORDER_HARD else 0.0
+    near = opts[O_NEAR] if order == ORDER_SOFT_PBLK else -1.0
+    cls, ev, rr, pp, aa, vv = np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc)
+    rad, hh = np.empty(_MAX_RINGS), np.empty(_MAX_RINGS)
+    ee = np.zeros((_MAX_RINGS, 2), dtype=np.int64)
+    kk = np.zeros((_MAX_RINGS, 2))
+    cap = 0
+    br = bt = ba = bv = bx = by = eu = np.empty(0)
+    sr = sa = sv = sl = sq = sw = sb = sx_ = sy_ = lam = np.empty(0)
+    work = np.empty((4, 1))
+    boff = eoff = perm = so = cnt = np.empty(0, dtype=np.int64)
+    total = 0
+    for k in range(poses.shape[0]):
+        sx, sy, th = poses[k, 0], poses[k, 1], poses[k, 2]
+        half = 0.5 * beam_width_rad[k]
+        rng = ranges[k]
+        v0, lam_s, stt = unc[k, U_V0], unc[k, U_LAM], unc[k, U_STT]
+        reach = _reach_unc(rng, echo[k] != 0, rmax[k], res_m, v0, lam_s, params)
+        if reach < 0.0:
+            continue
+        has_echo = echo[k] != 0 and rng < rmax[k]
+        c, s = math.cos(th), math.sin(th)
+        nr = _rings(half, reach, stt, lam_s, rad, hh)
+        for j in range(nr):
+            hj = hh[j] + _MARGIN
+            if hj < 0.5 * math.pi:
+                ee[j, 0], kk[j, 0] = _edge(math.sin(th + hj), -math.cos(th + hj))
+                ee[j, 1], kk[j, 1] = _edge(-math.sin(th - hj), math.cos(th - hj))
+            else:
+                ee[j, 0] = ee[j, 1] = 0
+        rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
+        sp = params[P_SIGMA_PHI_FRAC] * beam_width_rad[k]
+        _, by0, _, by1 = _rings_box(sx, sy, th, rad, hh, nr, res_m)
+        sig_r2 = 0.0
+        r_coll = 0.0
+        if has_echo:
+            sig = _sigma_r(rng, res_m, params)
+            sig_r2 = sig * sig
+            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + lam_s) - band
+            rcoll2 = r_coll * r_coll if r_coll > 0.0 else -1.0
+            free2 = -1.0
+            weight = 1.0
+            # A disk of radius s/sqrt(2) in the nominal occupied region holds a centre with w > 0.
+            rho = 0.75 * res_m
+            win = ws * math.sqrt(sig_r2 + v0)
+            defer = not (win >= rho and rng * math.sin(half) >= rho and rng - rho >= rmin[k])
+        else:
+            rcoll2 = np.inf
+            free2 = reach * reach
+            weight = params[P_FREE_WEIGHT]
+            defer = False
+        # Scratch bound: area + perimeter of the rings' sectors, doubled (the whole footprint).
+        area = 0.0
+        r_in = 0.0
+        for j in range(nr):
+            area += (hh[j] * (rad[j] ** 2 - r_in**2) * inv_res * inv_res
+                     + (2.0 * (rad[j] - r_in) + 2.0 * hh[j] * (rad[j] + r_in)) * inv_res)  # fmt: skip
+            r_in = rad[j]
+        need = int(2.0 * area) + 64
+        if need > cap:
+            cap = max(need, 2 * cap)
+            br, bt, ba, bv, bx, by, eu = (np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap),
+                                          np.empty(cap), np.empty(cap), np.empty(cap))  # fmt: skip
+            sr, sa, sv, sl, sq, sw = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
+            sx_, sy_, lam, sb = np.empty(cap), np.empty(cap), np.empty(cap), np.full(cap, b)
+            work = np.empty((4, cap + 1))
+            boff, eoff, perm, so = (np.empty(cap, np.int64), np.empty(cap, np.int64),
+                                    np.empty(cap, np.int64), np.empty(cap, np.int64))  # fmt: skip
+            cnt = np.empty(cap + 1, np.int64)
+        nb = ne = nw = cells = 0
+        for iy in range(max(by0, wy0), min(by1, wy1) + 1):
+            dy = (iy + 0.5) * res_m - sy
+            lo, hi = np.inf, -np.inf
+            for j in range(nr):
+                a, e = _row_span(dy, rad[j] + _MARGIN, ee[j, 0], kk[j, 0], ee[j, 1], kk[j, 1])
+                if a <= e:
+                    lo, hi = min(lo, a), max(hi, e)
+            if lo > hi:
+                continue
+            ty = iy // tc
+            ly = iy - ty * tc
+            ix, cb = _cols(sx, lo, hi, inv_res, wx0, wx1)
+            while ix <= cb:
+                tx = ix // tc
+                end = min(cb, tx * tc + tc - 1)
+                slot = lut[ty - ty0, tx - tx0]
+                if slot >= 0:
+                    pa, pb = _padded(ix - tx * tc, end - tx * tc, tc)
+                    dx0 = (tx * tc + pa + 0.5) * res_m - sx
+                    # Nearest cell of the slice to the sensor bounds its tau, hence its half-angle.
+                    xn = min(max(0.0, dx0), dx0 + (pb - pa) * res_m)
+                    fr = max(xn * xn + dy * dy, _R_FLOOR * _R_FLOOR)
+                    wide = half + 2.0 * math.sqrt(stt + lam_s / fr) > _PHI_NARROW
+                    _seg_expanded(pb - pa + 1, cls, ev, rr, pp, aa, vv, dx0, res_m, dy, c, s, wide, half, rin2,
+                                  rng, rcoll2, free2, has_echo, unc[k, U_SXX], unc[k, U_SXY], unc[k, U_SYY],
+                                  stt, v0, sig_r2, ws2, sp * sp, a0, log1mb)  # fmt: skip
+                    base = (slot * tc + ly) * tc + pa
+                    for j in range(pb - pa + 1):
+                        cl = cls[j]
+                        if cl == 1.0:
+                            if defer:
+                                if ne < cap:
+                                    eoff[ne] = base + j
+                                    eu[ne] = ev[j]
+                                    ne += 1
+                            else:
+                                off = base + j
+                                flat[off] = min(max(flat[off] + weight * ev[j], -lmax), lmax)
+                                cells += 1
+                        elif cl == 2.0 and nb < cap:
+                            br[nb], bt[nb], ba[nb], bv[nb] = rr[j], pp[j], aa[j], vv[j]
+                            inv_r = 1.0 / rr[j]
+                            bx[nb], by[nb] = (dx0 + j * res_m) * inv_r, dy * inv_r
+                            boff[nb] = base + j
+                            d = rr[j] - rng
+                            nw += 1 if d * d <= ws2 * vv[j] else 0
+                            nb += 1
+                ix = end + 1
+        if has_echo and nw == 0:
+            continue
+        for j in range(ne):
+            flat[eoff[j]] = min(max(flat[eoff[j]] + eu[j], -lmax), lmax)
+        total += cells + ne + nb
+        if nb == 0:
+            continue
+        _sort_band(br, bt, nb, max(r_coll, 0.0), reach, cnt, perm)
+        for j in range(nb):
+            i = perm[j]
+            sr[j], sa[j], sv[j], so[j] = br[i], ba[i], bv[i], boff[i]
+            sx_[j], sy_[j] = bx[i], by[i]
+            sl[j] = flat[boff[i]]
+        _band_terms_unc(sr[:nb], sl[:nb], sa[:nb], sv[:nb], sq, sw, rng, ws2, b, qmax)
+        if order == ORDER_HARD:
+            _halting_lambda_into(sq, sa, sb, sw, nb, lam)
+        else:
+            _soft_lambda_into(sr, sq, sa, sw, sx_, sy_, nb, b, k_ord, inv_diag, band, unc[k, U_PXX],
+                              unc[k, U_PXY], unc[k, U_PYY], near, lam, work)  # fmt: skip
+        _log_lambda(lam[:nb])
+        for j in range(nb):
+            flat[so[j]] = min(max(sl[j] + lam[j], -lmax), lmax)
+    return total

@@ -1,0 +1,299 @@
+"""Poses, compounding and the pose-uncertainty chain of ALGORITHMS.md 1.2-1.6 (numpy; not hot).
+
+A pose is (x_m, y_m, theta_rad); a covariance is 3x3 in that order. ``PoseTracker`` turns a stream of
+absolute odometry poses (one per scan) into a pose and covariance with one of two motion-error models:
+
+- ``segment``: the model of [S1] (Eq. 10-12), variance growing with amount^2, applied once per commanded
+  segment. Segments are found in the odometry stream (a maximal run of pure translation, pure rotation or
+  mixed motion); within a segment the covariance is built from the segment start, never from compounded
+  sub-increments (1.4: N pieces of D/N would give D^2 C_M / N), and it joins the chain at the segment end.
+- ``random_walk``: per increment C_u = |ds| Q_move + |dtheta| Q_turn with Q = C_M (1.4, streaming
+  alternative); additive over sub-increments by construction.
+
+A robot that reports its own pose covariance is followed with ``set_external``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from services.errors import BadRequestError
+
+# chi-square quantile, 2 dof, 0.90: the 90% ellipse is d^T C^-1 d <= K2_90 (1.6).
+K2_90 = -2.0 * math.log(0.10)
+
+MotionKind = Literal["segment", "random_walk"]
+MotionPreset = Literal["table1_sim", "table3_measured"]
+
+
+def wrap(angle_rad: float) -> float:
+    """Angle in (-pi, pi]."""
+    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
+
+
+def _pose(x: ArrayLike, name: str = "pose") -> np.ndarray:
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.shape != (3,) or not np.isfinite(arr).all():
+        msg = f"{name} must be a finite (3,) [x_m, y_m, theta_rad], got shape {arr.shape}"
+        raise BadRequestError(msg)
+    return arr
+
+
+def _cov(c: ArrayLike, name: str = "covariance") -> np.ndarray:
+    arr = np.asarray(c, dtype=np.float64)
+    if arr.shape != (3, 3) or not np.isfinite(arr).all():
+        msg = f"{name} must be a finite (3, 3) matrix, got shape {arr.shape}"
+        raise BadRequestError(msg)
+    return arr
+
+
+def compound(x1: ArrayLike, x2: ArrayLike) -> np.ndarray:
+    """x3 = x1 (+) x2 (head-to-tail); broadcasts over leading axes of (..., 3) inputs."""
+    a = np.asarray(x1, dtype=np.float64)
+    b = np.asarray(x2, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    t = a[..., 2] + b[..., 2]
+    return np.stack(
+        [a[..., 0] + b[..., 0] * c - b[..., 1] * s, a[..., 1] + b[..., 0] * s + b[..., 1] * c,
+         np.arctan2(np.sin(t), np.cos(t))],
+        axis=-1,
+    )  # fmt: skip
+
+
+def compound_jacobians(x1: ArrayLike, x2: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Exact J1 = d(x1 (+) x2)/dx1 and J2 = d(x1 (+) x2)/dx2, each (3, 3)."""
+    a, b = _pose(x1, "x1"), _pose(x2, "x2")
+    c, s = math.cos(a[2]), math.sin(a[2])
+    # x3 - x1 and y3 - y1: the displacement x2 rotated into frame 1.
+    ex, ey = b[0] * c - b[1] * s, b[0] * s + b[1] * c
+    j1 = np.array([[1.0, 0.0, -ey], [0.0, 1.0, ex], [0.0, 0.0, 1.0]])
+    j2 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return j1, j2
+
+
+def inverse(x: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """(-)x and its Jacobian d((-)x)/dx."""
+    p = _pose(x, "x")
+    c, s = math.cos(p[2]), math.sin(p[2])
+    xi = np.array([-p[0] * c - p[1] * s, p[0] * s - p[1] * c, wrap(-p[2])])
+    j = np.array([[-c, -s, xi[1]], [s, -c, -xi[0]], [0.0, 0.0, -1.0]])
+    return xi, j
+
+
+def propagate(c1: ArrayLike, j1: ArrayLike, c2: ArrayLike, j2: ArrayLike) -> np.ndarray:
+    """J1 C1 J1^T + J2 C2 J2^T (independent inputs), symmetrised."""
+    a, ja = np.asarray(c1, dtype=np.float64), np.asarray(j1, dtype=np.float64)
+    b, jb = np.asarray(c2, dtype=np.float64), np.asarray(j2, dtype=np.float64)
+    out = ja @ a @ ja.T + jb @ b @ jb.T
+    return np.asarray(0.5 * (out + out.T))
+
+
+def covariance_from_sigmas(sigmas: ArrayLike, corr_xy: float, corr_xt: float, corr_yt: float) -> np.ndarray:
+    """3x3 covariance from standard deviations (x, y, theta) and the three correlations."""
+    sd = np.asarray(sigmas, dtype=np.float64)
+    r = np.array([[1.0, corr_xy, corr_xt], [corr_xy, 1.0, corr_yt], [corr_xt, corr_yt, 1.0]])
+    return np.asarray(r * np.outer(sd, sd))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+# Table 1 of [S1]: 95% half-widths of 3% / 2% per m of straight motion and 2% per rad of turn.
+C_MOVE_SIM = _frozen(np.diag([(0.03 / 1.96) ** 2, (0.02 / 1.96) ** 2, 0.0]))
+C_TURN_SIM = _frozen(np.diag([0.0, 0.0, (0.02 / 1.96) ** 2]))
+# Table 3 of [S1], rebuilt from the printed sigmas and correlations (the printed covariances are rounded).
+C_MOVE_REAL = _frozen(covariance_from_sigmas([0.0423, 0.0202, 0.0437], 0.2343, 0.1640, 0.0272))
+C_TURN_REAL = _frozen(covariance_from_sigmas([0.0186, 0.0173, 0.0220], -0.1427, 0.1569, -0.1719))
+_PRESETS = {"table1_sim": (C_MOVE_SIM, C_TURN_SIM), "table3_measured": (C_MOVE_REAL, C_TURN_REAL)}
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    """Motion-error model: ``kind`` of propagation, ``preset`` unit covariances (1 m move, 1 rad turn).
+
+    Segment detection: a step keeps heading within ``heading_tol_rad`` of the segment start (a pure
+    translation) or position within ``position_tol_m`` of it (a pure rotation); anything else is mixed.
+    """
+
+    kind: MotionKind = "segment"
+    preset: MotionPreset = "table1_sim"
+    heading_tol_rad: float = 1e-4
+    position_tol_m: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("segment", "random_walk"):
+            msg = f"MotionModel.kind must be 'segment' or 'random_walk', got {self.kind!r}"
+            raise BadRequestError(msg)
+        if self.preset not in _PRESETS:
+            msg = f"MotionModel.preset must be one of {sorted(_PRESETS)}, got {self.preset!r}"
+            raise BadRequestError(msg)
+        if not (self.heading_tol_rad > 0.0 and self.position_tol_m > 0.0):
+            msg = "MotionModel tolerances must be > 0"
+            raise BadRequestError(msg)
+
+    @property
+    def c_move(self) -> np.ndarray:
+        return _PRESETS[self.preset][0]
+
+    @property
+    def c_turn(self) -> np.ndarray:
+        return _PRESETS[self.preset][1]
+
+
+def _path_length(step: np.ndarray) -> float:
+    """Arc length of a step, taken as a circular arc (a differential drive between two scans)."""
+    half = 0.5 * abs(step[2])
+    chord = math.hypot(step[0], step[1])
+    return chord if half < 1e-9 else chord * half / math.sin(half)
+
+
+def _in_travel_frame(c_m: np.ndarray, backward: bool) -> np.ndarray:
+    """C_M is stated for forward travel (x = direction of motion); a backward move turns it by pi."""
+    if not backward:
+        return c_m
+    f = np.diag([-1.0, -1.0, 1.0])
+    return np.asarray(f @ c_m @ f)
+
+
+class PoseTracker:
+    """Pose and covariance from absolute odometry poses, one ``update`` per scan (1.3-1.4).
+
+    The first odometry pose anchors the chain at ``initial_pose`` (default: that odometry pose) with
+    ``initial_cov`` (default 0). Increments are u = ((-)o_prev) (+) o_t, so odometry frame offsets do not
+    matter. Not thread safe.
+    """
+
+    def __init__(
+        self, model: MotionModel, initial_pose: ArrayLike | None = None, initial_cov: ArrayLike | None = None
+    ) -> None:
+        self.model = model
+        self._x = None if initial_pose is None else _pose(initial_pose, "initial_pose").copy()
+        self._c = np.zeros((3, 3)) if initial_cov is None else _cov(initial_cov, "initial_cov").copy()
+        self._o_prev: np.ndarray | None = None
+        self._start_segment(None)
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(3,) current pose estimate (zeros before the first update without an initial pose)."""
+        return np.zeros(3) if self._x is None else self._x.copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self._c.copy()
+
+    def _start_segment(self, odom: np.ndarray | None) -> None:
+        self._o0 = odom
+        self._x0 = None if self._x is None else self._x.copy()
+        self._c0 = self._c.copy()
+        self._kind: str | None = None
+        self._dir = np.zeros(2)
+        self._dist = 0.0
+        self._turn = 0.0
+
+    def set_external(self, pose: ArrayLike, cov: ArrayLike, odom_pose: ArrayLike | None = None) -> None:
+        """Take a pose and covariance reported by the robot as given; odometry continues from there.
+
+        ``odom_pose`` is the odometry pose at the moment of the report (default: the last one seen).
+        """
+        self._x = _pose(pose).copy()
+        c = _cov(cov)
+        self._c = 0.5 * (c + c.T)
+        if odom_pose is not None:
+            self._o_prev = _pose(odom_pose, "odom_pose").copy()
+        self._start_segment(self._o_prev)
+
+    def update(self, odom_pose: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Consume the next absolute odometry pose; return copies of (pose (3,), covariance (3, 3))."""
+        o = _pose(odom_pose, "odom_pose")
+        if self._o_prev is None:
+            self._o_prev = o.copy()
+            if self._x is None:
+                self._x = o.copy()
+            self._start_segment(self._o_prev)
+            return self.pose, self.covariance
+        step = compound(inverse(self._o_prev)[0], o)
+        if self.model.kind == "random_walk":
+            self._random_walk(step)
+        else:
+            self._segment(step, o)
+        self._o_prev = o.copy()
+        return self.pose, self.covariance
+
+    def _random_walk(self, step: np.ndarray) -> None:
+        m = self.model
+        ds, dth = _path_length(step), abs(step[2])
+        c_u = ds * _in_travel_frame(m.c_move, step[0] < 0.0) + dth * m.c_turn
+        assert self._x is not None
+        j1, j2 = compound_jacobians(self._x, step)
+        self._x = compound(self._x, step)
+        self._c = propagate(self._c, j1, c_u, j2)
+
+    def _step_kind(self, step: np.ndarray) -> str | None:
+        m = self.model
+        moved = math.hypot(step[0], step[1]) > m.position_tol_m
+        turned = abs(step[2]) > m.heading_tol_rad
+        if moved and turned:
+            return "arc"
+        return "move" if moved else ("turn" if turned else None)
+
+    def _continues(self, kind: str | None, step: np.ndarray, rel: np.ndarray) -> bool:
+        """Whether a step extends the open segment (a stationary step extends any segment)."""
+        m = self.model
+        if self._kind is None or kind is None:
+            return True
+        if self._kind == "move":
+            # Straight on in the same direction, heading still that of the segment start.
+            return (kind == "move" and abs(rel[2]) <= m.heading_tol_rad
+                    and float(np.dot(step[:2], self._dir)) > 0.0)  # fmt: skip
+        if self._kind == "turn":
+            return kind == "turn" and math.hypot(rel[0], rel[1]) <= m.position_tol_m and step[2] * self._turn > 0
+        return kind == "arc"
+
+    def _segment(self, step: np.ndarray, o: np.ndarray) -> None:
+        assert self._o0 is not None and self._o_prev is not None
+        kind = self._step_kind(step)
+        rel = compound(inverse(self._o0)[0], o)
+        if not self._continues(kind, step, rel):
+            # Close the segment at the previous scan: its (x, C) already is the chain end.
+            self._start_segment(self._o_prev)
+            rel = step
+        if self._kind is None and kind is not None:
+            self._kind = kind
+            self._dir = step[:2] / max(math.hypot(step[0], step[1]), 1e-300)
+        self._dist += _path_length(step)
+        self._turn += step[2]
+        m = self.model
+        c_u = np.zeros((3, 3))
+        if self._kind in ("move", "arc"):
+            c_u = c_u + self._dist**2 * _in_travel_frame(m.c_move, rel[0] < 0.0)
+        if self._kind in ("turn", "arc"):
+            c_u = c_u + self._turn**2 * m.c_turn
+        assert self._x0 is not None
+        j1, j2 = compound_jacobians(self._x0, rel)
+        self._x = compound(self._x0, rel)
+        self._c = propagate(self._c0, j1, c_u, j2)
+
+
+def sensor_covariance(robot_pose: ArrayLike, c_robot: ArrayLike, mount: ArrayLike) -> np.ndarray:
+    """C_s = J1 C_r J1^T of x_s = x_r (+) m (1.5; the mount is exact): includes the heading lever arm."""
+    j1, _ = compound_jacobians(robot_pose, mount)
+    return propagate(_cov(c_robot, "c_robot"), j1, np.zeros((3, 3)), np.zeros((3, 3)))
+
+
+def ellipse90(c2: ArrayLike) -> tuple[float, float, float]:
+    """(semi_major_m, semi_minor_m, angle_rad of the major axis) of the 90% region of a 2x2 covariance."""
+    c = np.asarray(c2, dtype=np.float64)
+    if c.shape != (2, 2) or not np.isfinite(c).all():
+        msg = f"ellipse90 needs a finite (2, 2) covariance, got shape {c.shape}"
+        raise BadRequestError(msg)
+    a, b, d = c[0, 0], 0.5 * (c[0, 1] + c[1, 0]), c[1, 1]
+    mid, rad = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
+    l1, l2 = max(mid + rad, 0.0), max(mid - rad, 0.0)
+    return math.sqrt(K2_90 * l1), math.sqrt(K2_90 * l2), 0.5 * math.atan2(2.0 * b, a - d)

@@ -1,0 +1,165 @@
+"""Public entry point of the position-uncertainty update (ALGORITHMS.md 3): validate, plan tiles, run
+mapper.kernels_uncertain. Window planning and input checks are those of mapper.update."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from services.errors import BadRequestError
+from services.mapper import kernels, kernels_uncertain as ku
+from services.mapper.pose import K2_90
+from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams, packed_params
+from services.mapper.tiles import TileMap
+from services.mapper.update import _CHECKS, MAX_REACH_CELLS, _echo_u8, _float_array, _groups, _window
+
+UncertainModel = Literal["uncertainty", "case4"]
+Ordering = Literal["hard", "soft", "soft_pblk"]
+
+_ORDERINGS = {"hard": ku.ORDER_HARD, "soft": ku.ORDER_SOFT, "soft_pblk": ku.ORDER_SOFT_PBLK}
+# 3.7.1: P_ord is fractional only within 1.5 cell diagonals; 3.3 item 3: the probit Pblk within 1 m.
+BAND_DIAGONALS = 1.5
+PBLK_NEAR_M = 1.0
+
+
+def _covariances(sensor_covs: ArrayLike, n: int) -> np.ndarray:
+    """(n, 3, 3) finite, symmetric, positive semi-definite covariances (symmetrised)."""
+    try:
+        covs = np.asarray(sensor_covs, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        msg = f"sensor_covs must be numeric: {exc}"
+        raise BadRequestError(msg) from exc
+    if covs.shape != (n, 3, 3):
+        msg = f"sensor_covs must have shape ({n}, 3, 3), got {covs.shape}"
+        raise BadRequestError(msg)
+    if not np.isfinite(covs).all():
+        msg = "sensor_covs must be finite"
+        raise BadRequestError(msg)
+    scale = np.abs(covs).max(axis=(1, 2), initial=0.0)
+    if (np.abs(covs - covs.transpose(0, 2, 1)).max(axis=(1, 2), initial=0.0) > 1e-9 * scale + 1e-300).any():
+        msg = "sensor_covs must be symmetric"
+        raise BadRequestError(msg)
+    covs = 0.5 * (covs + covs.transpose(0, 2, 1))
+    if n and (np.linalg.eigvalsh(covs).min(axis=1) < -1e-9 * scale).any():
+        msg = "sensor_covs must be positive semi-definite"
+        raise BadRequestError(msg)
+    return covs
+
+
+def _lambda_max(sxx: np.ndarray, sxy: np.ndarray, syy: np.ndarray) -> np.ndarray:
+    return np.asarray(0.5 * (sxx + syy) + np.hypot(0.5 * (sxx - syy), sxy))
+
+
+def uncertainty_terms(model: UncertainModel, covs: np.ndarray, kappa: float) -> np.ndarray:
+    """(n, N_UNC) per-reading terms of the kernel (layout: kernels_uncertain.U_*).
+
+    uncertainty: S = kappa^2 Sigma_xy, s_tt = kappa^2 Sigma_tt (3.4). case4: S = 0, s_tt = 0 and the
+    range variance widened by a_maj^2 = K2_90 lambda_max(Sigma_xy), the 90% semi-major axis (3.8).
+    """
+    n = covs.shape[0]
+    unc = np.zeros((n, ku.N_UNC))
+    pxx, pxy, pyy = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
+    unc[:, ku.U_PXX], unc[:, ku.U_PXY], unc[:, ku.U_PYY] = pxx, pxy, pyy
+    if model == "case4":
+        unc[:, ku.U_V0] = K2_90 * np.maximum(_lambda_max(pxx, pxy, pyy), 0.0)
+    else:
+        k2 = kappa * kappa
+        unc[:, ku.U_SXX], unc[:, ku.U_SXY], unc[:, ku.U_SYY] = k2 * pxx, k2 * pxy, k2 * pyy
+        unc[:, ku.U_STT] = k2 * np.maximum(covs[:, 2, 2], 0.0)
+        unc[:, ku.U_LAM] = np.maximum(_lambda_max(k2 * pxx, k2 * pxy, k2 * pyy), 0.0)
+    return unc
+
+
+def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integrate_readings)
+    tilemap: TileMap,
+    model: UncertainModel,
+    sensor_poses: ArrayLike,
+    sensor_covs: ArrayLike,
+    ranges_m: ArrayLike,
+    echo: ArrayLike,
+    beam_width_rad: ArrayLike,
+    min_range_m: ArrayLike,
+    max_range_m: ArrayLike,
+    params: SonarModelParams,
+    *,
+    ordering: Ordering = "hard",
+    k_ord: float = 5.091,
+    kappa: float = 2.146,
+) -> int:
+    """Integrate n readings with uncertain sensor poses, in order, into ``tilemap``; return cell updates.
+
+    As ``update.integrate_readings`` plus sensor_covs (n, 3, 3) float64, the covariance of each sensor
+    pose [x_m, y_m, yaw_rad] (ALGORITHMS.md 1.5). model "uncertainty": the expanded footprint (option B
+    of 3.4, scale ``kappa``) and Eq. 20 with the cell order ``ordering`` (hard: exact O(N log N), soft:
+    P_ord with K = ``k_ord``, soft_pblk: the probit Pblk within 1 m of the sensor); "case4": the
+    conventional halting model with the occupied region widened by the 90% semi-major axis (3.8), hard
+    order only. With zero covariances both reproduce the conventional halting model. Raises
+    BadRequestError on bad input, before anything is written. The caller holds the map's lock.
+    """
+    if model not in ("uncertainty", "case4"):
+        msg = f"model must be 'uncertainty' or 'case4', got {model!r}"
+        raise BadRequestError(msg)
+    if ordering not in _ORDERINGS:
+        msg = f"ordering must be 'hard', 'soft' or 'soft_pblk', got {ordering!r}"
+        raise BadRequestError(msg)
+    if model == "case4" and ordering != "hard":
+        msg = "case4 is the conventional model: it has the hard cell order only"
+        raise BadRequestError(msg)
+    if not isinstance(params, SonarModelParams):
+        msg = f"params must be SonarModelParams, got {type(params).__name__}"
+        raise BadRequestError(msg)
+    for name, value in (("k_ord", k_ord), ("kappa", kappa)):
+        if not (isinstance(value, (int, float)) and 0.0 < value < 1e3):
+            msg = f"{name} must be a number in (0, 1000), got {value!r}"
+            raise BadRequestError(msg)
+    try:
+        poses = np.ascontiguousarray(np.asarray(sensor_poses, dtype=np.float64))
+    except (TypeError, ValueError) as exc:
+        msg = f"sensor_poses must be numeric: {exc}"
+        raise BadRequestError(msg) from exc
+    if poses.ndim != 2 or poses.shape[1] != 3:
+        msg = f"sensor_poses must have shape (n, 3) [x_m, y_m, yaw_rad], got {poses.shape}"
+        raise BadRequestError(msg)
+    n = poses.shape[0]
+    covs = _covariances(sensor_covs, n)
+    echo_u8 = _echo_u8(echo, n)
+    raw_ranges = _float_array("ranges_m", ranges_m, n)
+    beam = _float_array("beam_width_rad", beam_width_rad, n)
+    rmin = _float_array("min_range_m", min_range_m, n)
+    rmax = _float_array("max_range_m", max_range_m, n)
+    res = tilemap.resolution_m
+    ranges = np.empty(n)
+    failed = kernels._check_readings(poses, raw_ranges, echo_u8, beam, rmin, rmax, MAX_BEAM_WIDTH_RAD,
+                                     MAX_REACH_CELLS * res, ranges)  # fmt: skip
+    if failed:
+        raise BadRequestError(_CHECKS[failed])
+    if n == 0:
+        return 0
+    unc = uncertainty_terms(model, covs, float(kappa))
+    sig_r = np.hypot(params.sigma_r_rel * ranges + params.sigma_r_abs_m, res / np.sqrt(12.0))
+    reach = ranges + params.window_sigmas * np.sqrt(sig_r**2 + unc[:, ku.U_V0] + unc[:, ku.U_LAM])
+    if (reach[(echo_u8 != 0) & (ranges < rmax)] > MAX_REACH_CELLS * res).any():
+        msg = f"sensor_covs too large: an expanded footprint reaches more than {MAX_REACH_CELLS} cells"
+        raise BadRequestError(msg)
+    packed = packed_params(params)
+    opts = np.zeros(ku.N_OPTS)
+    opts[ku.O_ORDER], opts[ku.O_K] = _ORDERINGS[ordering], float(k_ord)
+    opts[ku.O_BAND], opts[ku.O_NEAR] = BAND_DIAGONALS, PBLK_NEAR_M
+    boxes = ku._footprint_bboxes_unc(res, poses, ranges, echo_u8, beam, rmax, unc, packed)
+    tc = tilemap.tile_cells
+    total = 0
+    for lo, hi in _groups(boxes, tc):
+        ix0, iy0, ix1, iy1, live = kernels._union_box(boxes, lo, hi)
+        if live == 0:
+            continue
+        pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, (ix0, iy0, ix1, iy1))
+        total += int(
+            ku._update_uncertain(
+                pool, lut, tx0, ty0, tc, res, poses[lo:hi], ranges[lo:hi], echo_u8[lo:hi], beam[lo:hi],
+                rmin[lo:hi], rmax[lo:hi], unc[lo:hi], packed, opts,
+            )  # fmt: skip
+        )
+        tilemap.mark_touched(ix0, iy0, ix1, iy1)
+    return total
