@@ -154,7 +154,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rates", default="1000,2000,3000,4000")
     parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--model", default="halting", choices=["halting", "simplified"])
+    parser.add_argument("--model", default="halting", choices=["halting", "simplified", "uncertainty", "case4"])
     parser.add_argument("--no-rate-limit", action="store_true", help="integrate every reading (worst case)")
     parser.add_argument("--publisher", help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, help=argparse.SUPPRESS)
@@ -167,8 +167,14 @@ def main() -> None:
     from services.mapper.tiles import TileMap
     from services.mapper.update import integrate_readings
 
-    integrate_readings(TileMap(0.05), args.model, np.zeros((1, 3)), np.array([2.0]), np.array([True]),
-                       0.5, 0.15, 5.0, SonarModelParams())
+    from services.mapper.update_uncertain import integrate_readings_uncertain
+
+    if args.model in ("uncertainty", "case4"):
+        integrate_readings_uncertain(TileMap(0.05), args.model, np.zeros((1, 3)), np.eye(3)[None] * 1e-4,
+                                     np.array([2.0]), np.array([True]), 0.5, 0.15, 5.0, SonarModelParams())
+    else:
+        integrate_readings(TileMap(0.05), args.model, np.zeros((1, 3)), np.array([2.0]), np.array([True]),
+                           0.5, 0.15, 5.0, SonarModelParams())
     print(f"model={args.model} rate_limit={'off' if args.no_rate_limit else 'on (1 cell / 5 deg)'}"
           f" robots at {ROBOT_HZ:.0f} Hz x 16 sonars, {args.seconds:.0f} s per rate, cores={os.cpu_count()}")
     header = f"{'offered':>8} {'robots':>6} {'sent':>7} {'integr.':>7} {'lost':>5} {'sustained':>9} " \
