@@ -14,6 +14,7 @@ from dataclasses import replace
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request
+from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from schemas.api import MapList, MapSummary, Problem
@@ -106,7 +107,7 @@ _ENCODERS: dict[str, tuple[Callable[[Region], bytes], str, str | None]] = {
 }
 
 
-def _serve(
+async def _serve(
     request: Request,
     *,
     backend: MapBackend,
@@ -115,6 +116,11 @@ def _serve(
     fmt: str,
     bbox: Bbox | None,
 ) -> Response:
+    """Answer from the cache on the event loop; only a miss goes to the threadpool to render.
+
+    The backend's summary and region_version are lock-protected reads of a few fields, cheap enough
+    for the loop; reading and encoding a region is not.
+    """
     summary = backend.map_summary(map_id)
     if bbox is not None:
         _check_region_size(bbox, summary.resolution_m)
@@ -131,7 +137,9 @@ def _serve(
             headers = (*headers, ("Content-Disposition", disposition))
         return Rendered(encode(region), media_type, region.version, headers)
 
-    rendered = cache.get_or_render(key, produce)
+    rendered = cache.get(key)
+    if rendered is None:
+        rendered = await run_in_threadpool(cache.get_or_render, key, produce)
     etag = etag_of(replace(key, version=rendered.version))
     return _conditional(request, rendered.body, rendered.media_type, etag, dict(rendered.headers))
 
@@ -163,7 +171,7 @@ def get_map(request: Request, map_id: MapIdPath, backend: BackendDep) -> Respons
         **_PROBLEMS,
     },
 )
-def get_grid(
+async def get_grid(
     *,
     request: Request,
     map_id: MapIdPath,
@@ -182,7 +190,7 @@ def get_grid(
     - **occupancy_grid**: JSON shaped like ROS nav_msgs/OccupancyGrid; data row-major from the
       origin cell, -1 unknown, else round(100 p). The stamp is 0 (ROS: "latest").
     """
-    return _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=fmt, bbox=bbox)
+    return await _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=fmt, bbox=bbox)
 
 
 @router.get(
@@ -198,7 +206,7 @@ def get_grid(
         **_PROBLEMS,
     },
 )
-def export_nav2(
+async def export_nav2(
     *,
     request: Request,
     map_id: MapIdPath,
@@ -210,4 +218,4 @@ def export_nav2(
     """Trinary map for nav2_map_server: map.pgm (P5, +y up, occupied 0, free 254, unknown 205) and
     map.yaml (mode trinary, occupied_thresh 0.65, free_thresh 0.196, origin at the lower-left pixel).
     """
-    return _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=f"nav2-{part}", bbox=bbox)
+    return await _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=f"nav2-{part}", bbox=bbox)

@@ -98,25 +98,36 @@ class MapState:
         self.readings_integrated = 0
         # Map version at which each tile was last (possibly) changed; region versions derive from it.
         self.tile_versions: dict[tuple[int, int], int] = {}
+        self.publish()
+
+    def publish(self) -> None:
+        """Snapshot what readers need without the lock (caller holds it): summary, tile versions.
+
+        Readers on the api's event loop must never wait for the mapper's kernel (which runs under
+        the lock); they read this snapshot, replaced as a whole after every batch.
+        """
+        res = self.tiles.resolution_m
+        cb = self.tiles.touched_cell_bounds()
+        bounds = (
+            Bounds(x_min_m=cb[0] * res, y_min_m=cb[1] * res, x_max_m=(cb[2] + 1) * res, y_max_m=(cb[3] + 1) * res)
+            if cb is not None else Bounds(x_min_m=0.0, y_min_m=0.0, x_max_m=0.0, y_max_m=0.0)
+        )
+        summary = MapSummary(
+            map_id=self.map_id, resolution_m=res, tile_cells=self.tiles.tile_cells, model=self.model,
+            version=self.version, bounds=bounds, tiles=self.tiles.n_tiles, robots=sorted(self.robots),
+            scans_integrated=self.scans_integrated, readings_integrated=self.readings_integrated,
+        )
+        self._published = (summary, dict(self.tile_versions), cb)
 
     def summary(self) -> MapSummary:
-        with self.lock:
-            res = self.tiles.resolution_m
-            cb = self.tiles.touched_cell_bounds()
-            bounds = (
-                Bounds(x_min_m=cb[0] * res, y_min_m=cb[1] * res, x_max_m=(cb[2] + 1) * res, y_max_m=(cb[3] + 1) * res)
-                if cb is not None else Bounds(x_min_m=0.0, y_min_m=0.0, x_max_m=0.0, y_max_m=0.0)
-            )
-            return MapSummary(
-                map_id=self.map_id, resolution_m=res, tile_cells=self.tiles.tile_cells, model=self.model,
-                version=self.version, bounds=bounds, tiles=self.tiles.n_tiles, robots=sorted(self.robots),
-                scans_integrated=self.scans_integrated, readings_integrated=self.readings_integrated,
-            )
+        return self._published[0]
 
-    def _cell_range(self, bbox_m: tuple[float, float, float, float] | None) -> tuple[int, int, int, int] | None:
+    def _cell_range(
+        self, bbox_m: tuple[float, float, float, float] | None, touched: tuple[int, int, int, int] | None
+    ) -> tuple[int, int, int, int] | None:
         """Inclusive cell range of bbox (None: the touched bounds; None result: the map is empty)."""
         if bbox_m is None:
-            return self.tiles.touched_cell_bounds()
+            return touched
         x0, y0, x1, y1 = bbox_m
         if not all(math.isfinite(v) for v in bbox_m) or x1 <= x0 or y1 <= y0:
             msg = "bbox must be finite with x_max > x_min and y_max > y_min"
@@ -124,20 +135,20 @@ class MapState:
         res = self.tiles.resolution_m
         return math.floor(x0 / res), math.floor(y0 / res), math.ceil(x1 / res) - 1, math.ceil(y1 / res) - 1
 
-    def _version_of(self, cells: tuple[int, int, int, int] | None) -> int:
+    def _version_of(self, cells: tuple[int, int, int, int] | None, versions: dict[tuple[int, int], int]) -> int:
         if cells is None:
             return 0
         t = self.tiles.tile_cells
         tx0, ty0, tx1, ty1 = cells[0] // t, cells[1] // t, cells[2] // t, cells[3] // t
-        if (tx1 - tx0 + 1) * (ty1 - ty0 + 1) > len(self.tile_versions):
-            return max((v for (tx, ty), v in self.tile_versions.items()
-                        if tx0 <= tx <= tx1 and ty0 <= ty <= ty1), default=0)
-        return max((self.tile_versions.get((tx, ty), 0) for tx in range(tx0, tx1 + 1)
-                    for ty in range(ty0, ty1 + 1)), default=0)
+        if (tx1 - tx0 + 1) * (ty1 - ty0 + 1) > len(versions):
+            return max((v for (tx, ty), v in versions.items() if tx0 <= tx <= tx1 and ty0 <= ty <= ty1),
+                       default=0)
+        return max((versions.get((tx, ty), 0) for tx in range(tx0, tx1 + 1) for ty in range(ty0, ty1 + 1)),
+                   default=0)
 
     def region_version(self, bbox_m: tuple[float, float, float, float] | None) -> int:
-        with self.lock:
-            return self._version_of(self._cell_range(bbox_m))
+        _, versions, touched = self._published
+        return self._version_of(self._cell_range(bbox_m, touched), versions)
 
     def read_region(self, bbox_m: tuple[float, float, float, float] | None, max_cells: int) -> tuple[
         np.ndarray, float, float, int
@@ -145,7 +156,7 @@ class MapState:
         """(log_odds (h, w) float32 copy, origin_x_m, origin_y_m, region version) of the cells meeting bbox."""
         res = self.tiles.resolution_m
         with self.lock:
-            cells = self._cell_range(bbox_m)
+            cells = self._cell_range(bbox_m, self.tiles.touched_cell_bounds())
             if cells is None:
                 return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
             ix0, iy0, ix1, iy1 = cells
@@ -154,7 +165,7 @@ class MapState:
                 msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
                 raise RegionTooLargeError(msg)
             data = self.tiles.read_cells(ix0, iy0, width, height)
-            return data, ix0 * res, iy0 * res, self._version_of(cells)
+            return data, ix0 * res, iy0 * res, self._version_of(cells, self.tile_versions)
 
     def mark_changed(self, x0_m: float, y0_m: float, x1_m: float, y1_m: float) -> None:
         """Give every tile meeting the box the current map version (caller holds the lock)."""
@@ -375,6 +386,7 @@ class MapperService:
                                        float(p[0][:, 0].max()) + reach, float(p[0][:, 1].max()) + reach)
             state.scans_integrated += len(group)
             state.robots.update(obs.robot_id for obs in group)
+            state.publish()
 
 
 __all__ = ["TILE_CELLS", "MapState", "MapperService", "MapperSettings"]
