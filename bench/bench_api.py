@@ -15,6 +15,7 @@ import argparse
 import http.client
 import json
 import multiprocessing as mp
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -82,11 +83,43 @@ def load(host: str, port: int, paths: list[str], seconds: float, clients: int = 
             "p99": float(np.percentile(a, 99)), "errors": errors}
 
 
+_WRK_LUA = """
+paths = {}
+for line in io.lines("%s") do paths[#paths + 1] = line end
+counter = 0
+request = function()
+  counter = counter + 1
+  return wrk.format("GET", paths[(counter %% #paths) + 1])
+end
+done = function(summary, latency, requests)
+  io.write(string.format("WRK %%d %%f %%f %%f %%d\\n", summary.requests, latency:percentile(50) / 1000,
+    latency:percentile(99) / 1000, summary.duration / 1e6, summary.errors.status + summary.errors.connect))
+end
+"""
+
+
+def load_wrk(host: str, port: int, paths: list[str], seconds: float, clients: int = 16) -> dict[str, float]:
+    """The same load from wrk (C, 2 threads): far less client overhead than Python on 2 cores."""
+    with tempfile.TemporaryDirectory() as tmp:
+        plist = Path(tmp) / "paths.txt"
+        plist.write_text("\n".join(paths) + "\n")
+        script = Path(tmp) / "paths.lua"
+        script.write_text(_WRK_LUA % plist)
+        out = subprocess.run(["wrk", "-t2", f"-c{clients}", f"-d{seconds:.0f}s", "-s", str(script),
+                              f"http://{host}:{port}/"], capture_output=True, text=True, check=True,
+                             timeout=seconds + 60).stdout
+    n, p50, p99, dur, errors = next(line for line in out.splitlines() if line.startswith("WRK")).split()[1:]
+    return {"n": int(n), "rps": int(n) / float(dur), "p50": float(p50), "p99": float(p99), "errors": int(errors)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--robots", type=int, default=10)
+    parser.add_argument("--client", choices=["auto", "wrk", "python"], default="auto",
+                        help="load generator: wrk if installed (apt-get install wrk), else Python threads")
     args = parser.parse_args()
+    use_wrk = args.client == "wrk" or (args.client == "auto" and shutil.which("wrk") is not None)
     with tempfile.TemporaryDirectory() as tmp:
         srv = ServeProcess(Path(tmp) / "data").start()
         fleet = subprocess.Popen([sys.executable, "-m", "services.cli", "sim", "--connect", srv.zenoh_endpoint,
@@ -115,14 +148,15 @@ def main() -> None:
             uncached_big = [f"/v1/maps/default/grid?format=png&bbox={bbox(cx - big / 2 + k * res, cy - big / 2, big)}"
                             for k in range(4000)]
             print(f"fleet of {args.robots} robots mapping the office world; map {m['map_id']} at {res} m,"
-                  f" version {m['version']}; 16 clients for {args.seconds:.0f} s each")
+                  f" version {m['version']}; 16 clients ({'wrk' if use_wrk else 'python'}) for"
+                  f" {args.seconds:.0f} s each")
             print(f"{'request':<42} {'req/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'errors':>6}")
             results = {}
             for name, paths in [("256x256 PNG, cached by version", cached_tiles),
                                 ("256x256 PNG, re-encoded (baseline)", uncached_tiles),
                                 ("1000x1000 PNG, cached by version", cached_big),
                                 ("1000x1000 PNG, re-encoded (baseline)", uncached_big)]:
-                r = load(host, int(port), paths, args.seconds)
+                r = (load_wrk if use_wrk else load)(host, int(port), paths, args.seconds)
                 results[name] = r
                 print(f"{name:<42} {r['rps']:8.0f} {r['p50']:8.2f} {r['p99']:8.2f} {r['errors']:6d}", flush=True)
             m2 = srv.get_json("/v1/maps/default")
