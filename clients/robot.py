@@ -84,7 +84,8 @@ class RobotClient:
         # A put made before zenoh has a route to the server's subscriber is dropped: wait (bounded) for
         # one, and let the pump re-send the config until the first ack shows the server knows us.
         deadline = time.monotonic() + connect_timeout_s
-        while not self._config_pub.matching_status.matching and time.monotonic() < deadline:
+        # (zenoh's stub types matching_status as bool; at run time it is a MatchingStatus)
+        while not self._config_pub.matching_status.matching and time.monotonic() < deadline:  # type: ignore[attr-defined]
             time.sleep(0.02)
         self._acked_once = threading.Event()
         self._pump = threading.Thread(target=self._run_pump, name=f"robot-{self.robot_id}", daemon=True)
@@ -144,10 +145,10 @@ class RobotClient:
         self._stop.set()
         self._pump.join(timeout=5.0)
         for sub in self._subs:
-            sub.undeclare()
-        self._token.undeclare()
-        self._scan_pub.undeclare()
-        self._config_pub.undeclare()
+            sub.undeclare()  # type: ignore[no-untyped-call]
+        self._token.undeclare()  # type: ignore[no-untyped-call]
+        self._scan_pub.undeclare()  # type: ignore[no-untyped-call]
+        self._config_pub.undeclare()  # type: ignore[no-untyped-call]
 
     # ------------------------------------------------------------------ zenoh callbacks (no zenoh calls)
 
@@ -161,8 +162,7 @@ class RobotClient:
             return
         self._acked_once.set()
         with self._changed:
-            if ack.acked_seq > self.acked_seq:
-                self.acked_seq = ack.acked_seq
+            self.acked_seq = max(self.acked_seq, ack.acked_seq)
             while self._outbox:
                 seq = next(iter(self._outbox))
                 if seq > self.acked_seq:

@@ -54,4 +54,4 @@ class KeySpace:
         robot_id, kind = parts
         if kind not in ROBOT_KEY_KINDS or not is_valid_id(robot_id):
             return None
-        return robot_id, kind  # type: ignore[return-value]
+        return robot_id, kind

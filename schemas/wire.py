@@ -126,7 +126,9 @@ class Scan(WireModel):
         list[Annotated[float, Field(ge=0.0, le=MAX_RANGE_M)] | None],
         Field(min_length=1, max_length=MAX_SENSORS),
     ]
-    pose_covariance: Annotated[list[Annotated[float, Field(ge=-1e6, le=1e6)]], Field(min_length=9, max_length=9)] | None = None
+    pose_covariance: (
+        Annotated[list[Annotated[float, Field(ge=-1e6, le=1e6)]], Field(min_length=9, max_length=9)] | None
+    ) = None
 
     model_config = ConfigDict(
         extra="forbid", frozen=True, strict=True, allow_inf_nan=False, populate_by_name=True
@@ -137,7 +139,7 @@ class Scan(WireModel):
         c = self.pose_covariance
         if c is None:
             return self
-        tol = 1e-9 * max(1.0, max(abs(v) for v in c))
+        tol = 1e-9 * max(1.0, *(abs(v) for v in c))
         if any(abs(c[3 * i + j] - c[3 * j + i]) > tol for i in range(3) for j in range(i)):
             msg = "pose_covariance must be symmetric"
             raise ValueError(msg)

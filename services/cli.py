@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -190,10 +191,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
                                 seed=args.seed, duration_s=args.duration, preset=args.preset,
                                 key_prefix=args.key_prefix, robot_prefix=args.robot_prefix,
                                 speedup=args.speedup))
-    try:
+    with contextlib.suppress(KeyboardInterrupt):
         fleet.run()
-    except KeyboardInterrupt:
-        pass
     unacked = sum(c.unacked for c in fleet.clients)
     refused = sum(len(c.rejects) for c in fleet.clients)
     print(f"sonarmap sim: sent {fleet.sent} scans, {unacked} unacked, {refused} refused", flush=True)

@@ -99,4 +99,4 @@ class EmbeddedServer:
         self.mapper.stop()
         self.journal.close()
         if self.session is not None:
-            self.session.close()
+            self.session.close()  # type: ignore[no-untyped-call]

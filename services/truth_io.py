@@ -56,7 +56,8 @@ def decode_npy(data: bytes) -> np.ndarray:
         if not np.isin(arr, (-1, 0, 1)).all():
             msg = "integer ground truth must hold only 1 (occupied), 0 (free), -1 (excluded)"
             raise _fail(msg)
-        return arr.astype(np.int8)
+        codes: np.ndarray = arr.astype(np.int8)
+        return codes
     if arr.dtype.kind == "f":
         if not np.isfinite(arr).all() or arr.min() < 0.0 or arr.max() > 1.0:
             msg = "probability ground truth must be finite and within [0, 1]"

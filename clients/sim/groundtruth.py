@@ -94,10 +94,10 @@ class GroundTruth:
         """Write ``<stem>.pgm`` (binary P5) and ``<stem>.yaml`` for Nav2's map_server (trinary)."""
         pgm = Path(path).with_suffix(".pgm")
         yml = pgm.with_suffix(".yaml")
-        img = np.full(self.grid.shape, PGM_EXCLUDED, dtype=np.uint8)
+        img: np.ndarray = np.full(self.grid.shape, PGM_EXCLUDED, dtype=np.uint8)
         img[self.grid == FREE] = PGM_FREE
         img[self.grid == OCCUPIED] = PGM_OCCUPIED
-        rows, cols = img.shape
+        rows, cols = int(img.shape[0]), int(img.shape[1])
         pgm.write_bytes(f"P5\n{cols} {rows}\n255\n".encode("ascii") + img[::-1].tobytes())
         yml.write_text(
             f"image: {pgm.name}\n"

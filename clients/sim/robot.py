@@ -136,7 +136,8 @@ class SimRobot:
     # -- state -----------------------------------------------------------------------------------
     def config(self) -> RobotConfig:
         return RobotConfig(
-            robot_id=self.robot_id, map_id=self.map_id, preset=self.preset, sensors=self.sensors
+            robot_id=self.robot_id, map_id=self.map_id, preset=self.preset,  # type: ignore[arg-type]
+            sensors=self.sensors,
         )
 
     @property

@@ -24,6 +24,7 @@ router = APIRouter(prefix="/v1/maps", tags=["quality"])
     responses={404: {"model": Problem}, 413: {"model": Problem}, 422: {"model": Problem}},
 )
 def post_quality(
+    *,
     map_id: MapIdPath,
     backend: BackendDep,
     resolution_m: Annotated[float, Query(gt=0.0, le=10.0, allow_inf_nan=False, description="truth cell size")],

@@ -163,12 +163,12 @@ class IngestService:
             self._sink(released)
 
     def _acks(self, outcomes: list[Outcome]) -> list[tuple[str, Ack]]:
-        wanted = {(o.robot_id, o.ack_epoch) for o in outcomes if o.ack_epoch is not None}
+        wanted: set[tuple[str, int]] = {(o.robot_id, o.ack_epoch) for o in outcomes if o.ack_epoch is not None}
         out = []
-        for robot_id, epoch in sorted(wanted):  # type: ignore[type-var]
-            progress = self._state.robots[robot_id].epochs.get(epoch)  # type: ignore[arg-type]
+        for robot_id, epoch in sorted(wanted):
+            progress = self._state.robots[robot_id].epochs.get(epoch)
             if progress is not None:
-                out.append((robot_id, Ack(robot_id=robot_id, epoch=epoch, acked_seq=progress.watermark)))  # type: ignore[arg-type]
+                out.append((robot_id, Ack(robot_id=robot_id, epoch=epoch, acked_seq=progress.watermark)))
         return out
 
     @staticmethod

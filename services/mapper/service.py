@@ -69,7 +69,8 @@ def sensor_covariances(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np
     j[:, 0, 0] = j[:, 1, 1] = j[:, 2, 2] = 1.0
     j[:, 0, 2] = -(sensor_poses[:, 1] - robot_pose[1])
     j[:, 1, 2] = sensor_poses[:, 0] - robot_pose[0]
-    return np.einsum("mij,jk,mlk->mil", j, cov, j)
+    out: np.ndarray = np.einsum("mij,jk,mlk->mil", j, cov, j)
+    return out
 
 
 @dataclass
@@ -291,7 +292,7 @@ class MapperService:
 
     def _table(self, obs: Observation) -> _SensorTable:
         previous = table = self._tables.get(obs.robot_id)
-        if table is None or table.config is not obs.config and table.config != obs.config:
+        if table is None or (table.config is not obs.config and table.config != obs.config):
             sensors = obs.config.sensors
             m = len(sensors)
             table = _SensorTable(
@@ -369,13 +370,14 @@ class MapperService:
             state.version += len(group)
             if parts:
                 cat = [np.concatenate([p[k] for p in parts]) for k in range(len(parts[0]))]
-                if uncertain:
+                model = state.model
+                if model == "uncertainty" or model == "case4":  # noqa: PLR1714 (== narrows the Literal for mypy)
                     integrate_readings_uncertain(
-                        state.tiles, state.model, cat[0], cat[6], cat[1], cat[2].astype(bool), cat[3], cat[4],
+                        state.tiles, model, cat[0], cat[6], cat[1], cat[2].astype(bool), cat[3], cat[4],
                         cat[5], self.settings.params, ordering=self.settings.ordering,
                     )
                 else:
-                    integrate_readings(state.tiles, state.model, cat[0], cat[1], cat[2].astype(bool),
+                    integrate_readings(state.tiles, model, cat[0], cat[1], cat[2].astype(bool),
                                        cat[3], cat[4], cat[5], self.settings.params)
                 state.readings_integrated += len(cat[1])
                 # Every cell a reading touches lies within its max range (plus the range window) of

@@ -296,16 +296,16 @@ def plot_wm_vs_distance(
         cv.polyline([x0, x1], [by, by], BLANK_GREY, 2, dash=(8, 6))
     # Per-seed lines first (pale), then the medians on top.
     for c in sorted(curves):
-        for d, w in curves[c]:
-            cv.polyline(sx(d), sy(w), _pale(CASE_COLOURS.get(c, BLACK)), 1)
+        for dist, wm in curves[c]:
+            cv.polyline(sx(dist), sy(wm), _pale(CASE_COLOURS.get(c, BLACK)), 1)
     for c in sorted(curves):
         seeds = curves[c]
         if not seeds:
             continue
-        n = min(len(d) for d, _ in seeds)
-        d = seeds[0][0][:n]
+        n = min(len(dd) for dd, _ in seeds)
+        dist_med = seeds[0][0][:n]
         med = np.nanmedian(np.stack([w[:n] for _, w in seeds]), axis=0)
-        cv.polyline(sx(d), sy(med), CASE_COLOURS.get(c, BLACK), 3)
+        cv.polyline(sx(dist_med), sy(med), CASE_COLOURS.get(c, BLACK), 3)
     if paper:
         for c in sorted(curves):
             if c in paper:
