@@ -519,7 +519,7 @@ def format_table(summary: Summary) -> str:
 
 def write_plots(summary: Summary, out_dir: str | Path, *, map_seed: int | None = None) -> list[Path]:
     """DIR/min1997_wm_vs_distance_{G}.png and DIR/min1997_maps_{G}.png for every geometry run."""
-    from services.reproduce import plots  # noqa: PLC0415
+    from services.reproduce import plots
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
