@@ -2,29 +2,33 @@
 services.mapper.update_uncertain.
 
 Same contract as services.mapper.kernels (arrays in, tile pool written in place, never raise, readings in
-order) and the same structure as its halting kernel, whose helpers it reuses. Per reading the wrapper
-passes a row of ``unc``: the kappa-scaled position block S and heading variance s_tt of the sensor pose
-(option B of 3.4), an extra range variance v0, lambda_max(S) and the unscaled position covariance (for
-the probit Pblk of 3.3). Case 4 (3.8) is the same kernel with S = 0, s_tt = 0 and v0 = a_maj^2.
+order), reusing its geometry and math helpers. Per reading the wrapper passes a row of ``unc``: the
+kappa-scaled position block S and heading variance s_tt of the sensor pose (option B of 3.4), an extra
+range variance v0, lambda_max(S) and the unscaled position covariance (for the probit Pblk of 3.3).
+Case 4 (3.8) is the same kernel with S = 0, s_tt = 0 and v0 = a_maj^2.
 
-Per cell of the expanded footprint F' (r, phi at the nominal pose):
+Per cell of the expanded footprint F' (r, phi at the nominal pose, u the unit vector sensor -> cell):
     var_r = u^T S u + v0,  tau^2 = s_tt + u_perp^T S u_perp / max(r, 0.3)^2,  sigma_k^2 = sigma_r(R)^2 + var_r
     in F'  <=>  |phi| <= beta/2 + 2 tau,  r >= r_min,  r - R <= W_k = window_sigmas sigma_k
     a_k = a0 sigma_phi / sqrt(sigma_phi^2 + tau^2) exp(-phi^2 / (2 (sigma_phi^2 + tau^2)))
     w_k = N(r - R; 0, sigma_k^2) on |r - R| <= W_k
-F' is scanned row by row over the hull of a few rings [r_j, 2 r_j): on a ring tau <= tau_max(r_j), so the
-ring lies in a wedge of half-angle beta/2 + 2 tau_max(r_j) (bounded analytically as in the conventional
-kernel); the exact per-cell test decides. Cells with r < R - W_max (W_max over every direction) have w = 0
-and precede every w > 0 cell, so lambda = (1 - a_k) / (1 - b) whatever the map holds (2.4, and 3.6 once
-the soft band is added); only the rest is collected, sorted and evaluated:
-- hard order: the S/E/U recursion of 2.4 on (r, |phi|, row-major index) order ("Case 3-hard", 3.9);
+Rows are scanned over the hull of rings [r_j, 1.5 r_j): on a ring tau is bounded by its inner radius and
+the largest u_perp^T S u_perp over the directions the ring can hold, so the ring lies in a wedge bounded
+analytically as in the conventional kernel; the exact per-cell test decides. A cheap vector pass
+classifies the cells, a scalar pass compacts F', and the transcendental terms run on the compacted
+arrays only. Cells nearer than R - W (W bounded over the directions that can hold a w > 0 cell) have
+w = 0 and precede every w > 0 cell, so lambda = (1 - a_k) / (1 - b) whatever the map holds (2.4; 3.6
+once the soft band is added). The rest is sorted by (r, |phi|, row-major index) and evaluated:
+- hard order: the S/E/U recursion of 2.4 ("Case 3-hard" of 3.9);
 - soft order: Eq. 20 via 3.6 steps 5-6, band-limited as in 3.7.1: B[k, c] = P(k blocks c) is P_ord (or
-  the probit Pblk within ``near_m`` of the sensor) for |r_k - r_c| <= band, else exactly 0 or 1, so cells
+  the probit Pblk within ``near`` of the sensor) for |r_k - r_c| <= band, else exactly 0 or 1, so cells
   outside the band enter through prefix and suffix sums; all terms are scaled by their maximum (num and
   den are linear in them), which plays the part of the cancelled reach probability S.
-"""
 
-# ruff: noqa: PLR0917, PLR0914  (numba kernels: arrays and scalars in, positionally)
+The numba cache does not track callees in other modules: after editing kernels.py, clear the cache of
+this module too (or touch this file).
+"""
+# ruff: noqa: PLR0917  (numba kernels: arrays and scalars in, positionally)
 
 from __future__ import annotations
 
@@ -38,9 +42,7 @@ from services.mapper.kernels import (
     _cols,
     _edge,
     _exp_neg,
-    _halting_lambda_into,
     _log_lambda,
-    _log_pos,
     _padded,
     _row_span,
     _sector_cells,
@@ -75,8 +77,12 @@ _vec_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contr
 _sum_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "reassoc"})
 _R_FLOOR = 0.3
 _MAX_RINGS = 32
+_RING_RATIO = 1.5
 _MARGIN = 1e-9  # spans and boxes slightly outside the exact test, so rounding never loses a cell
 _TAN_3PI_8 = 2.414213562373095
+_SQRT2 = math.sqrt(2.0)
+_LN2 = math.log(2.0)
+_UP_STAGES = ((16.0, 65536.0), (8.0, 256.0), (4.0, 16.0), (2.0, 4.0), (1.0, 2.0))
 # Range of the rational arctangent without reduction: |phi| = 2 atan(t) <= 2 atan(0.66) = 66.8 deg.
 _ATAN_T_MAX = 0.66
 _PHI_NARROW = 2.0 * math.atan(_ATAN_T_MAX) - 1e-6
@@ -90,6 +96,23 @@ def _atan_pos(t: float) -> float:
     x = -1.0 / t if big else ((t - 1.0) / (t + 1.0) if mid else t)
     y0 = 0.5 * math.pi if big else (0.25 * math.pi if mid else 0.0)
     return y0 + _atan_small(x)
+
+
+@_kernel
+def _log_unit(x: float) -> float:
+    """ln x for 2^-31 < x <= 1 to 1e-15: kernels._log_pos without its downward stages (x never exceeds 1)."""
+    m = x
+    k = 0.0
+    for j, sc in _UP_STAGES:
+        up = m * sc <= _SQRT2
+        m = m * sc if up else m
+        k = k - j if up else k
+    w = (m - 1.0) / (m + 1.0)
+    w2 = w * w
+    p = 1.0 / 19.0
+    for c in (17.0, 15.0, 13.0, 11.0, 9.0, 7.0, 5.0, 3.0, 1.0):
+        p = p * w2 + 1.0 / c
+    return 2.0 * w * p + k * _LN2
 
 
 @_kernel
@@ -117,22 +140,40 @@ def _blk(rk: float, rc: float, uxk: float, uyk: float, uxc: float, uyc: float, k
 
 
 @_kernel
-def _rings(half: float, reach: float, stt: float, lam: float, rad: np.ndarray, hh: np.ndarray) -> int:
-    """Rings [rad[j-1], rad[j]) covering the expanded cone, each with a bound hh[j] on its half-angle."""
-    if lam <= 0.0:
+def _quad_max(m: float, rho: float, delta: float, hw: float) -> float:
+    """max of m + rho cos(x) over x in [delta - hw, delta + hw] (rho >= 0)."""
+    d = abs(math.atan2(math.sin(delta), math.cos(delta)))
+    return m + rho * (1.0 if d <= hw else math.cos(d - hw))
+
+
+@_kernel
+def _rings(half: float, reach: float, th: float, sxx: float, sxy: float, syy: float, stt: float,
+           rad: np.ndarray, hh: np.ndarray) -> int:  # fmt: skip
+    """Rings [rad[j-1], rad[j]) covering the expanded cone, each with a bound hh[j] on its half-angle.
+
+    On ring j, tau^2 <= s_tt + lat_j / max(r_j, 0.3)^2 with lat_j the largest u_perp^T S u_perp over the
+    directions the ring can hold: lambda_max(S) first, then (twice) over the wedge that bound allows.
+    """
+    m, rho = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
+    if m + rho <= 0.0:
         rad[0] = reach
         hh[0] = min(half + 2.0 * math.sqrt(stt), math.pi)
         return 1
+    # u_perp^T S u_perp = m - rho cos(2 psi - 2 psi0) = m + rho cos(2 psi - 2 psi0 - pi).
+    delta = 2.0 * th - math.atan2(sxy, 0.5 * (sxx - syy)) - math.pi
     n = 0
     r_in, r_out = 0.0, _R_FLOOR
     while True:
-        f = max(r_in, _R_FLOOR)
-        hh[n] = min(half + 2.0 * math.sqrt(stt + lam / (f * f)), math.pi)
+        f2 = max(r_in, _R_FLOOR) ** 2
+        h = min(half + 2.0 * math.sqrt(stt + (m + rho) / f2), math.pi)
+        for _ in range(2):
+            h = min(half + 2.0 * math.sqrt(stt + _quad_max(m, rho, delta, 2.0 * h) / f2), h)
+        hh[n] = h
         rad[n] = min(r_out, reach)
         n += 1
         if r_out >= reach or n == rad.shape[0]:
             break
-        r_in, r_out = r_out, 2.0 * r_out
+        r_in, r_out = r_out, _RING_RATIO * r_out
     rad[n - 1] = reach
     return n
 
@@ -171,7 +212,8 @@ def _footprint_bboxes_unc(
     for k in range(n):
         reach = _reach_unc(ranges[k], echo[k] != 0, rmax[k], res_m, unc[k, U_V0], unc[k, U_LAM], params)
         if reach >= 0.0:
-            nr = _rings(0.5 * beam_width_rad[k], reach, unc[k, U_STT], unc[k, U_LAM], rad, hh)
+            nr = _rings(0.5 * beam_width_rad[k], reach, poses[k, 2], unc[k, U_SXX], unc[k, U_SXY], unc[k, U_SYY],
+                        unc[k, U_STT], rad, hh)
             box = _rings_box(poses[k, 0], poses[k, 1], poses[k, 2], rad, hh, nr, res_m)
             out[k, 0], out[k, 1], out[k, 2], out[k, 3] = box
             out[k, 4] = 1
@@ -179,12 +221,12 @@ def _footprint_bboxes_unc(
 
 
 @njit(inline="always")
-def _cell_terms(
+def _cell_class(
     dx: float, dy: float, r2: float, r: float, phi: float, half: float, rin2: float, rng: float,
     rcoll2: float, free2: float, has_echo: bool, sxx: float, sxy: float, syy: float, stt: float, v0: float,
-    sig_r2: float, ws2: float, sp2: float, a0: float, log1mb: float,
-) -> tuple[float, float, float, float]:  # fmt: skip
-    """(class, shortcut evidence, a, sigma_k^2) of one cell; see ``_seg_expanded``."""
+    sig_r2: float, ws2: float,
+) -> tuple[float, float, float]:  # fmt: skip
+    """(class, tau^2, sigma_k^2) of one cell; see ``_seg_expanded``."""
     ir2 = 1.0 / max(r2, 1e-300)
     xx, xy, yy = dx * dx, dx * dy, dy * dy
     var_r = max((sxx * xx + 2.0 * sxy * xy + syy * yy) * ir2, 0.0) + v0
@@ -195,21 +237,19 @@ def _cell_terms(
     okr = ((d <= 0.0) | (d * d <= ws2 * sig2)) if has_echo else (r2 < free2)
     dphi = phi - half
     foot = ((dphi <= 0.0) | (dphi * dphi <= 4.0 * tau2)) & (r2 >= rin2) & okr
-    ig2 = 1.0 / (sp2 + tau2)
-    a = a0 * math.sqrt(sp2 * ig2) * _exp_neg(-0.5 * phi * phi * ig2)
-    return (1.0 if r2 < rcoll2 else 2.0) if foot else 0.0, _log_pos(1.0 - a) - log1mb, a, sig2
+    return (1.0 if r2 < rcoll2 else 2.0) if foot else 0.0, tau2, sig2
 
 
 @_vec_kernel
 def _seg_expanded(
-    n: int, cls: np.ndarray, ev: np.ndarray, rr: np.ndarray, pp: np.ndarray, aa: np.ndarray,
-    vv: np.ndarray, dx0: float, res_m: float, dy: float, c: float, s: float, wide: bool, half: float,
-    rin2: float, rng: float, rcoll2: float, free2: float, has_echo: bool, sxx: float, sxy: float,
-    syy: float, stt: float, v0: float, sig_r2: float, ws2: float, sp2: float, a0: float, log1mb: float,
+    n: int, cls: np.ndarray, rr: np.ndarray, pp: np.ndarray, tt: np.ndarray, vv: np.ndarray, dx0: float,
+    res_m: float, dy: float, c: float, s: float, wide: bool, half: float, rin2: float, rng: float,
+    rcoll2: float, free2: float, has_echo: bool, sxx: float, sxy: float, syy: float, stt: float, v0: float,
+    sig_r2: float, ws2: float,
 ) -> None:  # fmt: skip
-    """Option B on a row slice: cls 0 outside F', 1 shortcut cell (ev = ln((1 - a) / (1 - b))), 2 cell to
-    evaluate; rr = r, pp = |phi|, aa = a, vv = sigma_k^2. Unless ``wide`` (some cell of the slice may lie
-    in F' beyond |phi| = 66.8 deg) phi is clamped there, which saves the arctangent's range reduction."""
+    """Membership of option B on a row slice: cls 0 outside F', 1 shortcut cell, 2 cell to evaluate;
+    rr = r, pp = |phi|, tt = tau^2, vv = sigma_k^2. Unless ``wide`` (a cell of the slice may lie in F'
+    beyond |phi| = 66.8 deg) phi is clamped there, which saves the arctangent's range reduction."""
     if wide:
         for k in range(n):
             dx = dx0 + k * res_m
@@ -219,9 +259,8 @@ def _seg_expanded(
             r = math.sqrt(r2)
             den = r + dot
             phi = 2.0 * _atan_pos(abs(crs) / den if den > 0.0 else 1e300)
-            cls[k], ev[k], aa[k], vv[k] = _cell_terms(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2,
-                                                      has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2, sp2,
-                                                      a0, log1mb)  # fmt: skip
+            cls[k], tt[k], vv[k] = _cell_class(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2, has_echo,
+                                               sxx, sxy, syy, stt, v0, sig_r2, ws2)  # fmt: skip
             rr[k] = r
             pp[k] = phi
     else:
@@ -233,26 +272,69 @@ def _seg_expanded(
             r = math.sqrt(r2)
             den = r + dot
             phi = 2.0 * _atan_small(min(abs(crs) / den if den > 0.0 else 1.0, _ATAN_T_MAX))
-            cls[k], ev[k], aa[k], vv[k] = _cell_terms(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2,
-                                                      has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2, sp2,
-                                                      a0, log1mb)  # fmt: skip
+            cls[k], tt[k], vv[k] = _cell_class(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2, has_echo,
+                                               sxx, sxy, syy, stt, v0, sig_r2, ws2)  # fmt: skip
             rr[k] = r
             pp[k] = phi
 
 
+@njit(inline="always")
+def _a_of(phi: float, tau2: float, sp2: float, a0: float) -> float:
+    """P(H | o) of the Gaussian angular profile convolved with N(0, tau^2) (3.4)."""
+    ig2 = 1.0 / (sp2 + tau2)
+    return a0 * math.sqrt(sp2 * ig2) * _exp_neg(-0.5 * phi * phi * ig2)
+
+
+@_vec_kernel
+def _empty_terms(phi: np.ndarray, tau2: np.ndarray, ev: np.ndarray, sp2: float, a0: float, log1mb: float) -> None:
+    """ev = ln((1 - a) / (1 - b)) of shortcut cells."""
+    for j in range(phi.shape[0]):
+        ev[j] = _log_unit(1.0 - _a_of(phi[j], tau2[j], sp2, a0)) - log1mb
+
+
 @_vec_kernel
 def _band_terms_unc(
-    r: np.ndarray, lv: np.ndarray, a: np.ndarray, v: np.ndarray, q: np.ndarray, w: np.ndarray,
-    rng: float, ws2: float, b: float, qmax: float,
+    r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, v: np.ndarray, lv: np.ndarray, a: np.ndarray,
+    q: np.ndarray, w: np.ndarray, rng: float, ws2: float, sp2: float, a0: float, b: float, qmax: float,
 ) -> None:  # fmt: skip
-    """q = P(H | A) from the map's log-odds lv and a; w = N(r - R; 0, v) inside the window, else 0."""
+    """a, q = P(H | A) from the map's log-odds lv, and w = N(r - R; 0, v) inside the window (else 0)."""
     for j in range(r.shape[0]):
+        aj = _a_of(phi[j], tau2[j], sp2, a0)
         e = _exp_neg(-abs(lv[j]))
-        p = 1.0 / (1.0 + e) if lv[j] >= 0.0 else e / (1.0 + e)
-        q[j] = min(b + (a[j] - b) * p, qmax)
+        x = 1.0 / ((1.0 + e) * v[j])  # one division for 1 / (1 + e) and 1 / v
+        p = x * v[j] if lv[j] >= 0.0 else e * x * v[j]
+        a[j] = aj
+        q[j] = min(b + (aj - b) * p, qmax)
         d = r[j] - rng
-        g = _exp_neg(-0.5 * d * d / v[j]) / math.sqrt(v[j])
+        iv = x * (1.0 + e)
+        g = _exp_neg(-0.5 * d * d * iv) * math.sqrt(iv)
         w[j] = g if d * d <= ws2 * v[j] else 0.0
+
+
+@_kernel
+def _halting_lambda_perm(
+    q: np.ndarray, a: np.ndarray, w: np.ndarray, b: float, perm: np.ndarray, n: int, lam: np.ndarray
+) -> None:
+    """kernels._halting_lambda_into (2.4) on cells taken in the order perm[:n]; lam[j] belongs to cell
+    perm[j]. The passes are sequential, so reading through perm costs less than gathering first."""
+    u = 0.0
+    for j in range(n - 1, -1, -1):
+        lam[j] = u
+        i = perm[j]
+        u = w[i] * q[i] + (1.0 - q[i]) * u
+    s_k = 1.0
+    e_k = 0.0
+    for j in range(n):
+        i = perm[j]
+        u_k = lam[j]
+        num = e_k + s_k * (a[i] * w[i] + (1.0 - a[i]) * u_k)
+        den = e_k + s_k * (b * w[i] + (1.0 - b) * u_k)
+        if den > 0.0:
+            lam[j] = num / den
+        else:
+            lam[j] = np.inf if num > 0.0 else 1.0
+        e_k += w[i] * s_k * q[i]
+        s_k *= 1.0 - q[i]
 
 
 @_sum_kernel
@@ -269,7 +351,7 @@ def _soft_lambda_into(
     acc, wg, base, suf = work[0], work[1], work[2], work[3]
     acc[0] = 0.0
     for j in range(n):
-        acc[j + 1] = acc[j] + _log_pos(1.0 - q[j])
+        acc[j + 1] = acc[j] + _log_unit(1.0 - q[j])
     # Step 5 for c with w_c > 0: log G_c = (cells before the band) + (band cells, c excluded).
     lo = hi = 0
     top = -np.inf
@@ -283,9 +365,9 @@ def _soft_lambda_into(
         rc, uxc, uyc = r[c], ux[c], uy[c]
         g = acc[lo]
         for j in range(lo, c):
-            g += _log_pos(1.0 - q[j] * _blk(r[j], rc, ux[j], uy[j], uxc, uyc, k, inv_diag, pxx, pxy, pyy, near))
+            g += _log_unit(1.0 - q[j] * _blk(r[j], rc, ux[j], uy[j], uxc, uyc, k, inv_diag, pxx, pxy, pyy, near))
         for j in range(c + 1, hi):
-            g += _log_pos(1.0 - q[j] * _blk(r[j], rc, ux[j], uy[j], uxc, uyc, k, inv_diag, pxx, pxy, pyy, near))
+            g += _log_unit(1.0 - q[j] * _blk(r[j], rc, ux[j], uy[j], uxc, uyc, k, inv_diag, pxx, pxy, pyy, near))
         wg[c] = math.log(w[c]) + g
         top = max(top, wg[c] + math.log(q[c]))
     if top == -np.inf:
@@ -333,9 +415,10 @@ def _update_uncertain(
 ) -> int:  # fmt: skip
     """Expanded-footprint update (3.4-3.7) for every reading in order; returns the number of cell updates.
 
-    As kernels._update_halting: shortcut cells are written at once unless the geometry cannot promise a
-    w > 0 cell (then they wait), an echo without a w > 0 cell changes nothing, the rest is collected,
-    sorted and evaluated from the map as it was before the reading.
+    One pass over the rows classifies each cell (cheap vector loop) and compacts F' into shortcut cells
+    and cells to evaluate; the transcendental terms then run over the compacted arrays only. An echo
+    without a w > 0 cell changes nothing; otherwise every lambda comes from the map as it was before the
+    reading, and all updates are applied together.
     """
     tc = tile_cells
     nty, ntx = lut.shape
@@ -352,27 +435,28 @@ def _update_uncertain(
     inv_diag = 1.0 / (res_m * math.sqrt(2.0))
     band = opts[O_BAND] * res_m * math.sqrt(2.0) if order != ORDER_HARD else 0.0
     near = opts[O_NEAR] if order == ORDER_SOFT_PBLK else -1.0
-    cls, ev, rr, pp, aa, vv = np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc)
+    cls, rr, pp, tt, vv = np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc)
     rad, hh = np.empty(_MAX_RINGS), np.empty(_MAX_RINGS)
     ee = np.zeros((_MAX_RINGS, 2), dtype=np.int64)
     kk = np.zeros((_MAX_RINGS, 2))
     cap = 0
-    br = bt = ba = bv = bx = by = eu = np.empty(0)
-    sr = sa = sv = sl = sq = sw = sb = sx_ = sy_ = lam = np.empty(0)
+    br = bp = bt = bv = bl = ba = bq = bw = bx = by = ep = et = ev = np.empty(0)
+    sr = sa = sq = sw = sx_ = sy_ = lam = np.empty(0)
     work = np.empty((4, 1))
-    boff = eoff = perm = so = cnt = np.empty(0, dtype=np.int64)
+    boff = eoff = perm = cnt = np.empty(0, dtype=np.int64)
     total = 0
     for k in range(poses.shape[0]):
         sx, sy, th = poses[k, 0], poses[k, 1], poses[k, 2]
         half = 0.5 * beam_width_rad[k]
         rng = ranges[k]
         v0, lam_s, stt = unc[k, U_V0], unc[k, U_LAM], unc[k, U_STT]
+        sxx, sxy, syy = unc[k, U_SXX], unc[k, U_SXY], unc[k, U_SYY]
         reach = _reach_unc(rng, echo[k] != 0, rmax[k], res_m, v0, lam_s, params)
         if reach < 0.0:
             continue
         has_echo = echo[k] != 0 and rng < rmax[k]
         c, s = math.cos(th), math.sin(th)
-        nr = _rings(half, reach, stt, lam_s, rad, hh)
+        nr = _rings(half, reach, th, sxx, sxy, syy, stt, rad, hh)
         for j in range(nr):
             hj = hh[j] + _MARGIN
             if hj < 0.5 * math.pi:
@@ -388,19 +472,25 @@ def _update_uncertain(
         if has_echo:
             sig = _sigma_r(rng, res_m, params)
             sig_r2 = sig * sig
-            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + lam_s) - band
+            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + lam_s)
+            # Every w > 0 cell lies at r >= r_coll, on a ring no wider than r_coll's: bound its u^T S u
+            # over that ring's directions, not over all of them.
+            j = 0
+            while j < nr - 1 and rad[j] <= r_coll:
+                j += 1
+            hw = hh[j]
+            for i in range(j + 1, nr):
+                hw = max(hw, hh[i])
+            var_max = _quad_max(0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy),
+                                2.0 * th - math.atan2(sxy, 0.5 * (sxx - syy)), 2.0 * hw)  # fmt: skip
+            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + min(var_max, lam_s)) - band
             rcoll2 = r_coll * r_coll if r_coll > 0.0 else -1.0
             free2 = -1.0
             weight = 1.0
-            # A disk of radius s/sqrt(2) in the nominal occupied region holds a centre with w > 0.
-            rho = 0.75 * res_m
-            win = ws * math.sqrt(sig_r2 + v0)
-            defer = not (win >= rho and rng * math.sin(half) >= rho and rng - rho >= rmin[k])
         else:
             rcoll2 = np.inf
             free2 = reach * reach
             weight = params[P_FREE_WEIGHT]
-            defer = False
         # Scratch bound: area + perimeter of the rings' sectors, doubled (the whole footprint).
         area = 0.0
         r_in = 0.0
@@ -411,22 +501,22 @@ def _update_uncertain(
         need = int(2.0 * area) + 64
         if need > cap:
             cap = max(need, 2 * cap)
-            br, bt, ba, bv, bx, by, eu = (np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap),
-                                          np.empty(cap), np.empty(cap), np.empty(cap))  # fmt: skip
-            sr, sa, sv, sl, sq, sw = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
-            sx_, sy_, lam, sb = np.empty(cap), np.empty(cap), np.empty(cap), np.full(cap, b)
+            br, bp, bt, bv, bl = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
+            ba, bq, bw, bx, by = np.empty(cap), np.empty(cap), np.empty(cap), np.zeros(cap), np.zeros(cap)
+            ep, et, ev = np.empty(cap), np.empty(cap), np.empty(cap)
+            sr, sa, sq, sw = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
+            sx_, sy_, lam = np.empty(cap), np.empty(cap), np.empty(cap)
             work = np.empty((4, cap + 1))
-            boff, eoff, perm, so = (np.empty(cap, np.int64), np.empty(cap, np.int64),
-                                    np.empty(cap, np.int64), np.empty(cap, np.int64))  # fmt: skip
+            boff, eoff, perm = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
             cnt = np.empty(cap + 1, np.int64)
-        nb = ne = nw = cells = 0
+        nb = ne = nw = 0
         for iy in range(max(by0, wy0), min(by1, wy1) + 1):
             dy = (iy + 0.5) * res_m - sy
             lo, hi = np.inf, -np.inf
             for j in range(nr):
-                a, e = _row_span(dy, rad[j] + _MARGIN, ee[j, 0], kk[j, 0], ee[j, 1], kk[j, 1])
-                if a <= e:
-                    lo, hi = min(lo, a), max(hi, e)
+                xa, xb = _row_span(dy, rad[j] + _MARGIN, ee[j, 0], kk[j, 0], ee[j, 1], kk[j, 1])
+                if xa <= xb:
+                    lo, hi = min(lo, xa), max(hi, xb)
             if lo > hi:
                 continue
             ty = iy // tc
@@ -439,30 +529,24 @@ def _update_uncertain(
                 if slot >= 0:
                     pa, pb = _padded(ix - tx * tc, end - tx * tc, tc)
                     dx0 = (tx * tc + pa + 0.5) * res_m - sx
-                    # Nearest cell of the slice to the sensor bounds its tau, hence its half-angle.
+                    # The slice's nearest cell to the sensor bounds its tau, hence its half-angle.
                     xn = min(max(0.0, dx0), dx0 + (pb - pa) * res_m)
-                    fr = max(xn * xn + dy * dy, _R_FLOOR * _R_FLOOR)
-                    wide = half + 2.0 * math.sqrt(stt + lam_s / fr) > _PHI_NARROW
-                    _seg_expanded(pb - pa + 1, cls, ev, rr, pp, aa, vv, dx0, res_m, dy, c, s, wide, half, rin2,
-                                  rng, rcoll2, free2, has_echo, unc[k, U_SXX], unc[k, U_SXY], unc[k, U_SYY],
-                                  stt, v0, sig_r2, ws2, sp * sp, a0, log1mb)  # fmt: skip
+                    wide = half + 2.0 * math.sqrt(stt + lam_s / max(xn * xn + dy * dy, _R_FLOOR**2)) > _PHI_NARROW
+                    _seg_expanded(pb - pa + 1, cls, rr, pp, tt, vv, dx0, res_m, dy, c, s, wide, half, rin2, rng,
+                                  rcoll2, free2, has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2)  # fmt: skip
                     base = (slot * tc + ly) * tc + pa
                     for j in range(pb - pa + 1):
                         cl = cls[j]
                         if cl == 1.0:
-                            if defer:
-                                if ne < cap:
-                                    eoff[ne] = base + j
-                                    eu[ne] = ev[j]
-                                    ne += 1
-                            else:
-                                off = base + j
-                                flat[off] = min(max(flat[off] + weight * ev[j], -lmax), lmax)
-                                cells += 1
+                            if ne < cap:
+                                eoff[ne], ep[ne], et[ne] = base + j, pp[j], tt[j]
+                                ne += 1
                         elif cl == 2.0 and nb < cap:
-                            br[nb], bt[nb], ba[nb], bv[nb] = rr[j], pp[j], aa[j], vv[j]
-                            inv_r = 1.0 / rr[j]
-                            bx[nb], by[nb] = (dx0 + j * res_m) * inv_r, dy * inv_r
+                            br[nb], bp[nb], bt[nb], bv[nb] = rr[j], pp[j], tt[j], vv[j]
+                            bl[nb] = flat[base + j]
+                            if near > 0.0:  # unit vectors only for the probit Pblk (else bx, by stay 0)
+                                inv_r = 1.0 / rr[j]
+                                bx[nb], by[nb] = (dx0 + j * res_m) * inv_r, dy * inv_r
                             boff[nb] = base + j
                             d = rr[j] - rng
                             nw += 1 if d * d <= ws2 * vv[j] else 0
@@ -470,24 +554,24 @@ def _update_uncertain(
                 ix = end + 1
         if has_echo and nw == 0:
             continue
+        total += ne + nb
+        _empty_terms(ep[:ne], et[:ne], ev, sp * sp, a0, log1mb)
         for j in range(ne):
-            flat[eoff[j]] = min(max(flat[eoff[j]] + eu[j], -lmax), lmax)
-        total += cells + ne + nb
+            flat[eoff[j]] = min(max(flat[eoff[j]] + weight * ev[j], -lmax), lmax)
         if nb == 0:
             continue
-        _sort_band(br, bt, nb, max(r_coll, 0.0), reach, cnt, perm)
-        for j in range(nb):
-            i = perm[j]
-            sr[j], sa[j], sv[j], so[j] = br[i], ba[i], bv[i], boff[i]
-            sx_[j], sy_[j] = bx[i], by[i]
-            sl[j] = flat[boff[i]]
-        _band_terms_unc(sr[:nb], sl[:nb], sa[:nb], sv[:nb], sq, sw, rng, ws2, b, qmax)
+        _band_terms_unc(br[:nb], bp[:nb], bt[:nb], bv[:nb], bl[:nb], ba, bq, bw, rng, ws2, sp * sp, a0, b, qmax)
+        _sort_band(br, bp, nb, max(r_coll, 0.0), reach, cnt, perm)
         if order == ORDER_HARD:
-            _halting_lambda_into(sq, sa, sb, sw, nb, lam)
+            _halting_lambda_perm(bq, ba, bw, b, perm, nb, lam)
         else:
+            for j in range(nb):
+                i = perm[j]
+                sr[j], sa[j], sq[j], sw[j], sx_[j], sy_[j] = br[i], ba[i], bq[i], bw[i], bx[i], by[i]
             _soft_lambda_into(sr, sq, sa, sw, sx_, sy_, nb, b, k_ord, inv_diag, band, unc[k, U_PXX],
                               unc[k, U_PXY], unc[k, U_PYY], near, lam, work)  # fmt: skip
         _log_lambda(lam[:nb])
         for j in range(nb):
-            flat[so[j]] = min(max(sl[j] + lam[j], -lmax), lmax)
+            i = perm[j]
+            flat[boff[i]] = min(max(bl[i] + lam[j], -lmax), lmax)
     return total

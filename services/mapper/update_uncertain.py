@@ -9,7 +9,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from services.errors import BadRequestError
-from services.mapper import kernels, kernels_uncertain as ku
+from services.mapper import kernels
+from services.mapper import kernels_uncertain as ku
 from services.mapper.pose import K2_90
 from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
@@ -155,11 +156,9 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
         if live == 0:
             continue
         pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, (ix0, iy0, ix1, iy1))
-        total += int(
-            ku._update_uncertain(
-                pool, lut, tx0, ty0, tc, res, poses[lo:hi], ranges[lo:hi], echo_u8[lo:hi], beam[lo:hi],
-                rmin[lo:hi], rmax[lo:hi], unc[lo:hi], packed, opts,
-            )  # fmt: skip
-        )
+        sl = slice(lo, hi)
+        cells = ku._update_uncertain(pool, lut, tx0, ty0, tc, res, poses[sl], ranges[sl], echo_u8[sl], beam[sl],
+                                     rmin[sl], rmax[sl], unc[sl], packed, opts)  # fmt: skip
+        total += int(cells)
         tilemap.mark_touched(ix0, iy0, ix1, iy1)
     return total
