@@ -2,11 +2,13 @@
 
 One core (NUMBA_NUM_THREADS=1, pinned), 30 deg cone, r_min 0.15 m, r_max 5 m, ranges 4 m (full) or uniform
 in [0.5, 4] m, random poses in a 20 x 20 m area, at 0.25 m and 5 cm cells. Sensor covariances: sigma_xy
-uniform in [0.05, 0.2] m per axis with correlation in [-0.5, 0.5], sigma_theta uniform in [1, 3] deg. Every
-implementation runs through its public wrapper, one call per batch, on a map with its tiles allocated;
-medians of several runs after a warm-up compile. "x slower" is conventional readings/s over the row's.
+uniform in [0.05, 0.2] m (--sigma-xy) per axis with correlation in [-0.5, 0.5], sigma_theta uniform in
+[1, 3] deg. Every implementation runs through its public wrapper, one call per batch, on a map with its
+tiles allocated; medians of several runs after a warm-up compile. "x slower" is conventional readings/s
+over the row's.
 
     .venv/bin/python bench/bench_uncertain.py [--runs 5] [--readings 4000] [--soft-readings 200]
+                                              [--sigma-xy 0.05 0.2]
 """
 
 from __future__ import annotations
@@ -45,10 +47,13 @@ IMPLS: tuple[tuple[str, str | None, str], ...] = (
 )
 
 
-def make_readings(n: int, full_range: bool, seed: int) -> dict[str, np.ndarray]:
+def make_readings(
+    n: int, full_range: bool, seed: int, sigma_xy: tuple[float, float] = (0.05, 0.2)
+) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     poses = np.c_[rng.uniform(-AREA, AREA, n), rng.uniform(-AREA, AREA, n), rng.uniform(-math.pi, math.pi, n)]
-    sig = np.c_[rng.uniform(0.05, 0.2, n), rng.uniform(0.05, 0.2, n), np.radians(rng.uniform(1.0, 3.0, n))]
+    lo, hi = sigma_xy
+    sig = np.c_[rng.uniform(lo, hi, n), rng.uniform(lo, hi, n), np.radians(rng.uniform(1.0, 3.0, n))]
     covs = np.zeros((n, 3, 3))
     covs[:, [0, 1, 2], [0, 1, 2]] = sig**2
     covs[:, 0, 1] = covs[:, 1, 0] = rng.uniform(-0.5, 0.5, n) * sig[:, 0] * sig[:, 1]
@@ -83,6 +88,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--readings", type=int, default=4000)
     ap.add_argument("--soft-readings", type=int, default=200, help="readings for the soft orders at 5 cm")
+    ap.add_argument("--sigma-xy", type=float, nargs=2, default=(0.05, 0.2), metavar=("LO", "HI"),
+                    help="range of the position standard deviations (m), drawn per axis")  # fmt: skip
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -97,10 +104,14 @@ def main() -> None:
         f"{os.environ['NUMBA_NUM_THREADS']}, pinned to CPU {sorted(os.sched_getaffinity(0))}"
     )
     print(
-        f"cone {math.degrees(BEAM):.0f} deg, r_min {RMIN} m, r_max {RMAX} m, sigma_xy U[0.05, 0.2] m, "
+        f"cone {math.degrees(BEAM):.0f} deg, r_min {RMIN} m, r_max {RMAX} m, "
+        f"sigma_xy U[{args.sigma_xy[0]}, {args.sigma_xy[1]}] m, "
         f"sigma_theta U[1, 3] deg; medians of {args.runs} runs\n"
     )
-    header = f"{'cells':<6} {'ranges':<12} {'implementation':<24} {'readings/s':>11} {'cells/reading':>14} {'x slower':>9}"
+    header = (
+        f"{'cells':<6} {'ranges':<12} {'implementation':<24} {'readings/s':>11} {'cells/reading':>14} "
+        f"{'x slower':>9}"
+    )
     print(header)
     print("-" * len(header))
     for res in (0.25, 0.05):
@@ -109,7 +120,7 @@ def main() -> None:
             base = 0.0
             for name, model, ordering in IMPLS:
                 soft = ordering != "hard" and res < 0.1
-                rd = make_readings(args.soft_readings if soft else args.readings, full, 1)
+                rd = make_readings(args.soft_readings if soft else args.readings, full, 1, tuple(args.sigma_xy))
                 n = rd["ranges"].shape[0]
                 times, cells = [], 0
                 for _ in range(args.runs):

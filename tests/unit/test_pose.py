@@ -59,8 +59,8 @@ def test_jacobians_match_finite_differences() -> None:
     for _ in range(20):
         x1, x2 = _random_pose(rng), _random_pose(rng)
         j1, j2 = compound_jacobians(x1, x2)
-        np.testing.assert_allclose(j1, _numeric_jacobian(lambda v: compound(v, x2), x1), atol=1e-8)
-        np.testing.assert_allclose(j2, _numeric_jacobian(lambda v: compound(x1, v), x2), atol=1e-8)
+        np.testing.assert_allclose(j1, _numeric_jacobian(lambda v, b=x2: compound(v, b), x1), atol=1e-8)
+        np.testing.assert_allclose(j2, _numeric_jacobian(lambda v, a=x1: compound(a, v), x2), atol=1e-8)
         _, ji = inverse(x1)
         np.testing.assert_allclose(ji, _numeric_jacobian(lambda v: inverse(v)[0], x1), atol=1e-8)
 
@@ -109,7 +109,7 @@ def test_ellipse90_example_and_coverage() -> None:
     v = -pts[:, 0] * math.sin(ang) + pts[:, 1] * math.cos(ang)
     inside = np.mean((u / a) ** 2 + (v / b) ** 2 <= 1.0)
     assert abs(inside - 0.9) <= 0.005
-    assert K2_90 == pytest.approx(4.60517, abs=1e-5)
+    assert pytest.approx(4.60517, abs=1e-5) == K2_90
     assert ellipse90(np.zeros((2, 2))) == (0.0, 0.0, 0.0)
     with pytest.raises(BadRequestError):
         ellipse90(np.zeros(3))

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from services.errors import BadRequestError
-from services.mapper import kernels, kernels_uncertain as ku
+from services.mapper import kernels
+from services.mapper import kernels_uncertain as ku
 from services.mapper.pose import K2_90
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
@@ -180,6 +181,28 @@ def test_eq20_matches_enumeration(ordering: str, n: int) -> None:
             np.testing.assert_allclose(kernels._halting_lambda(q, a, b, w), direct, rtol=1e-12)
 
 
+def test_permuted_recursion_matches_sorted_recursion() -> None:
+    rng = np.random.default_rng(17)
+    for n in (1, 5, 200):
+        _, a, b, w, q = _random_beam(rng, n)
+        perm = rng.permutation(n)
+        # Cells stored in any order and visited through perm: the conventional recursion on perm order.
+        qs, as_, ws = np.empty(n), np.empty(n), np.empty(n)
+        qs[perm], as_[perm], ws[perm] = q, a, w
+        lam = np.empty(n)
+        ku._halting_lambda_perm(qs, as_, ws, 0.02, perm, n, lam)
+        np.testing.assert_allclose(lam, kernels._halting_lambda(q, a, b, w), rtol=1e-13)
+
+
+def test_math_helpers_are_accurate() -> None:
+    t = np.concatenate([np.linspace(0.0, 5.0, 4001), [10.0, 1e3, 1e300]])
+    assert max(abs(ku._atan_pos(x) - math.atan(x)) for x in t) < 5e-16
+    x = np.exp(np.linspace(-21.4, 0.0, 4001))
+    assert max(abs(ku._log_unit(v) - math.log(v)) for v in x) < 2e-15
+    assert ku._quad_max(1.0, 0.5, 0.2, 0.3) == 1.5
+    assert ku._quad_max(1.0, 0.5, 1.0, 0.3) == pytest.approx(1.0 + 0.5 * math.cos(0.7))
+
+
 def test_incremental_form_matches_direct_eq20_on_larger_beams() -> None:
     rng = np.random.default_rng(21)
     for n in (20, 40):
@@ -189,8 +212,9 @@ def test_incremental_form_matches_direct_eq20_on_larger_beams() -> None:
         np.testing.assert_allclose(_incremental(q, a, b, w, blk), _eq20_direct(q, a, b, w, blk), rtol=1e-11)
 
 
-def _probit_blocks(r: np.ndarray, ux: np.ndarray, uy: np.ndarray, diag: float, band: float,
-                   cov: np.ndarray, near: float) -> np.ndarray:  # fmt: skip
+def _probit_blocks(  # noqa: PLR0917
+    r: np.ndarray, ux: np.ndarray, uy: np.ndarray, diag: float, band: float, cov: np.ndarray, near: float
+) -> np.ndarray:
     """Band-limited B with the probit Pblk of 3.3 item 2 where (r_k + r_c) / 2 <= near."""
     gx = (ux[:, None] - ux[None, :]) / diag
     gy = (uy[:, None] - uy[None, :]) / diag
@@ -353,14 +377,28 @@ def _args(case: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
     return case["poses"], case["covs"], case["ranges"], case["echo"], case["beam"], case["rmin"], case["rmax"]
 
 
+def _eccentric(case: dict[str, np.ndarray], seed: int) -> None:
+    """Needle-like position covariances at random orientations: the directional bounds of the kernel."""
+    rng = np.random.default_rng(seed)
+    n = case["poses"].shape[0]
+    ang = rng.uniform(-math.pi, math.pi, n)
+    rot = np.stack([np.c_[np.cos(ang), -np.sin(ang)], np.c_[np.sin(ang), np.cos(ang)]], axis=1)
+    diag = np.zeros((n, 2, 2))
+    diag[:, 0, 0], diag[:, 1, 1] = rng.uniform(0.1, 0.3, n) ** 2, rng.uniform(0.0, 0.02, n) ** 2
+    case["covs"][:, :2, :2] = rot @ diag @ rot.transpose(0, 2, 1)
+    case["covs"][:, :2, 2] = case["covs"][:, 2, :2] = 0.0
+
+
 @pytest.mark.parametrize(
     ("model", "ordering", "seed"),
     [("uncertainty", "hard", 0), ("uncertainty", "hard", 1), ("case4", "hard", 2),
-     ("uncertainty", "soft", 3), ("uncertainty", "soft_pblk", 4)],
+     ("uncertainty", "soft", 3), ("uncertainty", "soft_pblk", 4), ("uncertainty", "hard", 5)],
 )  # fmt: skip
 def test_kernel_matches_dense_twin(model: UncertainModel, ordering: Ordering, seed: int) -> None:
     tm, dense = _maps(seed)
     case = _random_case(seed, 40 if ordering == "hard" else 20)
+    if seed == 5:
+        _eccentric(case, seed)
     before = dense.copy()
     p = SonarModelParams()
     n_fast = integrate_readings_uncertain(tm, model, *_args(case), p, ordering=ordering)
