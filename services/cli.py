@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import logging
+import signal
 import sys
 import threading
 import time
@@ -172,6 +173,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     threading.Thread(target=announce, name="announce", daemon=True).start()
     threading.Thread(target=server.run_status, name="status", daemon=True).start()
+
+    def on_sigterm(_sig: int, _frame: object) -> None:
+        # uvicorn handles SIGTERM for a graceful HTTP shutdown and then re-raises it against the
+        # handler found at start: this one, so the services below are stopped cleanly too.
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     try:
         http.run()
     finally:
