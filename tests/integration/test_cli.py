@@ -48,3 +48,17 @@ def test_groundtruth_export(tmp_path: Path) -> None:
     grid = np.load(tmp_path / "g1.npy")
     assert int((grid == 1).sum()) == 178 and int((grid == 0).sum()) == 983
     assert (tmp_path / "g1.pgm").read_bytes().startswith(b"P5")
+
+
+def test_serve_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
+    import signal
+
+    from tests.integration.procs import ServeProcess
+
+    server = ServeProcess(tmp_path / "data").start()
+    assert server.proc is not None
+    server.proc.send_signal(signal.SIGTERM)
+    server.proc.wait(30)
+    server.stop()
+    assert any("sonarmap: stopped" in line for line in server.lines), server.lines[-10:]
+    assert (tmp_path / "data" / "journal.sqlite3").exists()
