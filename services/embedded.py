@@ -62,7 +62,7 @@ class EmbeddedBackend:
     def health(self) -> Health:
         lag = self._mapper.lag
         return Health(
-            status="ok" if lag < 10_000 else "degraded",
+            status="failed" if self._ingest.failed else ("ok" if lag < 10_000 else "degraded"),
             zenoh=self.zenoh_state,
             journal_jseq=self._ingest.journal_jseq,
             mapper_jseq=self._mapper.last_jseq,

@@ -55,6 +55,8 @@ class IngestService:
         self._worker: threading.Thread | None = None
         self._subscribers: list[object] = []
         self._overloaded = 0
+        # Set when a journal write failed: nothing more is acked until an operator restarts.
+        self.failed = False
         self._present: set[str] = set()
 
     # ------------------------------------------------------------------ lifecycle
@@ -142,6 +144,7 @@ class IngestService:
                 # A journal failure (disk full, I/O error) must not be acked; stop taking input so the
                 # robots keep their outboxes, and let the operator restart.
                 log.exception("ingest batch failed; ingest stops accepting scans")
+                self.failed = True
                 self._stop.set()
 
     def _process(self, batch: list[tuple[str, str, bytes]]) -> None:
