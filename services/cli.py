@@ -39,6 +39,14 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "aware), case4 (the paper's widened baseline) (default halting)")
     p.add_argument("--map-model", action="append", default=[], metavar="MAP_ID=MODEL",
                    help="model of one map, overriding --model, repeatable (e.g. lab=uncertainty)")
+    p.add_argument("--fusion", choices=FUSIONS, default="independent",
+                   help="sonar + IR fusion of new maps: independent (evidence summed in log-odds), gated "
+                   "(co-located readings passing the gate fused before one update), ci (covariance "
+                   "intersection) (default independent)")
+    p.add_argument("--map-fusion", action="append", default=[], metavar="MAP_ID=MODE",
+                   help="fusion mode of one map, repeatable")
+    p.add_argument("--dynamic-map", action="append", default=[], metavar="MAP_ID",
+                   help="keep the short-term dynamic layer (moving obstacles) for this map ('*': all)")
     p.add_argument("--ordering", choices=["hard", "soft", "soft_pblk"], default="hard",
                    help="cell ordering of the uncertainty model (default hard: it scored best, see docs)")
     p.add_argument("--simulate", type=int, default=0, metavar="N", help="also drive N simulated robots (default 0)")
@@ -89,6 +97,7 @@ def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
 
 
 MODELS = ["halting", "simplified", "uncertainty", "case4"]
+FUSIONS = ["independent", "gated", "ci"]
 
 
 def _add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -107,14 +116,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return int(reproduce_min1997(list(args.args)))
 
 
-def _map_models(items: list[str]) -> tuple[tuple[str, str], ...]:
+def _per_map(items: list[str], choices: list[str], flag: str) -> tuple[tuple[str, str], ...]:
     out = []
     for item in items:
-        map_id, sep, model = item.partition("=")
-        if not sep or model not in MODELS or not map_id:
-            msg = f"--map-model wants MAP_ID=MODEL with MODEL one of {', '.join(MODELS)}, got {item!r}"
+        map_id, sep, value = item.partition("=")
+        if not sep or value not in choices or not map_id:
+            msg = f"{flag} wants MAP_ID=VALUE with VALUE one of {', '.join(choices)}, got {item!r}"
             raise SystemExit(msg)
-        out.append((map_id, model))
+        out.append((map_id, value))
     return tuple(out)
 
 
@@ -140,8 +149,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
         http_host=args.http_host, http_port=args.http_port,
         zenoh_listen=tuple(args.zenoh_listen or [DEFAULT_SERVER_LISTEN]),
         zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
-        resolution_m=args.resolution, model=args.model, map_models=_map_models(args.map_model),  # type: ignore[arg-type]
-        ordering=args.ordering, simulate=args.simulate, world=args.world,
+        resolution_m=args.resolution, model=args.model,
+        map_models=_per_map(args.map_model, MODELS, "--map-model"),  # type: ignore[arg-type]
+        fusion=args.fusion, map_fusion=_per_map(args.map_fusion, FUSIONS, "--map-fusion"),  # type: ignore[arg-type]
+        dynamic_maps=tuple(args.dynamic_map), ordering=args.ordering, simulate=args.simulate, world=args.world,
         sim_rate_hz=args.sim_rate, sim_seed=args.seed, status_every_s=args.status_every, log_json=args.log_json,
     )
     setup_logging(settings.log_json)

@@ -33,6 +33,10 @@ class EmbeddedBackend:
     def region_version(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> int:
         return self._mapper.get_map(map_id).region_version(bbox_m)
 
+    def read_dynamic(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> Region:
+        data, ox, oy, version = self._mapper.read_dynamic(map_id, bbox_m, MAX_REGION_CELLS)
+        return Region(map_id, data, ox, oy, self._mapper.get_map(map_id).tiles.resolution_m, version)
+
     def list_robots(self) -> list[RobotState]:
         out = []
         for robot_id in self._ingest.robot_ids():

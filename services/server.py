@@ -31,7 +31,8 @@ class EmbeddedServer:
         self.session: zenoh.Session | None = None
         self.mapper = MapperService(MapperSettings(
             resolution_m=settings.resolution_m, model=settings.model, map_models=settings.map_models,
-            ordering=settings.ordering,
+            ordering=settings.ordering, fusion=settings.fusion, map_fusion=settings.map_fusion,
+            dynamic_maps=settings.dynamic_maps,
         ))
         self.journal = Journal(settings.journal_path)
         self.ingest: IngestService | None = None

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
+from services.mapper.fusion import FusionMode
 from services.mapper.service import OrderingName, SensorModelName
 
 
@@ -22,6 +23,9 @@ class ServerSettings:
     model: SensorModelName = "halting"
     map_models: tuple[tuple[str, SensorModelName], ...] = ()
     ordering: OrderingName = "hard"
+    fusion: FusionMode = "independent"
+    map_fusion: tuple[tuple[str, FusionMode], ...] = ()
+    dynamic_maps: tuple[str, ...] = ()
     simulate: int = 0
     world: str = "office"
     sim_rate_hz: float = 10.0

@@ -57,6 +57,11 @@ class MapBackend(Protocol):
         """
         ...
 
+    def read_dynamic(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> Region:
+        """The map's short-term dynamic layer (moving obstacles; never part of the static map), as
+        log-odds decayed to the map's newest scan. Raises NotFoundError if the map keeps none."""
+        ...
+
     def list_robots(self) -> list[RobotState]: ...
 
     def robot_state(self, robot_id: str) -> RobotState:

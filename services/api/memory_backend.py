@@ -150,6 +150,11 @@ class MemoryBackend:
             readings_integrated=stored.readings_integrated,
         )
 
+    def read_dynamic(self, map_id: str, bbox_m: Bbox | None) -> Region:
+        self._check_available()
+        msg = f"map {map_id!r} keeps no dynamic layer"
+        raise NotFoundError(msg)
+
     def region_version(self, map_id: str, bbox_m: Bbox | None) -> int:
         self._check_available()
         with self._lock:

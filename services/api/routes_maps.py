@@ -219,3 +219,31 @@ async def export_nav2(
     map.yaml (mode trinary, occupied_thresh 0.65, free_thresh 0.196, origin at the lower-left pixel).
     """
     return await _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=f"nav2-{part}", bbox=bbox)
+
+
+@router.get(
+    "/{map_id}/dynamic",
+    response_class=Response,
+    summary="The short-term dynamic layer (moving obstacles) as png or npy",
+    responses={
+        200: {"description": "the layer", "content": {"image/png": {}, "application/octet-stream": {}}},
+        **_PROBLEMS,
+    },
+)
+def get_dynamic(
+    *,
+    map_id: MapIdPath,
+    backend: BackendDep,
+    bbox: BboxDep,
+    fmt: Annotated[Literal["png", "npy"], Query(alias="format")] = "png",
+) -> Response:
+    """Moving obstacles seen recently (log-odds clamped to +-3.5, decaying with T_d = 30 s of scan time);
+    never fused into the static map. Same encodings as the grid route; served uncached (it decays)."""
+    summary = backend.map_summary(map_id)
+    if bbox is not None:
+        _check_region_size(bbox, summary.resolution_m)
+    region = backend.read_dynamic(map_id, bbox)
+    body = render.render_png(_nonempty(region)) if fmt == "png" else render.render_npy(region)
+    media = "image/png" if fmt == "png" else "application/octet-stream"
+    headers = {"Cache-Control": "no-store", **dict(_region_headers(region))}
+    return Response(content=body, media_type=media, headers=headers)

@@ -13,7 +13,7 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from schemas.api import Bounds, MapSummary
 from schemas.grid import TILE_CELLS
 from schemas.wire import RobotConfig
 from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
+from services.mapper.dynamic import DynamicLayer, integrate_scan_layers
+from services.mapper.fusion import FusionMode, SensorLayout, integrate_scan
+from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.pose import MotionModel, PoseTracker, ellipse90
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
@@ -54,9 +57,22 @@ class MapperSettings:
     # A reading whose sensor position is this uncertain (90% semi-major axis) carries too little
     # information for its cost (the expanded footprint grows with it): skip it.
     max_position_ellipse_m: float = 1.0
+    # Sonar + IR fusion of ALGORITHMS.md 8.4 (robots with IR sensors): independent evidence summed in
+    # log-odds, or co-located pairs passing the gate fused first ("gated"; "ci": covariance intersection).
+    fusion: FusionMode = "independent"
+    map_fusion: tuple[tuple[str, FusionMode], ...] = ()
+    # Keep the short-term dynamic layer of 8.4 (never fused into the static map) for these maps
+    # ("*": every map). It costs a second pass over each scan's footprint.
+    dynamic_maps: tuple[str, ...] = ()
 
     def model_for(self, map_id: str) -> SensorModelName:
         return dict(self.map_models).get(map_id, self.model)
+
+    def fusion_for(self, map_id: str) -> FusionMode:
+        return dict(self.map_fusion).get(map_id, self.fusion)
+
+    def dynamic_for(self, map_id: str) -> bool:
+        return "*" in self.dynamic_maps or map_id in self.dynamic_maps
 
 
 def sensor_covariances(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
@@ -85,12 +101,21 @@ class _SensorTable:
     is_sonar: np.ndarray
     last_pose: np.ndarray  # (m, 3) last integrated sensor pose; NaN = never
     tracker: PoseTracker
+    layout: SensorLayout
+    has_ir: bool
+    last_scan_pose: np.ndarray  # (3,) robot pose at the last scan taken by the per-scan path; NaN = never
 
 
 class MapState:
-    def __init__(self, map_id: str, resolution_m: float, model: SensorModelName) -> None:
+    def __init__(
+        self, map_id: str, resolution_m: float, model: SensorModelName, fusion: FusionMode = "independent",
+        dynamic: bool = False,
+    ) -> None:
         self.map_id = map_id
         self.model = model
+        self.fusion = fusion
+        self.dynamic = DynamicLayer(resolution_m) if dynamic else None
+        self.last_stamp_ns = 0
         self.tiles = TileMap(resolution_m)
         self.lock = threading.Lock()
         self.version = 0
@@ -252,7 +277,10 @@ class MapperService:
             state = self._maps.get(map_id)
             if state is None:
                 model = self.settings.model_for(map_id)
-                state = self._maps[map_id] = MapState(map_id, self.settings.resolution_m, model)
+                state = self._maps[map_id] = MapState(
+                    map_id, self.settings.resolution_m, model, self.settings.fusion_for(map_id),
+                    self.settings.dynamic_for(map_id),
+                )
                 log.info("map %s created (%.3f m cells, %s model)", map_id, self.settings.resolution_m,
                          model, extra={"map_id": map_id})
             return state
@@ -304,6 +332,9 @@ class MapperService:
                 is_sonar=np.array([s.kind == "sonar" for s in sensors]),
                 last_pose=np.full((m, 3), np.nan),
                 tracker=self._tracker_for(obs, previous),
+                layout=SensorLayout.from_sensors(sensors),
+                has_ir=any(s.kind == "ir" for s in sensors),
+                last_scan_pose=np.full(3, np.nan),
             )
             self._tables[obs.robot_id] = table
         return table
@@ -335,24 +366,42 @@ class MapperService:
         return cov
 
     def _apply_map(self, state: MapState, group: list[Observation]) -> None:
+        """Integrate one map's observations in order.
+
+        Sonar readings of consecutive scans go to the batched kernels in one call. A scan of a robot
+        with IR sensors on a conventional map, or any scan of a map with a dynamic layer, takes the
+        per-scan fusion path (ALGORITHMS.md 8.4); pending batched readings are flushed before it, so
+        the order of updates is the order of the observations whatever the mix.
+        """
         res = state.tiles.resolution_m
         min_move = self.settings.min_move_cells * res
         min_turn = math.radians(self.settings.min_turn_deg)
         uncertain = state.model in UNCERTAIN_MODELS
+        steps: list[tuple[str, tuple[Any, ...]]] = []
         parts: list[tuple[np.ndarray, ...]] = []
         for obs in group:
             table = self._table(obs)
             cov = self._track(table, obs)
             scan = obs.scan
             pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
-            poses = sensor_world_poses(pose, table.mounts)
             ranges = np.array([np.nan if r is None else r for r in scan.ranges_m])
+            if not uncertain and (table.has_ir or state.dynamic is not None):
+                if parts:
+                    steps.append(("batch", tuple(parts)))
+                    parts = []
+                if self._scan_is_fresh(table, pose, min_move, min_turn):
+                    steps.append(("scan", (table.layout, pose, ranges, scan.stamp_ns)))
+                else:
+                    self.readings_skipped += len(ranges)
+                continue
+            poses = sensor_world_poses(pose, table.mounts)
             echo = ~np.isnan(ranges)
             # Rate limit per sensor: moved at least one cell or turned at least min_turn since last use.
             moved = np.hypot(poses[:, 0] - table.last_pose[:, 0], poses[:, 1] - table.last_pose[:, 1])
             turned = np.abs(np.angle(np.exp(1j * (poses[:, 2] - table.last_pose[:, 2]))))
             fresh = np.isnan(moved) | (moved >= min_move) | (turned >= min_turn)
             use = fresh & table.is_sonar & (echo | (self.settings.params.no_echo == "free"))
+            ir = fresh & ~table.is_sonar
             covs = None
             if uncertain and use.any():
                 if ellipse90(cov[:2, :2])[0] > self.settings.max_position_ellipse_m:
@@ -360,35 +409,100 @@ class MapperService:
                     use[:] = False
                 else:
                     covs = sensor_covariances(pose, cov, poses[use])
-            self.readings_skipped += int(len(ranges) - use.sum())
-            table.last_pose[use] = poses[use]
+            self.readings_skipped += int(len(ranges) - use.sum() - ir.sum())
+            table.last_pose[use | ir] = poses[use | ir]
             if use.any():
                 part: tuple[np.ndarray, ...] = (poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
                                                 table.beam_rad[use], table.rmin[use], table.rmax[use])
                 parts.append((*part, covs) if covs is not None else part)
+            if ir.any():
+                # On an uncertainty-aware map IR readings enter independently, with the IR ray model.
+                if parts:
+                    steps.append(("batch", tuple(parts)))
+                    parts = []
+                steps.append(("ir", (poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir])))
+        if parts:
+            steps.append(("batch", tuple(parts)))
         with state.lock:
             state.version += len(group)
-            if parts:
-                cat = [np.concatenate([p[k] for p in parts]) for k in range(len(parts[0]))]
-                model = state.model
-                if model == "uncertainty" or model == "case4":  # noqa: PLR1714 (== narrows the Literal for mypy)
-                    integrate_readings_uncertain(
-                        state.tiles, model, cat[0], cat[6], cat[1], cat[2].astype(bool), cat[3], cat[4],
-                        cat[5], self.settings.params, ordering=self.settings.ordering,
-                    )
+            for kind, args in steps:
+                if kind == "batch":
+                    self._integrate_batch(state, list(args))
+                elif kind == "ir":
+                    state.readings_integrated += len(args[1])
+                    ir_poses, ir_ranges, ir_echo, ir_max = args
+                    integrate_ir(state.tiles, ir_poses, ir_ranges, ir_echo, ir_max, IRModelParams())
+                    self._mark_sensors(state, args[0], args[3])
                 else:
-                    integrate_readings(state.tiles, model, cat[0], cat[1], cat[2].astype(bool),
-                                       cat[3], cat[4], cat[5], self.settings.params)
-                state.readings_integrated += len(cat[1])
-                # Every cell a reading touches lies within its max range (plus the range window) of
-                # the sensor; per scan, so robots far apart do not invalidate everything between them.
-                for p in parts:
-                    reach = float(p[5].max()) + 0.5
-                    state.mark_changed(float(p[0][:, 0].min()) - reach, float(p[0][:, 1].min()) - reach,
-                                       float(p[0][:, 0].max()) + reach, float(p[0][:, 1].max()) + reach)
+                    self._integrate_scan(state, *args)
+            state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
             state.robots.update(obs.robot_id for obs in group)
             state.publish()
 
+    @staticmethod
+    def _scan_is_fresh(table: _SensorTable, pose: np.ndarray, min_move: float, min_turn: float) -> bool:
+        """Scan-level rate limit of the per-scan path (2.6 applied to the robot, not to each sensor)."""
+        last = table.last_scan_pose
+        fresh = bool(np.isnan(last[0]) or math.hypot(pose[0] - last[0], pose[1] - last[1]) >= min_move
+                     or abs(math.remainder(pose[2] - last[2], math.tau)) >= min_turn)
+        if fresh:
+            table.last_scan_pose = pose.copy()
+        return fresh
+
+    def _integrate_batch(self, state: MapState, parts: list[tuple[np.ndarray, ...]]) -> None:
+        cat = [np.concatenate([p[k] for p in parts]) for k in range(len(parts[0]))]
+        model = state.model
+        if model == "uncertainty" or model == "case4":  # noqa: PLR1714 (== narrows the Literal for mypy)
+            integrate_readings_uncertain(
+                state.tiles, model, cat[0], cat[6], cat[1], cat[2].astype(bool), cat[3], cat[4],
+                cat[5], self.settings.params, ordering=self.settings.ordering,
+            )
+        else:
+            integrate_readings(state.tiles, model, cat[0], cat[1], cat[2].astype(bool),
+                               cat[3], cat[4], cat[5], self.settings.params)
+        state.readings_integrated += len(cat[1])
+        for p in parts:
+            self._mark_sensors(state, p[0], p[5])
+
+    @staticmethod
+    def _mark_sensors(state: MapState, sensor_poses: np.ndarray, max_range_m: np.ndarray) -> None:
+        # Every cell a reading touches lies within its max range (plus the range window) of the
+        # sensor; marked per scan, so robots far apart do not invalidate everything between them.
+        reach = float(max_range_m.max()) + 0.5
+        state.mark_changed(float(sensor_poses[:, 0].min()) - reach, float(sensor_poses[:, 1].min()) - reach,
+                           float(sensor_poses[:, 0].max()) + reach, float(sensor_poses[:, 1].max()) + reach)
+
+    def _integrate_scan(
+        self, state: MapState, layout: SensorLayout, pose: np.ndarray, ranges: np.ndarray, stamp_ns: int
+    ) -> None:
+        model: Literal["halting", "simplified"] = "simplified" if state.model == "simplified" else "halting"
+        if state.dynamic is not None:
+            integrate_scan_layers(state.tiles, state.dynamic, stamp_ns, layout, pose, ranges, state.fusion)
+        else:
+            integrate_scan(state.tiles, layout, pose, ranges, state.fusion, sonar_params=self.settings.params,
+                           sonar_model=model)
+        state.readings_integrated += int(np.isfinite(ranges).sum())
+        self._mark_sensors(state, sensor_world_poses(pose, layout.mounts), layout.max_range_m)
+
+    def read_dynamic(self, map_id: str, bbox_m: tuple[float, float, float, float] | None,
+                     max_cells: int) -> tuple[np.ndarray, float, float, int]:
+        """The map's dynamic layer over bbox, decayed to the newest scan stamp of the map."""
+        state = self.get_map(map_id)
+        if state.dynamic is None:
+            msg = f"map {map_id!r} keeps no dynamic layer (start the server with --dynamic-map {map_id})"
+            raise NotFoundError(msg)
+        with state.lock:
+            cells = state._cell_range(bbox_m, state.tiles.touched_cell_bounds())
+            if cells is None:
+                return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
+            ix0, iy0, ix1, iy1 = cells
+            width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
+            if width * height > max_cells:
+                msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
+                raise RegionTooLargeError(msg)
+            res = state.tiles.resolution_m
+            data = state.dynamic.read_cells(ix0, iy0, width, height, state.last_stamp_ns)
+            return data, ix0 * res, iy0 * res, state.version
 
 __all__ = ["TILE_CELLS", "MapState", "MapperService", "MapperSettings"]

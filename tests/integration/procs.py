@@ -99,9 +99,9 @@ class ServeProcess:
     def get_bytes(self, path: str) -> tuple[int, dict[str, str], bytes]:
         try:
             with urllib.request.urlopen(self.base_url + path, timeout=30) as resp:
-                return resp.status, dict(resp.headers), resp.read()
+                return resp.status, {k.lower(): v for k, v in resp.headers.items()}, resp.read()
         except urllib.error.HTTPError as err:
-            return err.code, dict(err.headers), err.read()
+            return err.code, {k.lower(): v for k, v in err.headers.items()}, err.read()
 
 
 @contextlib.contextmanager

@@ -180,3 +180,25 @@ def test_restart_loses_no_acked_scan_and_replays_the_same_map(tmp_path: Path) ->
         _, _, after = again.get_bytes("/v1/maps/default/grid?format=npy")
     assert np.array_equal(np.load(io.BytesIO(before)), np.load(io.BytesIO(after)))
     assert before == after
+
+
+def test_sonar_and_ir_robot_over_zenoh_with_fusion_and_dynamic_layer(tmp_path: Path) -> None:
+    from clients.sim.fusion_world import FusionRobot, default_crowd, fusion_office
+
+    sim = FusionRobot("ir1", fusion_office(), 0, crowd=default_crowd(0), seed=2, map_id="f")
+    extra = ["--map-fusion", "f=gated", "--dynamic-map", "f"]
+    with serving(tmp_path / "data", extra=extra) as srv, client_session(srv.zenoh_endpoint) as session:
+        robot = RobotClient(session, sim.config(), epoch=1)
+        for _ in range(200):
+            robot.send_scan(sim.next_scan())
+        assert robot.flush(60) and not robot.rejects
+        robot.close()
+        assert wait_until(lambda: srv.get_json("/v1/maps/f")["scans_integrated"] == 200, 30)
+        status, headers, body = srv.get_bytes("/v1/maps/f/dynamic?format=npy")
+        assert status == 200, body[:200]
+        layer = np.load(io.BytesIO(body))
+        assert layer.shape[0] > 0 and float(layer.max()) > 0.5  # something moved, or was new, recently
+        status, headers, _ = srv.get_bytes("/v1/maps/f/dynamic?format=png")
+        assert status == 200 and headers["content-type"] == "image/png"
+        status, headers, body = srv.get_bytes("/v1/maps/nope/dynamic")
+        assert status == 404 and headers["content-type"].startswith("application/problem+json")

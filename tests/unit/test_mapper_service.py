@@ -99,3 +99,35 @@ def test_uncertainty_model_maps_differ_and_too_uncertain_readings_are_skipped() 
     strict = MapperService(MapperSettings(model="uncertainty", max_position_ellipse_m=1e-6))
     strict.apply(obs)
     assert strict.readings_too_uncertain > 0
+
+
+def _ir_observations(n: int) -> list[Observation]:
+    from clients.sim.fusion_world import FusionRobot, default_crowd, fusion_office
+
+    robot = FusionRobot("ir1", fusion_office(), 0, crowd=default_crowd(0), seed=1, map_id="f")
+    config = robot.config()
+    return [Observation(k + 1, "ir1", "f", config, robot.next_scan()) for k in range(n)]
+
+
+def test_robots_with_ir_take_the_fusion_path_and_feed_the_dynamic_layer() -> None:
+    obs = _ir_observations(150)
+    assert any(s.kind == "ir" for s in obs[0].config.sensors)
+    sonar_only = [Observation(o.jseq, o.robot_id, o.map_id,
+                              o.config.model_copy(update={"sensors": o.config.sensors[:16]}),
+                              o.scan.model_copy(update={"ranges_m": o.scan.ranges_m[:16]})) for o in obs]
+    independent, gated, plain = (MapperService(MapperSettings(resolution_m=0.05, fusion=f, dynamic_maps=d))
+                                 for f, d in (("independent", ("f",)), ("gated", ()), ("independent", ())))
+    independent.apply(obs)
+    gated.apply(obs)
+    plain.apply(sonar_only)
+    digests = {s.get_map("f").tiles.digest() for s in (independent, gated, plain)}
+    assert len(digests) == 3  # IR changes the map, and the fusion mode matters
+    dyn, _, _, _ = independent.read_dynamic("f", None, 10**8)
+    assert dyn.shape[0] > 0 and np.abs(dyn).max() > 0
+    with pytest.raises(NotFoundError):
+        gated.read_dynamic("f", None, 10**8)
+    # Same inputs, same maps (the dynamic layer decays by scan stamps, not the wall clock).
+    again = MapperService(MapperSettings(resolution_m=0.05, fusion="independent", dynamic_maps=("f",)))
+    again.apply(obs)
+    assert again.get_map("f").tiles.digest() == independent.get_map("f").tiles.digest()
+    assert np.array_equal(again.read_dynamic("f", None, 10**8)[0], dyn)
