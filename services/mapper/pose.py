@@ -65,6 +65,23 @@ def compound(x1: ArrayLike, x2: ArrayLike) -> np.ndarray:
     )  # fmt: skip
 
 
+def _step_scalar(o_prev: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """((-)o_prev) (+) o with scalar math: the odometry increment, the per-scan hot path."""
+    c, s = math.cos(o_prev[2]), math.sin(o_prev[2])
+    dx, dy = o[0] - o_prev[0], o[1] - o_prev[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap(o[2] - o_prev[2])])
+
+
+def _compound_scalar(x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x1 (+) x2, J1, J2) for single poses without validation (inputs are checked by the caller)."""
+    c, s = math.cos(x1[2]), math.sin(x1[2])
+    ex, ey = x2[0] * c - x2[1] * s, x2[0] * s + x2[1] * c
+    x3 = np.array([x1[0] + ex, x1[1] + ey, wrap(x1[2] + x2[2])])
+    j1 = np.array([[1.0, 0.0, -ey], [0.0, 1.0, ex], [0.0, 0.0, 1.0]])
+    j2 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return x3, j1, j2
+
+
 def compound_jacobians(x1: ArrayLike, x2: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Exact J1 = d(x1 (+) x2)/dx1 and J2 = d(x1 (+) x2)/dx2, each (3, 3)."""
     a, b = _pose(x1, "x1"), _pose(x2, "x2")
@@ -218,7 +235,7 @@ class PoseTracker:
                 self._x = o.copy()
             self._start_segment(self._o_prev)
             return self.pose, self.covariance
-        step = compound(inverse(self._o_prev)[0], o)
+        step = _step_scalar(self._o_prev, o)
         if self.model.kind == "random_walk":
             self._random_walk(step)
         else:
@@ -231,9 +248,9 @@ class PoseTracker:
         ds, dth = _path_length(step), abs(step[2])
         c_u = ds * _in_travel_frame(m.c_move, step[0] < 0.0) + dth * m.c_turn
         assert self._x is not None
-        j1, j2 = compound_jacobians(self._x, step)
-        self._x = compound(self._x, step)
-        self._c = propagate(self._c, j1, c_u, j2)
+        self._x, j1, j2 = _compound_scalar(self._x, step)
+        out = j1 @ self._c @ j1.T + j2 @ c_u @ j2.T
+        self._c = 0.5 * (out + out.T)
 
     def _step_kind(self, step: np.ndarray) -> str | None:
         m = self.model
@@ -259,7 +276,7 @@ class PoseTracker:
     def _segment(self, step: np.ndarray, o: np.ndarray) -> None:
         assert self._o0 is not None and self._o_prev is not None
         kind = self._step_kind(step)
-        rel = compound(inverse(self._o0)[0], o)
+        rel = _step_scalar(self._o0, o)
         if not self._continues(kind, step, rel):
             # Close the segment at the previous scan: its (x, C) already is the chain end.
             self._start_segment(self._o_prev)
@@ -276,9 +293,9 @@ class PoseTracker:
         if self._kind in ("turn", "arc"):
             c_u = c_u + self._turn**2 * m.c_turn
         assert self._x0 is not None
-        j1, j2 = compound_jacobians(self._x0, rel)
-        self._x = compound(self._x0, rel)
-        self._c = propagate(self._c0, j1, c_u, j2)
+        self._x, j1, j2 = _compound_scalar(self._x0, rel)
+        out = j1 @ self._c0 @ j1.T + j2 @ c_u @ j2.T
+        self._c = 0.5 * (out + out.T)
 
 
 def sensor_covariance(robot_pose: ArrayLike, c_robot: ArrayLike, mount: ArrayLike) -> np.ndarray:
