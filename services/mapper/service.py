@@ -176,22 +176,33 @@ class MapState:
         _, versions, touched = self._published
         return self._version_of(self._cell_range(bbox_m, touched), versions)
 
+    def _region_cells(
+        self, bbox_m: tuple[float, float, float, float] | None, max_cells: int
+    ) -> tuple[int, int, int, int] | None:
+        """(ix0, iy0, width, height) of the cells meeting bbox, None for an empty map (lock held)."""
+        cells = self._cell_range(bbox_m, self.tiles.touched_cell_bounds())
+        if cells is None:
+            return None
+        ix0, iy0, ix1, iy1 = cells
+        width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
+        if width * height > max_cells:
+            msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
+            raise RegionTooLargeError(msg)
+        return ix0, iy0, width, height
+
     def read_region(self, bbox_m: tuple[float, float, float, float] | None, max_cells: int) -> tuple[
         np.ndarray, float, float, int
     ]:
         """(log_odds (h, w) float32 copy, origin_x_m, origin_y_m, region version) of the cells meeting bbox."""
         res = self.tiles.resolution_m
         with self.lock:
-            cells = self._cell_range(bbox_m, self.tiles.touched_cell_bounds())
-            if cells is None:
+            region = self._region_cells(bbox_m, max_cells)
+            if region is None:
                 return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
-            ix0, iy0, ix1, iy1 = cells
-            width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
-            if width * height > max_cells:
-                msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
-                raise RegionTooLargeError(msg)
+            ix0, iy0, width, height = region
             data = self.tiles.read_cells(ix0, iy0, width, height)
-            return data, ix0 * res, iy0 * res, self._version_of(cells, self.tile_versions)
+            version = self._version_of((ix0, iy0, ix0 + width - 1, iy0 + height - 1), self.tile_versions)
+            return data, ix0 * res, iy0 * res, version
 
     def mark_changed(self, x0_m: float, y0_m: float, x1_m: float, y1_m: float) -> None:
         """Give every tile meeting the box the current map version (caller holds the lock)."""
@@ -493,14 +504,10 @@ class MapperService:
             msg = f"map {map_id!r} keeps no dynamic layer (start the server with --dynamic-map {map_id})"
             raise NotFoundError(msg)
         with state.lock:
-            cells = state._cell_range(bbox_m, state.tiles.touched_cell_bounds())
-            if cells is None:
+            region = state._region_cells(bbox_m, max_cells)
+            if region is None:
                 return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
-            ix0, iy0, ix1, iy1 = cells
-            width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
-            if width * height > max_cells:
-                msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
-                raise RegionTooLargeError(msg)
+            ix0, iy0, width, height = region
             res = state.tiles.resolution_m
             data = state.dynamic.read_cells(ix0, iy0, width, height, state.last_stamp_ns)
             return data, ix0 * res, iy0 * res, state.version

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -57,6 +58,54 @@ def _echo_u8(echo: ArrayLike, n: int) -> np.ndarray:
     return arr.astype(np.uint8)
 
 
+@dataclass(frozen=True)
+class Readings:
+    """Validated readings as the kernels take them: C-contiguous float64 (n,) arrays, poses (n, 3)."""
+
+    poses: np.ndarray
+    ranges: np.ndarray  # the range of each echo, NaN-free (kernels._check_readings fills it)
+    echo_u8: np.ndarray
+    beam: np.ndarray
+    rmin: np.ndarray
+    rmax: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.poses.shape[0])
+
+
+def validated_readings(  # noqa: PLR0917 (the wrappers pass their arguments through positionally)
+    tilemap: TileMap,
+    sensor_poses: ArrayLike,
+    ranges_m: ArrayLike,
+    echo: ArrayLike,
+    beam_width_rad: ArrayLike,
+    min_range_m: ArrayLike,
+    max_range_m: ArrayLike,
+) -> Readings:
+    """Shapes, dtypes and limits shared by every sonar update wrapper; raises BadRequestError."""
+    try:
+        poses = np.ascontiguousarray(np.asarray(sensor_poses, dtype=np.float64))
+    except (TypeError, ValueError) as exc:
+        msg = f"sensor_poses must be numeric: {exc}"
+        raise BadRequestError(msg) from exc
+    if poses.ndim != 2 or poses.shape[1] != 3:
+        msg = f"sensor_poses must have shape (n, 3) [x_m, y_m, yaw_rad], got {poses.shape}"
+        raise BadRequestError(msg)
+    n = poses.shape[0]
+    echo_u8 = _echo_u8(echo, n)
+    raw_ranges = _float_array("ranges_m", ranges_m, n)
+    beam = _float_array("beam_width_rad", beam_width_rad, n)
+    rmin = _float_array("min_range_m", min_range_m, n)
+    rmax = _float_array("max_range_m", max_range_m, n)
+    ranges = np.empty(n)
+    failed = kernels._check_readings(poses, raw_ranges, echo_u8, beam, rmin, rmax, MAX_BEAM_WIDTH_RAD,
+                                     MAX_REACH_CELLS * tilemap.resolution_m, ranges)  # fmt: skip
+    if failed:
+        raise BadRequestError(_CHECKS[failed])
+    return Readings(poses, ranges, echo_u8, beam, rmin, rmax)
+
+
 def integrate_readings(  # noqa: PLR0917 (the mapper calls it positionally)
     tilemap: TileMap,
     model: Model,
@@ -81,28 +130,11 @@ def integrate_readings(  # noqa: PLR0917 (the mapper calls it positionally)
     if not isinstance(params, SonarModelParams):
         msg = f"params must be SonarModelParams, got {type(params).__name__}"
         raise BadRequestError(msg)
-    try:
-        poses = np.ascontiguousarray(np.asarray(sensor_poses, dtype=np.float64))
-    except (TypeError, ValueError) as exc:
-        msg = f"sensor_poses must be numeric: {exc}"
-        raise BadRequestError(msg) from exc
-    if poses.ndim != 2 or poses.shape[1] != 3:
-        msg = f"sensor_poses must have shape (n, 3) [x_m, y_m, yaw_rad], got {poses.shape}"
-        raise BadRequestError(msg)
-    n = poses.shape[0]
-    echo_u8 = _echo_u8(echo, n)
-    raw_ranges = _float_array("ranges_m", ranges_m, n)
-    beam = _float_array("beam_width_rad", beam_width_rad, n)
-    rmin = _float_array("min_range_m", min_range_m, n)
-    rmax = _float_array("max_range_m", max_range_m, n)
-    res = tilemap.resolution_m
-    ranges = np.empty(n)
-    failed = kernels._check_readings(poses, raw_ranges, echo_u8, beam, rmin, rmax, MAX_BEAM_WIDTH_RAD,
-                                     MAX_REACH_CELLS * res, ranges)  # fmt: skip
-    if failed:
-        raise BadRequestError(_CHECKS[failed])
-    if n == 0:
+    rd = validated_readings(tilemap, sensor_poses, ranges_m, echo, beam_width_rad, min_range_m, max_range_m)
+    if rd.n == 0:
         return 0
+    res = tilemap.resolution_m
+    poses, ranges, echo_u8, beam, rmin, rmax = rd.poses, rd.ranges, rd.echo_u8, rd.beam, rd.rmin, rd.rmax
     packed = packed_params(params)
     code = _MODELS[model]
     boxes = kernels._footprint_bboxes(code, res, poses, ranges, echo_u8, beam, rmax, packed)

@@ -12,9 +12,9 @@ from services.errors import BadRequestError
 from services.mapper import kernels
 from services.mapper import kernels_uncertain as ku
 from services.mapper.pose import K2_90
-from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams, packed_params
+from services.mapper.sensor_model import SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
-from services.mapper.update import _CHECKS, MAX_REACH_CELLS, _echo_u8, _float_array, _groups, _window
+from services.mapper.update import MAX_REACH_CELLS, _groups, _window, validated_readings
 
 UncertainModel = Literal["uncertainty", "case4"]
 Ordering = Literal["hard", "soft", "soft_pblk"]
@@ -115,29 +115,12 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
         if not (isinstance(value, (int, float)) and 0.0 < value < 1e3):
             msg = f"{name} must be a number in (0, 1000), got {value!r}"
             raise BadRequestError(msg)
-    try:
-        poses = np.ascontiguousarray(np.asarray(sensor_poses, dtype=np.float64))
-    except (TypeError, ValueError) as exc:
-        msg = f"sensor_poses must be numeric: {exc}"
-        raise BadRequestError(msg) from exc
-    if poses.ndim != 2 or poses.shape[1] != 3:
-        msg = f"sensor_poses must have shape (n, 3) [x_m, y_m, yaw_rad], got {poses.shape}"
-        raise BadRequestError(msg)
-    n = poses.shape[0]
-    covs = _covariances(sensor_covs, n)
-    echo_u8 = _echo_u8(echo, n)
-    raw_ranges = _float_array("ranges_m", ranges_m, n)
-    beam = _float_array("beam_width_rad", beam_width_rad, n)
-    rmin = _float_array("min_range_m", min_range_m, n)
-    rmax = _float_array("max_range_m", max_range_m, n)
-    res = tilemap.resolution_m
-    ranges = np.empty(n)
-    failed = kernels._check_readings(poses, raw_ranges, echo_u8, beam, rmin, rmax, MAX_BEAM_WIDTH_RAD,
-                                     MAX_REACH_CELLS * res, ranges)  # fmt: skip
-    if failed:
-        raise BadRequestError(_CHECKS[failed])
-    if n == 0:
+    rd = validated_readings(tilemap, sensor_poses, ranges_m, echo, beam_width_rad, min_range_m, max_range_m)
+    covs = _covariances(sensor_covs, rd.n)
+    if rd.n == 0:
         return 0
+    res = tilemap.resolution_m
+    poses, ranges, echo_u8, beam, rmin, rmax = rd.poses, rd.ranges, rd.echo_u8, rd.beam, rd.rmin, rd.rmax
     unc = uncertainty_terms(model, covs, float(kappa))
     sig_r = np.hypot(params.sigma_r_rel * ranges + params.sigma_r_abs_m, res / np.sqrt(12.0))
     reach = ranges + params.window_sigmas * np.sqrt(sig_r**2 + unc[:, ku.U_V0] + unc[:, ku.U_LAM])
