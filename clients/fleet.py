@@ -37,6 +37,9 @@ class FleetSettings:
     robot_prefix: str = "sim"
     # Simulated seconds per wall-clock second (scans keep their simulated stamps).
     speedup: float = 1.0
+    # Robots report localised poses (truth + noise of these sigmas, with pose_covariance); None: they
+    # report raw odometry with the Table 1 drift (dead reckoning).
+    localiser_sigma: tuple[float, float] | None = (0.01, 0.0025)
 
 
 def make_robots(settings: FleetSettings) -> list[SimRobot]:
@@ -49,7 +52,7 @@ def make_robots(settings: FleetSettings) -> list[SimRobot]:
             rate_hz=settings.rate_hz, speed_m_s=settings.speed_m_s,
             # The robots follow their routes exactly and the Table 1 error goes into their odometry:
             # the same drift between odometry and truth, without robots driving into door frames.
-            error_on="odom", start_index=k // len(routes),
+            error_on="odom", start_index=k // len(routes), localiser_sigma=settings.localiser_sigma,
         )
         for k in range(settings.robots)
     ]

@@ -121,3 +121,21 @@ class QualityReport(ApiModel):
     mcc: float
     occ_thresh: float
     coverage: float = Field(description="share of scored truth cells the map has observed")
+
+
+class Contributions(BaseModel):
+    """GET /v1/maps/{map_id}/contributions: robot_id -> weight of its contribution (1 = full)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    map_id: str
+    weights: dict[str, float]
+
+
+class ContributionChange(BaseModel):
+    """DELETE /v1/maps/{map_id}/contributions/{robot_id}: the new weight and the rebuilt map's version."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    map_id: str
+    robot_id: str
+    weight: float
+    version: int

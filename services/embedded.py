@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import math
 import time
 
+import numpy as np
+
 from schemas.api import Ellipse, Health, MapSummary, RobotState
-from services.api.backend import MAX_REGION_CELLS, Region
-from services.errors import NotFoundError
+from services.api.backend import MAX_REGION_CELLS, ChangeBatch, LocalGridData, Region, TileData
+from services.errors import NotFoundError, RegionTooLargeError
 from services.ingest.service import IngestService
+from services.mapper.assembly import clamp_read
 from services.mapper.pose import ellipse90
 from services.mapper.service import MapperService
 
@@ -36,6 +40,30 @@ class EmbeddedBackend:
     def read_dynamic(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> Region:
         data, ox, oy, version = self._mapper.read_dynamic(map_id, bbox_m, MAX_REGION_CELLS)
         return Region(map_id, data, ox, oy, self._mapper.get_map(map_id).tiles.resolution_m, version)
+
+    def read_tile(self, map_id: str, tx: int, ty: int) -> TileData:
+        data, version = self._mapper.read_tile(map_id, tx, ty)
+        tiles = self._mapper.get_map(map_id).tiles
+        return TileData(map_id, tx, ty, data, version, tiles.resolution_m, tiles.tile_cells)
+
+    def changes_since(self, map_id: str, version: int) -> ChangeBatch:
+        records, complete = self._mapper.changes_since(map_id, version)
+        return ChangeBatch(map_id, records, complete, self._mapper.get_map(map_id).summary().version)
+
+    def local_grid(self, robot_id: str) -> LocalGridData:
+        map_id, data, ox, oy, res, pose, cov = self._mapper.local_grid(robot_id)
+        return LocalGridData(robot_id, map_id, data, ox, oy, res, (float(pose[0]), float(pose[1]), float(pose[2])),
+                             tuple(float(v) for v in cov.ravel()))
+
+    def set_contribution_weight(self, map_id: str, robot_id: str, weight: float) -> int:
+        return self._mapper.set_contribution_weight(map_id, robot_id, weight)
+
+    def contributions(self, map_id: str) -> dict[str, float]:
+        return self._mapper.contributions(map_id)
+
+    def read_region_at(self, map_id: str, resolution_m: float,
+                       bbox_m: tuple[float, float, float, float] | None) -> Region:
+        return region_at(self._mapper, map_id, resolution_m, bbox_m)
 
     def list_robots(self) -> list[RobotState]:
         out = []
@@ -75,3 +103,24 @@ class EmbeddedBackend:
             robots=len(self._ingest.robot_ids()),
             uptime_s=time.monotonic() - self._started,
         )
+
+
+def region_at(mapper: MapperService, map_id: str, resolution_m: float,
+              bbox_m: tuple[float, float, float, float] | None) -> Region:
+    """A region of the map rebuilt at another resolution (shared by the embedded and mapper nodes)."""
+    tiles = mapper.render_at(map_id, resolution_m)
+    if bbox_m is None:
+        cells = tiles.touched_cell_bounds()
+        if cells is None:
+            return Region(map_id, np.zeros((0, 0), np.float32), 0.0, 0.0, resolution_m, 0)
+        ix0, iy0, ix1, iy1 = cells
+    else:
+        ix0, iy0 = math.floor(bbox_m[0] / resolution_m), math.floor(bbox_m[1] / resolution_m)
+        ix1, iy1 = math.ceil(bbox_m[2] / resolution_m) - 1, math.ceil(bbox_m[3] / resolution_m) - 1
+    w, h = ix1 - ix0 + 1, iy1 - iy0 + 1
+    if w * h > MAX_REGION_CELLS:
+        msg = f"region of {w} x {h} cells exceeds the limit of {MAX_REGION_CELLS} cells"
+        raise RegionTooLargeError(msg)
+    data = clamp_read(tiles.read_cells(ix0, iy0, w, h))
+    return Region(map_id, data, ix0 * resolution_m, iy0 * resolution_m, resolution_m,
+                  mapper.get_map(map_id).summary().version)

@@ -61,7 +61,9 @@ class SimRobot:
     ``route`` is a list of waypoints or an index into ``world.routes``; ``start_index`` rotates the
     loop so robots sharing a route start apart. ``motion_error`` is True (Table 1), False (perfect
     motion) or a MotionError; ``error_on`` picks whether it moves the true pose ("true", [S1]) or
-    the odometry ("odom"; see clients/sim/motion.py).
+    the odometry ("odom"; see clients/sim/motion.py). ``localiser_sigma`` = (sigma_xy_m, sigma_yaw_rad)
+    makes the robot report a localised pose instead of its odometry: the true pose plus independent
+    Gaussian noise of those sigmas, with the matching ``pose_covariance`` (a robot with a localiser).
     """
 
     def __init__(  # noqa: PLR0917 (the documented positional order of the brief)
@@ -85,6 +87,7 @@ class SimRobot:
         start_index: int = 0,
         collision_radius_m: float = 0.0,
         error_on: Literal["true", "odom"] = "true",
+        localiser_sigma: tuple[float, float] | None = None,
     ) -> None:
         self.world = get_world(world) if isinstance(world, str) else world
         waypoints: Route = (
@@ -115,8 +118,10 @@ class SimRobot:
             err = MotionError.none()
         else:
             err = motion_error
-        motion_ss, sonar_ss = np.random.SeedSequence(self.seed).spawn(2)
+        motion_ss, sonar_ss, loc_ss = np.random.SeedSequence(self.seed).spawn(3)
         self._sonar_rng = np.random.Generator(np.random.PCG64(sonar_ss))
+        self._loc_rng = np.random.Generator(np.random.PCG64(loc_ss))
+        self.localiser_sigma = localiser_sigma
         self.follower = RouteFollower(
             self.route,
             speed_m_s=speed_m_s,
@@ -193,7 +198,14 @@ class SimRobot:
 
     def _fire(self) -> Scan:
         seq = self._seq
-        stamp, odom, _, ranges = self._fire_raw()
+        stamp, odom, true, ranges = self._fire_raw()
+        cov = None
+        if self.localiser_sigma is not None:
+            s_xy, s_yaw = self.localiser_sigma
+            noise = self._loc_rng.normal(0.0, 1.0, 3) * np.array([s_xy, s_xy, s_yaw])
+            odom = true + noise
+            odom[2] = math.atan2(math.sin(odom[2]), math.cos(odom[2]))
+            cov = [s_xy * s_xy, 0.0, 0.0, 0.0, s_xy * s_xy, 0.0, 0.0, 0.0, s_yaw * s_yaw]
         return Scan(
             robot_id=self.robot_id,
             epoch=self.epoch,
@@ -201,6 +213,7 @@ class SimRobot:
             stamp_ns=stamp,
             odom=Pose2D(x_m=float(odom[0]), y_m=float(odom[1]), yaw_rad=float(odom[2])),
             ranges_m=[None if math.isnan(r) else float(r) for r in ranges],
+            pose_covariance=cov,
         )
 
     def _to_next_firing(self) -> None:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
-from services.api import routes_health, routes_maps, routes_quality, routes_robots
+from services.api import routes_health, routes_maps, routes_quality, routes_robots, routes_tiles
 from services.api.backend import MapBackend
 from services.api.cache import RenderCache
 from services.api.errors import BodyLimitMiddleware, install_error_handlers
@@ -44,12 +44,13 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
         app.add_middleware(
             CORSMiddleware,
             allow_origins=list(settings.cors_origins),
-            allow_methods=["GET"],
+            allow_methods=["GET"],  # browsers read; writes stay same-origin
             allow_headers=["If-None-Match"],
             expose_headers=list(_EXPOSED_HEADERS),
         )
     app.include_router(routes_health.router)
     app.include_router(routes_maps.router)
+    app.include_router(routes_tiles.router)
     app.include_router(routes_robots.router)
     app.include_router(routes_quality.router)
     return app

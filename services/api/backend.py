@@ -34,6 +34,47 @@ class Region:
     version: int = 0  # region_version at the time of the copy
 
 
+@dataclass(frozen=True)
+class TileData:
+    """One global tile: (T, T) float32 clamped log-odds (rows = y) or None if never written."""
+
+    map_id: str
+    tx: int
+    ty: int
+    log_odds: np.ndarray | None
+    version: int
+    resolution_m: float
+    tile_cells: int
+
+
+@dataclass(frozen=True)
+class ChangeBatch:
+    """Tile changes after a version: records (version, ((tx, ty), ...)) in version order.
+
+    ``complete`` is False when the change log no longer reaches back to the asked version (the
+    follower must reload); ``version`` is the map's current version.
+    """
+
+    map_id: str
+    records: list[tuple[int, tuple[tuple[int, int], ...]]]
+    complete: bool
+    version: int
+
+
+@dataclass(frozen=True)
+class LocalGridData:
+    """A robot's local grid window: (size, size) float32 clamped log-odds with its anchor."""
+
+    robot_id: str
+    map_id: str
+    log_odds: np.ndarray
+    origin_x_m: float
+    origin_y_m: float
+    resolution_m: float
+    anchor_pose: tuple[float, float, float]
+    anchor_covariance: tuple[float, ...]
+
+
 class MapBackend(Protocol):
     def list_maps(self) -> list[MapSummary]: ...
 
@@ -60,6 +101,32 @@ class MapBackend(Protocol):
     def read_dynamic(self, map_id: str, bbox_m: tuple[float, float, float, float] | None) -> Region:
         """The map's short-term dynamic layer (moving obstacles; never part of the static map), as
         log-odds decayed to the map's newest scan. Raises NotFoundError if the map keeps none."""
+        ...
+
+    def read_tile(self, map_id: str, tx: int, ty: int) -> TileData:
+        """Raises NotFoundError for an unknown map."""
+        ...
+
+    def changes_since(self, map_id: str, version: int) -> ChangeBatch:
+        """Raises NotFoundError for an unknown map."""
+        ...
+
+    def local_grid(self, robot_id: str) -> LocalGridData:
+        """Raises NotFoundError for a robot without a local grid."""
+        ...
+
+    def set_contribution_weight(self, map_id: str, robot_id: str, weight: float) -> int:
+        """Re-weight (0 removes) a robot's contribution and rebuild the map; returns the new version."""
+        ...
+
+    def contributions(self, map_id: str) -> dict[str, float]:
+        """robot_id -> weight of every robot that contributed to the map."""
+        ...
+
+    def read_region_at(self, map_id: str, resolution_m: float,
+                       bbox_m: tuple[float, float, float, float] | None) -> Region:
+        """The map rebuilt from its contributions at another resolution (an integer multiple of the
+        local cells; ALGORITHMS.md 10.5). Raises BadRequestError for another ratio."""
         ...
 
     def list_robots(self) -> list[RobotState]: ...

@@ -17,7 +17,7 @@ import numpy as np
 
 from schemas.api import Bounds, Health, MapSummary, RobotState
 from schemas.grid import TILE_CELLS
-from services.api.backend import MAX_REGION_CELLS, Region
+from services.api.backend import MAX_REGION_CELLS, ChangeBatch, LocalGridData, Region, TileData
 from services.api.cache import Bbox
 from services.errors import BadRequestError, NotFoundError, RegionTooLargeError, UnavailableError
 
@@ -185,6 +185,46 @@ class MemoryBackend:
             resolution_m=stored.resolution_m,
             version=stored.version,
         )
+
+    def read_tile(self, map_id: str, tx: int, ty: int) -> TileData:
+        """Tiles of the map frame's lattice (origin 0); only for maps with a lattice-aligned origin."""
+        stored = self._stored_checked(map_id)
+        res, t = stored.resolution_m, TILE_CELLS
+        bbox = (tx * t * res, ty * t * res, (tx + 1) * t * res, (ty + 1) * t * res)
+        region = self.read_region(map_id, bbox)
+        data = region.log_odds if region.log_odds.shape == (t, t) and region.log_odds.any() else None
+        return TileData(map_id, tx, ty, data, stored.version if data is not None else 0, res, t)
+
+    def changes_since(self, map_id: str, version: int) -> ChangeBatch:
+        stored = self._stored_checked(map_id)
+        # No change log is kept: a follower behind the current version must reload.
+        return ChangeBatch(map_id, [], version >= stored.version, stored.version)
+
+    def local_grid(self, robot_id: str) -> LocalGridData:
+        self._check_available()
+        msg = f"robot {robot_id!r} has no local grid here"
+        raise NotFoundError(msg)
+
+    def set_contribution_weight(self, map_id: str, robot_id: str, weight: float) -> int:
+        self._stored_checked(map_id)
+        msg = f"map {map_id!r} keeps no per-robot contributions"
+        raise NotFoundError(msg)
+
+    def contributions(self, map_id: str) -> dict[str, float]:
+        self._stored_checked(map_id)
+        return {}
+
+    def read_region_at(self, map_id: str, resolution_m: float, bbox_m: Bbox | None) -> Region:
+        stored = self._stored_checked(map_id)
+        if resolution_m != stored.resolution_m:
+            msg = "this backend keeps no contributions to rebuild the map at another resolution"
+            raise BadRequestError(msg)
+        return self.read_region(map_id, bbox_m)
+
+    def _stored_checked(self, map_id: str) -> _StoredMap:
+        self._check_available()
+        with self._lock:
+            return self._stored(map_id)
 
     def list_robots(self) -> list[RobotState]:
         self._check_available()

@@ -17,11 +17,11 @@ from fastapi import APIRouter, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from schemas.api import MapList, MapSummary, Problem
+from schemas.api import ContributionChange, Contributions, MapList, MapSummary, Problem
 from services.api import render
 from services.api.backend import MAX_REGION_CELLS, MapBackend, Region
 from services.api.cache import Bbox, RenderCache, Rendered, RenderKey
-from services.api.deps import BackendDep, BboxDep, MapIdPath, RenderCacheDep
+from services.api.deps import BackendDep, BboxDep, MapIdPath, RenderCacheDep, RobotIdPath
 from services.errors import BadRequestError, RegionTooLargeError
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
@@ -30,6 +30,7 @@ GridFormat = Literal["png", "npy", "occupancy_grid"]
 Nav2Part = Literal["zip", "yaml", "pgm"]
 
 CACHE_CONTROL = "no-cache"
+_RES_HELP = "rebuild the map at this cell size in metres (default: the map's own)"
 _JSON = "application/json"
 _PROBLEMS: dict[int | str, dict[str, Any]] = {
     404: {"model": Problem, "description": "unknown map"},
@@ -179,8 +180,12 @@ async def get_grid(
     cache: RenderCacheDep,
     bbox: BboxDep,
     fmt: Annotated[GridFormat, Query(alias="format")] = "png",
+    resolution_m: Annotated[float | None, Query(gt=0, le=100, description=_RES_HELP)] = None,
 ) -> Response:
     """Cells intersecting bbox (default: the map's bounds).
+
+    With **resolution_m** other than the map's, the map is rebuilt from the robots' stored contributions
+    at that resolution (an integer multiple of the local cells; ALGORITHMS.md 10.5) and served uncached.
 
     - **png**: 8-bit greyscale, +y up (top row = highest y), shade round(255 * (1 - p)), so
       occupied is dark; cells never observed (log-odds exactly 0) are 205.
@@ -190,6 +195,14 @@ async def get_grid(
     - **occupancy_grid**: JSON shaped like ROS nav_msgs/OccupancyGrid; data row-major from the
       origin cell, -1 unknown, else round(100 p). The stamp is 0 (ROS: "latest").
     """
+    if resolution_m is not None and resolution_m != backend.map_summary(map_id).resolution_m:
+        if bbox is not None:
+            _check_region_size(bbox, resolution_m)
+        region = await run_in_threadpool(backend.read_region_at, map_id, resolution_m, bbox)
+        encode, media_type, _ = _ENCODERS[fmt]
+        body = await run_in_threadpool(encode, region)
+        return Response(body, media_type=media_type, headers={"Cache-Control": "no-store",
+                                                              **dict(_region_headers(region))})
     return await _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=fmt, bbox=bbox)
 
 
@@ -247,3 +260,25 @@ def get_dynamic(
     media = "image/png" if fmt == "png" else "application/octet-stream"
     headers = {"Cache-Control": "no-store", **dict(_region_headers(region))}
     return Response(content=body, media_type=media, headers=headers)
+
+
+@router.get("/{map_id}/contributions", response_model=Contributions, responses=_PROBLEMS,
+            summary="The robots that contributed to a map, with their weights")
+def get_contributions(map_id: MapIdPath, backend: BackendDep) -> Contributions:
+    return Contributions(map_id=map_id, weights=backend.contributions(map_id))
+
+
+@router.delete(
+    "/{map_id}/contributions/{robot_id}", response_model=ContributionChange, responses=_PROBLEMS,
+    summary="Remove (or down-weight) one robot's contribution to a map (admin)",
+)
+def delete_contribution(
+    map_id: MapIdPath,
+    robot_id: RobotIdPath,
+    backend: BackendDep,
+    weight: Annotated[float, Query(ge=0.0, le=1.0, description="0 removes; in (0, 1) down-weights")] = 0.0,
+) -> ContributionChange:
+    """The map is rebuilt as the weighted sum of the robots' stored local-grid contributions; later
+    evidence of the robot enters with the same weight."""
+    version = backend.set_contribution_weight(map_id, robot_id, weight)
+    return ContributionChange(map_id=map_id, robot_id=robot_id, weight=weight, version=version)

@@ -11,9 +11,10 @@ import logging
 import math
 import queue
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -21,9 +22,20 @@ from schemas.api import Bounds, MapSummary
 from schemas.grid import TILE_CELLS
 from schemas.wire import RobotConfig
 from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
+from services.mapper.assembly import (
+    AnchorPolicy,
+    clamp_read,
+    farthest_m,
+    fuse_box,
+    rebuild,
+    resolution_factor,
+    sigma_eff_m,
+)
 from services.mapper.dynamic import DynamicLayer, integrate_scan_layers
 from services.mapper.fusion import FusionMode, SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams, integrate_ir
+from services.mapper.local_grid import LocalGrid
+from services.mapper.local_grid import union as union_box
 from services.mapper.pose import MotionModel, PoseTracker, ellipse90
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
@@ -32,6 +44,9 @@ from services.mapper.update_uncertain import integrate_readings_uncertain
 from services.observation import Observation
 
 log = logging.getLogger("sonarmap.mapper")
+
+# Change records kept per map for followers that reconnect (beyond it they resync).
+CHANGE_LOG = 4096
 
 SensorModelName = Literal["halting", "simplified", "uncertainty", "case4"]
 OrderingName = Literal["hard", "soft", "soft_pblk"]
@@ -64,6 +79,17 @@ class MapperSettings:
     # Keep the short-term dynamic layer of 8.4 (never fused into the static map) for these maps
     # ("*": every map). It costs a second pass over each scan's footprint.
     dynamic_maps: tuple[str, ...] = ()
+    # Local robot-centred grids (ALGORITHMS.md 10): window size and cell size (None: the map's).
+    local_size_cells: int = 200
+    local_resolution_m: float | None = None
+    # 10.4: what to do with evidence whose anchor is more uncertain than half a cell.
+    anchor_policy: AnchorPolicy = "hold"
+    # Initial per-map weights of robots' contributions (map_id, robot_id, weight); 0 removes one.
+    contribution_weights: tuple[tuple[str, str, float], ...] = ()
+
+    @property
+    def local_res_m(self) -> float:
+        return self.local_resolution_m if self.local_resolution_m is not None else self.resolution_m
 
     def model_for(self, map_id: str) -> SensorModelName:
         return dict(self.map_models).get(map_id, self.model)
@@ -107,24 +133,110 @@ class _SensorTable:
 
 
 class MapState:
+    """One global map: tiles assembled from its robots' local grids, versions and the change log.
+
+    ``tiles`` holds the unclamped evidence sums at the map's resolution; ``locals`` the robots' local
+    grids (where the updates write) and ``contributions`` each robot's fused evidence at the local
+    resolution, from which the map can be rebuilt (other weights, another resolution).
+    """
+
     def __init__(
         self, map_id: str, resolution_m: float, model: SensorModelName, fusion: FusionMode = "independent",
-        dynamic: bool = False,
+        dynamic: bool = False, *, local_resolution_m: float | None = None, local_size_cells: int = 200,
+        anchor_policy: AnchorPolicy = "hold", weights: dict[str, float] | None = None,
     ) -> None:
         self.map_id = map_id
         self.model = model
         self.fusion = fusion
-        self.dynamic = DynamicLayer(resolution_m) if dynamic else None
+        self.local_res_m = local_resolution_m if local_resolution_m is not None else resolution_m
+        self.k = resolution_factor(resolution_m, self.local_res_m)
+        if dynamic and self.k != 1:
+            msg = "a dynamic layer needs the map and local resolutions to be equal"
+            raise BadRequestError(msg)
+        self.local_size_cells = local_size_cells
+        self.anchor_policy: AnchorPolicy = anchor_policy
+        self.dynamic = DynamicLayer(self.local_res_m) if dynamic else None
         self.last_stamp_ns = 0
         self.tiles = TileMap(resolution_m)
+        self.locals: dict[str, LocalGrid] = {}
+        self.contributions: dict[str, TileMap] = {}
+        self.weights: dict[str, float] = dict(weights or {})
         self.lock = threading.Lock()
         self.version = 0
         self.robots: set[str] = set()
         self.scans_integrated = 0
         self.readings_integrated = 0
-        # Map version at which each tile was last (possibly) changed; region versions derive from it.
+        self.fusions_uncertain = 0  # fusions made over the 10.4 bound under the "insert" policy
+        # Map version at which each tile was last changed; region versions derive from it.
         self.tile_versions: dict[tuple[int, int], int] = {}
+        # (version, changed tiles) of recent changes, for followers of the map (updates stream).
+        self.changes: deque[tuple[int, tuple[tuple[int, int], ...]]] = deque(maxlen=CHANGE_LOG)
+        self._pending_changes: set[tuple[int, int]] = set()
         self.publish()
+
+    def local_for(self, robot_id: str) -> LocalGrid:
+        grid = self.locals.get(robot_id)
+        if grid is None:
+            grid = self.locals[robot_id] = LocalGrid(robot_id, self.local_res_m, self.local_size_cells)
+            self.contributions[robot_id] = TileMap(self.local_res_m)
+        return grid
+
+    def fuse(self, grid: LocalGrid, pose: np.ndarray, residual_cov: np.ndarray | None) -> None:
+        """Fuse a local grid's increments at its new anchor (10.3, 10.4); caller holds the lock.
+
+        ``residual_cov`` is the anchor's pose error the local evidence does not already account for
+        (None: none, the uncertainty-aware models spread each reading over the pose error).
+        """
+        box = grid.dirty
+        grid.set_anchor(pose, residual_cov if residual_cov is not None else np.zeros((3, 3)))
+        if box is None:
+            return
+        if residual_cov is not None:
+            spread = sigma_eff_m(residual_cov, farthest_m(box, pose, self.local_res_m))
+            if spread > 0.5 * self.local_res_m:
+                if self.anchor_policy == "hold":
+                    grid.held = union_box(grid.held, box)
+                    grid.dirty = None
+                    grid.stats.held_fusions += 1
+                    return
+                self.fusions_uncertain += 1
+        box = union_box(box, grid.held)
+        grid.held = None
+        grid.dirty = None
+        assert box is not None
+        changed = fuse_box(self.tiles, self.contributions[grid.robot_id], grid, box, self.k,
+                           self.weights.get(grid.robot_id, 1.0))
+        grid.stats.fusions += 1
+        for key in changed:
+            self.tile_versions[key] = self.version
+        self._pending_changes.update(changed)
+
+    def flush_changes(self) -> None:
+        """Close the batch's change record (caller holds the lock)."""
+        if self._pending_changes:
+            self.changes.append((self.version, tuple(sorted(self._pending_changes))))
+            self._pending_changes = set()
+
+    def set_weight(self, robot_id: str, weight: float) -> None:
+        """Re-weight one robot's contribution (0 removes it) and rebuild the map; caller holds the lock."""
+        self.weights[robot_id] = weight
+        self.rebuild_tiles()
+
+    def rebuild_tiles(self) -> None:
+        old_keys = set(self.tiles.tile_keys())
+        self.tiles = rebuild(self.tiles.resolution_m, self.tiles.tile_cells, self.contributions, self.weights,
+                             self.k)
+        self.version += 1
+        changed = old_keys | set(self.tiles.tile_keys())
+        for key in changed:
+            self.tile_versions[key] = self.version
+        self._pending_changes.update(changed)
+        self.flush_changes()
+
+    def render_at(self, resolution_m: float) -> TileMap:
+        """The map rebuilt from the stored contributions at another resolution (10.5); lock held."""
+        k = resolution_factor(resolution_m, self.local_res_m)
+        return rebuild(resolution_m, self.tiles.tile_cells, self.contributions, self.weights, k)
 
     def publish(self) -> None:
         """Snapshot what readers need without the lock (caller holds it): summary, tile versions.
@@ -200,17 +312,9 @@ class MapState:
             if region is None:
                 return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
             ix0, iy0, width, height = region
-            data = self.tiles.read_cells(ix0, iy0, width, height)
+            data = clamp_read(self.tiles.read_cells(ix0, iy0, width, height))
             version = self._version_of((ix0, iy0, ix0 + width - 1, iy0 + height - 1), self.tile_versions)
             return data, ix0 * res, iy0 * res, version
-
-    def mark_changed(self, x0_m: float, y0_m: float, x1_m: float, y1_m: float) -> None:
-        """Give every tile meeting the box the current map version (caller holds the lock)."""
-        res, t = self.tiles.resolution_m, self.tiles.tile_cells
-        for tx in range(math.floor(x0_m / res) // t, math.floor(x1_m / res) // t + 1):
-            for ty in range(math.floor(y0_m / res) // t, math.floor(y1_m / res) // t + 1):
-                self.tile_versions[(tx, ty)] = self.version
-
 
 class MapperService:
     def __init__(
@@ -288,9 +392,12 @@ class MapperService:
             state = self._maps.get(map_id)
             if state is None:
                 model = self.settings.model_for(map_id)
+                cfg = self.settings
+                weights = {r: w for m, r, w in cfg.contribution_weights if m == map_id}
                 state = self._maps[map_id] = MapState(
-                    map_id, self.settings.resolution_m, model, self.settings.fusion_for(map_id),
-                    self.settings.dynamic_for(map_id),
+                    map_id, cfg.resolution_m, model, cfg.fusion_for(map_id), cfg.dynamic_for(map_id),
+                    local_resolution_m=cfg.local_res_m, local_size_cells=cfg.local_size_cells,
+                    anchor_policy=cfg.anchor_policy, weights=weights,
                 )
                 log.info("map %s created (%.3f m cells, %s model)", map_id, self.settings.resolution_m,
                          model, extra={"map_id": map_id})
@@ -377,79 +484,73 @@ class MapperService:
         return cov
 
     def _apply_map(self, state: MapState, group: list[Observation]) -> None:
-        """Integrate one map's observations in order.
+        """Integrate one map's observations in order, each into its robot's local grid, then fuse it.
 
-        Sonar readings of consecutive scans go to the batched kernels in one call. A scan of a robot
-        with IR sensors on a conventional map, or any scan of a map with a dynamic layer, takes the
-        per-scan fusion path (ALGORITHMS.md 8.4); pending batched readings are flushed before it, so
-        the order of updates is the order of the observations whatever the mix.
+        Each scan's readings go to the kernels in one call on the robot's local grid, and the grid's
+        increment is fused into the global map right after: the fusion points depend only on the
+        observation order (not on how the queue batched it), so a replay gives the same map bit for
+        bit, and a scan is visible in the global map as soon as its batch is published. A scan of a
+        robot with IR sensors on a conventional map, or any scan of a map with a dynamic layer, takes
+        the per-scan fusion path (ALGORITHMS.md 8.4).
         """
-        res = state.tiles.resolution_m
-        min_move = self.settings.min_move_cells * res
-        min_turn = math.radians(self.settings.min_turn_deg)
-        uncertain = state.model in UNCERTAIN_MODELS
-        steps: list[tuple[str, tuple[Any, ...]]] = []
-        parts: list[tuple[np.ndarray, ...]] = []
-        for obs in group:
-            table = self._table(obs)
-            cov = self._track(table, obs)
-            scan = obs.scan
-            pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
-            ranges = np.array([np.nan if r is None else r for r in scan.ranges_m])
-            if not uncertain and (table.has_ir or state.dynamic is not None):
-                if parts:
-                    steps.append(("batch", tuple(parts)))
-                    parts = []
-                if self._scan_is_fresh(table, pose, min_move, min_turn):
-                    steps.append(("scan", (table.layout, pose, ranges, scan.stamp_ns)))
-                else:
-                    self.readings_skipped += len(ranges)
-                continue
-            poses = sensor_world_poses(pose, table.mounts)
-            echo = ~np.isnan(ranges)
-            # Rate limit per sensor: moved at least one cell or turned at least min_turn since last use.
-            moved = np.hypot(poses[:, 0] - table.last_pose[:, 0], poses[:, 1] - table.last_pose[:, 1])
-            turned = np.abs(np.angle(np.exp(1j * (poses[:, 2] - table.last_pose[:, 2]))))
-            fresh = np.isnan(moved) | (moved >= min_move) | (turned >= min_turn)
-            use = fresh & table.is_sonar & (echo | (self.settings.params.no_echo == "free"))
-            ir = fresh & ~table.is_sonar
-            covs = None
-            if uncertain and use.any():
-                if ellipse90(cov[:2, :2])[0] > self.settings.max_position_ellipse_m:
-                    self.readings_too_uncertain += int(use.sum())
-                    use[:] = False
-                else:
-                    covs = sensor_covariances(pose, cov, poses[use])
-            self.readings_skipped += int(len(ranges) - use.sum() - ir.sum())
-            table.last_pose[use | ir] = poses[use | ir]
-            if use.any():
-                part: tuple[np.ndarray, ...] = (poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
-                                                table.beam_rad[use], table.rmin[use], table.rmax[use])
-                parts.append((*part, covs) if covs is not None else part)
-            if ir.any():
-                # On an uncertainty-aware map IR readings enter independently, with the IR ray model.
-                if parts:
-                    steps.append(("batch", tuple(parts)))
-                    parts = []
-                steps.append(("ir", (poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir])))
-        if parts:
-            steps.append(("batch", tuple(parts)))
         with state.lock:
-            state.version += len(group)
-            for kind, args in steps:
-                if kind == "batch":
-                    self._integrate_batch(state, list(args))
-                elif kind == "ir":
-                    state.readings_integrated += len(args[1])
-                    ir_poses, ir_ranges, ir_echo, ir_max = args
-                    integrate_ir(state.tiles, ir_poses, ir_ranges, ir_echo, ir_max, IRModelParams())
-                    self._mark_sensors(state, args[0], args[3])
-                else:
-                    self._integrate_scan(state, *args)
+            for obs in group:
+                state.version += 1
+                self._apply_one(state, obs)
             state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
             state.robots.update(obs.robot_id for obs in group)
+            state.flush_changes()
             state.publish()
+
+    def _apply_one(self, state: MapState, obs: Observation) -> None:
+        res = state.local_res_m
+        min_move = self.settings.min_move_cells * res
+        min_turn = math.radians(self.settings.min_turn_deg)
+        uncertain = state.model in UNCERTAIN_MODELS
+        table = self._table(obs)
+        cov = self._track(table, obs)
+        grid = state.local_for(obs.robot_id)
+        scan = obs.scan
+        pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
+        ranges = np.array([np.nan if r is None else r for r in scan.ranges_m])
+        # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
+        residual = None if uncertain else cov
+        if not uncertain and (table.has_ir or state.dynamic is not None):
+            if self._scan_is_fresh(table, pose, min_move, min_turn):
+                self._integrate_scan(state, grid, table.layout, pose, ranges, scan.stamp_ns)
+            else:
+                self.readings_skipped += len(ranges)
+            state.fuse(grid, pose, residual)
+            grid.scroll()
+            return
+        poses = sensor_world_poses(pose, table.mounts)
+        echo = ~np.isnan(ranges)
+        # Rate limit per sensor: moved at least one cell or turned at least min_turn since last use.
+        moved = np.hypot(poses[:, 0] - table.last_pose[:, 0], poses[:, 1] - table.last_pose[:, 1])
+        turned = np.abs(np.angle(np.exp(1j * (poses[:, 2] - table.last_pose[:, 2]))))
+        fresh = np.isnan(moved) | (moved >= min_move) | (turned >= min_turn)
+        use = fresh & table.is_sonar & (echo | (self.settings.params.no_echo == "free"))
+        ir = fresh & ~table.is_sonar
+        covs = None
+        if uncertain and use.any():
+            if ellipse90(cov[:2, :2])[0] > self.settings.max_position_ellipse_m:
+                self.readings_too_uncertain += int(use.sum())
+                use[:] = False
+            else:
+                covs = sensor_covariances(pose, cov, poses[use])
+        self.readings_skipped += int(len(ranges) - use.sum() - ir.sum())
+        table.last_pose[use | ir] = poses[use | ir]
+        if use.any():
+            self._integrate_sonar(state, grid, poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
+                                  table.beam_rad[use], table.rmin[use], table.rmax[use], covs)
+        if ir.any():
+            # On an uncertainty-aware map IR readings enter independently, with the IR ray model.
+            state.readings_integrated += int(ir.sum())
+            integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
+            self._mark_sensors(grid, poses[ir], table.rmax[ir])
+        state.fuse(grid, pose, residual)
+        grid.scroll()
 
     @staticmethod
     def _scan_is_fresh(table: _SensorTable, pose: np.ndarray, min_move: float, min_turn: float) -> bool:
@@ -461,40 +562,41 @@ class MapperService:
             table.last_scan_pose = pose.copy()
         return fresh
 
-    def _integrate_batch(self, state: MapState, parts: list[tuple[np.ndarray, ...]]) -> None:
-        cat = [np.concatenate([p[k] for p in parts]) for k in range(len(parts[0]))]
+    def _integrate_sonar(  # noqa: PLR0917 (the reading arrays, as the kernels take them)
+        self, state: MapState, grid: LocalGrid, poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray,
+        beam: np.ndarray, rmin: np.ndarray, rmax: np.ndarray, covs: np.ndarray | None,
+    ) -> None:
         model = state.model
         if model == "uncertainty" or model == "case4":  # noqa: PLR1714 (== narrows the Literal for mypy)
-            integrate_readings_uncertain(
-                state.tiles, model, cat[0], cat[6], cat[1], cat[2].astype(bool), cat[3], cat[4],
-                cat[5], self.settings.params, ordering=self.settings.ordering,
-            )
+            assert covs is not None
+            integrate_readings_uncertain(grid.tiles, model, poses, covs, ranges, echo, beam, rmin, rmax,
+                                         self.settings.params, ordering=self.settings.ordering)
         else:
-            integrate_readings(state.tiles, model, cat[0], cat[1], cat[2].astype(bool),
-                               cat[3], cat[4], cat[5], self.settings.params)
-        state.readings_integrated += len(cat[1])
-        for p in parts:
-            self._mark_sensors(state, p[0], p[5])
+            integrate_readings(grid.tiles, model, poses, ranges, echo, beam, rmin, rmax, self.settings.params)
+        state.readings_integrated += len(ranges)
+        self._mark_sensors(grid, poses, rmax)
 
     @staticmethod
-    def _mark_sensors(state: MapState, sensor_poses: np.ndarray, max_range_m: np.ndarray) -> None:
-        # Every cell a reading touches lies within its max range (plus the range window) of the
-        # sensor; marked per scan, so robots far apart do not invalidate everything between them.
+    def _mark_sensors(grid: LocalGrid, sensor_poses: np.ndarray, max_range_m: np.ndarray) -> None:
+        # Every cell a reading touches lies within its max range (plus the range window) of the sensor.
         reach = float(max_range_m.max()) + 0.5
-        state.mark_changed(float(sensor_poses[:, 0].min()) - reach, float(sensor_poses[:, 1].min()) - reach,
-                           float(sensor_poses[:, 0].max()) + reach, float(sensor_poses[:, 1].max()) + reach)
+        grid.note_changed(grid.cell_box_m(
+            float(sensor_poses[:, 0].min()) - reach, float(sensor_poses[:, 1].min()) - reach,
+            float(sensor_poses[:, 0].max()) + reach, float(sensor_poses[:, 1].max()) + reach,
+        ))
 
-    def _integrate_scan(
-        self, state: MapState, layout: SensorLayout, pose: np.ndarray, ranges: np.ndarray, stamp_ns: int
+    def _integrate_scan(  # noqa: PLR0917 (one call site)
+        self, state: MapState, grid: LocalGrid, layout: SensorLayout, pose: np.ndarray, ranges: np.ndarray,
+        stamp_ns: int,
     ) -> None:
         model: Literal["halting", "simplified"] = "simplified" if state.model == "simplified" else "halting"
         if state.dynamic is not None:
-            integrate_scan_layers(state.tiles, state.dynamic, stamp_ns, layout, pose, ranges, state.fusion)
+            integrate_scan_layers(grid.tiles, state.dynamic, stamp_ns, layout, pose, ranges, state.fusion)
         else:
-            integrate_scan(state.tiles, layout, pose, ranges, state.fusion, sonar_params=self.settings.params,
+            integrate_scan(grid.tiles, layout, pose, ranges, state.fusion, sonar_params=self.settings.params,
                            sonar_model=model)
         state.readings_integrated += int(np.isfinite(ranges).sum())
-        self._mark_sensors(state, sensor_world_poses(pose, layout.mounts), layout.max_range_m)
+        self._mark_sensors(grid, sensor_world_poses(pose, layout.mounts), layout.max_range_m)
 
     def read_dynamic(self, map_id: str, bbox_m: tuple[float, float, float, float] | None,
                      max_cells: int) -> tuple[np.ndarray, float, float, int]:
@@ -511,5 +613,66 @@ class MapperService:
             res = state.tiles.resolution_m
             data = state.dynamic.read_cells(ix0, iy0, width, height, state.last_stamp_ns)
             return data, ix0 * res, iy0 * res, state.version
+
+    # ------------------------------------------------------------------ local grids, tiles, contributions
+
+    def local_grid(self, robot_id: str) -> tuple[str, np.ndarray, float, float, float, np.ndarray, np.ndarray]:
+        """(map_id, window (size, size) float32 clamped, origin_x_m, origin_y_m, resolution_m, anchor pose,
+        anchor covariance) of the robot's local grid on the map it last mapped. Raises NotFoundError."""
+        table = self._tables.get(robot_id)
+        state = self._maps.get(table.config.map_id) if table is not None else None
+        if state is None or robot_id not in state.locals:
+            msg = f"robot {robot_id!r} has no local grid yet"
+            raise NotFoundError(msg)
+        with state.lock:
+            grid = state.locals[robot_id]
+            data, ox, oy = grid.read_window()
+            return (state.map_id, clamp_read(data), ox, oy, grid.resolution_m, grid.anchor_pose.copy(),
+                    grid.anchor_cov.copy())
+
+    def set_contribution_weight(self, map_id: str, robot_id: str, weight: float) -> int:
+        """Re-weight (0: remove) one robot's contribution to a map and rebuild it; returns the new version."""
+        if not (math.isfinite(weight) and 0.0 <= weight <= 1.0):
+            msg = f"weight must be within [0, 1], got {weight!r}"
+            raise BadRequestError(msg)
+        state = self.get_map(map_id)
+        with state.lock:
+            if robot_id not in state.contributions:
+                msg = f"robot {robot_id!r} has contributed nothing to map {map_id!r}"
+                raise NotFoundError(msg)
+            state.set_weight(robot_id, weight)
+            state.publish()
+            log.info("map %s: contribution of %s weighted %.3f (version %d)", map_id, robot_id, weight,
+                     state.version, extra={"map_id": map_id, "robot_id": robot_id})
+            return state.version
+
+    def contributions(self, map_id: str) -> dict[str, float]:
+        state = self.get_map(map_id)
+        with state.lock:
+            return {r: state.weights.get(r, 1.0) for r in sorted(state.contributions)}
+
+    def read_tile(self, map_id: str, tx: int, ty: int) -> tuple[np.ndarray | None, int]:
+        """(tile (T, T) float32 clamped copy or None if never written, tile version)."""
+        state = self.get_map(map_id)
+        with state.lock:
+            tile = state.tiles.get_tile(tx, ty)
+            version = state.tile_versions.get((tx, ty), 0)
+            return (None if tile is None else clamp_read(tile.copy())), version
+
+    def changes_since(self, map_id: str, version: int) -> tuple[list[tuple[int, tuple[tuple[int, int], ...]]], bool]:
+        """(change records with version > ``version``, complete): not complete when the log no longer
+        reaches back that far (the follower must resync)."""
+        state = self.get_map(map_id)
+        with state.lock:
+            records = [c for c in state.changes if c[0] > version]
+            complete = version >= state.version or (bool(state.changes) and state.changes[0][0] <= version + 1) \
+                or (not state.changes and version >= 0 and state.version == 0)
+            return records, complete
+
+    def render_at(self, map_id: str, resolution_m: float) -> TileMap:
+        state = self.get_map(map_id)
+        with state.lock:
+            return state.render_at(resolution_m)
+
 
 __all__ = ["TILE_CELLS", "MapState", "MapperService", "MapperSettings"]

@@ -109,6 +109,71 @@ class TileMap:
                 ]
         return out
 
+    def _blocks(self, ix0: int, iy0: int, width: int, height: int) -> list[tuple[int, int, int, int, int, int]]:
+        """(tx, ty, cx0, cy0, cx1, cy1) of every tile meeting the cell box, with the inclusive overlap."""
+        tc = self._tc
+        ix1, iy1 = ix0 + width - 1, iy0 + height - 1
+        out = []
+        for ty in range(iy0 // tc, iy1 // tc + 1):
+            for tx in range(ix0 // tc, ix1 // tc + 1):
+                out.append((tx, ty, max(ix0, tx * tc), max(iy0, ty * tc),
+                            min(ix1, tx * tc + tc - 1), min(iy1, ty * tc + tc - 1)))
+        return out
+
+    def add_cells(self, ix0: int, iy0: int, block: np.ndarray, *, weight: float = 1.0) -> list[tuple[int, int]]:
+        """cells += weight * block (float32, unclamped) over [ix0, ix0 + w) x [iy0, iy0 + h).
+
+        Tiles are allocated only where the block has a non-zero value; returns the keys of the tiles
+        that changed (the assembly gives exactly those a new version).
+        """
+        height, width = block.shape
+        changed = []
+        for tx, ty, cx0, cy0, cx1, cy1 in self._blocks(ix0, iy0, width, height):
+            sub = block[cy0 - iy0 : cy1 - iy0 + 1, cx0 - ix0 : cx1 - ix0 + 1]
+            if not sub.any():
+                continue
+            slot = self._allocate((tx, ty))
+            tc = self._tc
+            view = self._pool[slot, cy0 - ty * tc : cy1 - ty * tc + 1, cx0 - tx * tc : cx1 - tx * tc + 1]
+            if weight == 1.0:
+                view += sub
+            else:
+                view += np.float32(weight) * sub
+            changed.append((tx, ty))
+        if changed:
+            self.mark_touched(ix0, iy0, ix0 + width - 1, iy0 + height - 1)
+        return changed
+
+    def write_cells(self, ix0: int, iy0: int, block: np.ndarray) -> None:
+        """cells = block over the box (allocating tiles only where the block is non-zero or a tile exists)."""
+        height, width = block.shape
+        tc = self._tc
+        for tx, ty, cx0, cy0, cx1, cy1 in self._blocks(ix0, iy0, width, height):
+            sub = block[cy0 - iy0 : cy1 - iy0 + 1, cx0 - ix0 : cx1 - ix0 + 1]
+            slot = self._slots.get((tx, ty))
+            if slot is None:
+                if not sub.any():
+                    continue
+                slot = self._allocate((tx, ty))
+            self._pool[slot, cy0 - ty * tc : cy1 - ty * tc + 1, cx0 - tx * tc : cx1 - tx * tc + 1] = sub
+
+    def discard(self, key: tuple[int, int]) -> None:
+        """Free a tile (the last slot moves into its place, so the pool stays dense)."""
+        slot = self._slots.pop(key, None)
+        if slot is None:
+            return
+        last = len(self._slots)
+        if slot != last:
+            moved = next(k for k, v in self._slots.items() if v == last)
+            self._pool[slot] = self._pool[last]
+            self._slots[moved] = slot
+        self._pool[last] = 0.0
+
+    def clear(self) -> None:
+        self._slots.clear()
+        self._pool[:] = 0.0
+        self._touched = None
+
     def mark_touched(self, ix0: int, iy0: int, ix1: int, iy1: int) -> None:
         """Grow the touched bounds by an inclusive cell box (the update wrapper calls this)."""
         if self._touched is None:

@@ -157,7 +157,7 @@ class Canvas:
         if xa < xb and ya < yb:
             self.img[ya:yb, xa:xb] = colour
 
-    def rect(self, x0: int, y0: int, x1: int, y1: int, colour: Colour, width: int = 1) -> None:
+    def rect(self, x0: int, y0: int, x1: int, y1: int, colour: Colour, *, width: int = 1) -> None:
         """Outline of [x0, x1) x [y0, y1)."""
         self.fill_rect(x0, y0, x1, y0 + width, colour)
         self.fill_rect(x0, y1 - width, x1, y1, colour)
@@ -274,14 +274,14 @@ def plot_wm_vs_distance(
     x_step = 10.0
     for k in range(int(x_max / x_step) + 1):
         d = k * x_step
-        px = int(round(float(sx(d))))
+        px = round(float(sx(d)))
         cv.fill_rect(px, y0, px + 1, y1, GRID_GREY)
         cv.fill_rect(px, y1, px + 1, y1 + 5, AXIS_GREY)
         cv.text_centred(px, y1 + 9, _fmt_tick(d), AXIS_GREY)
     n_y = round((y_max - y_min) / step)
     for k in range(n_y + 1):
         v = y_max - k * step
-        py = int(round(float(sy(v))))
+        py = round(float(sy(v)))
         cv.fill_rect(x0, py, x1, py + 1, GRID_GREY)
         cv.fill_rect(x0 - 5, py, x0, py + 1, AXIS_GREY)
         cv.text_right(x0 - 8, py - 3, _fmt_tick(v), AXIS_GREY)
@@ -309,8 +309,8 @@ def plot_wm_vs_distance(
     if paper:
         for c in sorted(curves):
             if c in paper:
-                px, py = int(round(float(sx(48.75)))), int(round(float(sy(paper[c]))))
-                cv.rect(px - 5, py - 5, px + 6, py + 6, CASE_COLOURS.get(c, BLACK), 2)
+                px, py = round(float(sx(48.75))), round(float(sy(paper[c])))
+                cv.rect(px - 5, py - 5, px + 6, py + 6, CASE_COLOURS.get(c, BLACK), width=2)
 
     # Legend.
     lx, ly = x1 + 18, y0 + 4
@@ -329,7 +329,7 @@ def plot_wm_vs_distance(
         cv.text(lx + 30, ly, f"BLANK MAP {blank:.1f}", BLACK)
         ly += 18
     if paper:
-        cv.rect(lx + 6, ly - 2, lx + 17, ly + 9, AXIS_GREY, 2)
+        cv.rect(lx + 6, ly - 2, lx + 17, ly + 9, AXIS_GREY, width=2)
         cv.text(lx + 30, ly, "PAPER FIG. 6 FINAL", BLACK)
         ly += 18
     return cv.png()

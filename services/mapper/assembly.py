@@ -1,0 +1,139 @@
+"""Assembly of local grids into a global map (ALGORITHMS.md 10.3-10.5).
+
+- R1, additive evidence: the global map's cells are the (weighted) sum of the increments of every
+  robot's local grids, stored unclamped; the clamp to +-L_MAX applies only when a map is read.
+- 10.4, the anchor's uncertainty: an increment is fused unblurred at the anchor only while the
+  effective pose spread sigma_eff = sqrt(sigma_t^2 + rho^2 sigma_theta^2) at the farthest changed
+  cell is under half a cell. Otherwise the ``hold`` policy keeps it in the local grid until a later
+  anchor is certain enough (a robot whose localiser reports a tighter covariance); ``insert`` fuses it
+  anyway (counted). Maps with the uncertainty-aware sensor model (Min et al. 1997) already spread each
+  reading over the robot's pose error, so their local evidence carries no residual anchor error.
+- 10.5, a coarser global map (an integer multiple k of the local cells): a coarse cell takes the
+  largest positive fine evidence if any, else the mean; applied to each robot's cumulative
+  contribution, and the global map takes differences of the reduced snapshots.
+- Each robot's cumulative contribution is kept (at the local resolution) with its robot id, so a map
+  can be rebuilt without one robot, with another weight, or at another resolution.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from schemas.grid import L_MAX
+from services.errors import BadRequestError
+from services.mapper.local_grid import Box, LocalGrid
+from services.mapper.tiles import TileMap
+
+AnchorPolicy = Literal["hold", "insert"]
+
+
+def resolution_factor(global_m: float, local_m: float) -> int:
+    """k with global = k * local; refuses a global grid finer than the local or a non-integer ratio."""
+    k = round(global_m / local_m)
+    if k < 1 or abs(k * local_m - global_m) > 1e-9 * global_m:
+        msg = (f"map resolution {global_m} m must be an integer multiple of the local resolution {local_m} m"
+               " (ALGORITHMS.md 10.5; partial cells are not supported)")
+        raise BadRequestError(msg)
+    return k
+
+
+def sigma_eff_m(cov: np.ndarray, rho_m: float) -> float:
+    """Effective position spread at distance rho from the anchor (10.4), with the xy block's major axis."""
+    sxy = float(np.linalg.eigvalsh(cov[:2, :2])[-1])
+    return math.sqrt(max(sxy, 0.0) + rho_m * rho_m * max(float(cov[2, 2]), 0.0))
+
+
+def farthest_m(box: Box, pose: np.ndarray, res_m: float) -> float:
+    """Distance from the anchor to the farthest corner of a cell box."""
+    ix0, iy0, ix1, iy1 = box
+    dx = max(abs(ix0 * res_m - pose[0]), abs((ix1 + 1) * res_m - pose[0]))
+    dy = max(abs(iy0 * res_m - pose[1]), abs((iy1 + 1) * res_m - pose[1]))
+    return math.hypot(dx, dy)
+
+
+def reduce_cells(fine: np.ndarray, k: int) -> np.ndarray:
+    """(h/k, w/k) coarse evidence of 10.5: max positive fine evidence if any is positive, else the mean."""
+    if k == 1:
+        return fine
+    h, w = fine.shape
+    blocks = fine.reshape(h // k, k, w // k, k).astype(np.float64)
+    mx = blocks.max(axis=(1, 3))
+    out: np.ndarray = np.where(mx > 0.0, mx, blocks.mean(axis=(1, 3))).astype(np.float32)
+    return out
+
+
+def _aligned(box: Box, k: int) -> Box:
+    ix0, iy0, ix1, iy1 = box
+    return (ix0 // k) * k, (iy0 // k) * k, (ix1 // k) * k + k - 1, (iy1 // k) * k + k - 1
+
+
+def fuse_box(  # noqa: PLR0917 (one call site)
+    global_tiles: TileMap, contribution: TileMap, local: LocalGrid, box: Box, k: int, weight: float
+) -> list[tuple[int, int]]:
+    """Fuse the local grid's increment over ``box`` into the robot's contribution and the global map.
+
+    Returns the global tiles that changed.
+    """
+    if k == 1:
+        ix0, iy0, inc = local.take_increment(box)
+        if not inc.any():
+            return []
+        contribution.add_cells(ix0, iy0, inc)
+        return global_tiles.add_cells(ix0, iy0, inc, weight=weight) if weight != 0.0 else []
+    abox = _aligned(box, k)
+    ax0, ay0, ax1, ay1 = abox
+    w, h = ax1 - ax0 + 1, ay1 - ay0 + 1
+    ix0, iy0, inc = local.take_increment(abox)
+    if not inc.any():
+        return []
+    before = reduce_cells(contribution.read_cells(ax0, ay0, w, h), k)
+    contribution.add_cells(ix0, iy0, inc)
+    after = reduce_cells(contribution.read_cells(ax0, ay0, w, h), k)
+    if weight == 0.0:
+        return []
+    return global_tiles.add_cells(ax0 // k, ay0 // k, after - before, weight=weight)
+
+
+def rebuild(
+    resolution_m: float, tile_cells: int, contributions: dict[str, TileMap], weights: dict[str, float], k: int
+) -> TileMap:
+    """The global map as the weighted sum of the robots' contributions (sorted by robot id: deterministic)."""
+    out = TileMap(resolution_m, tile_cells)
+    for robot_id in sorted(contributions):
+        weight = weights.get(robot_id, 1.0)
+        contrib = contributions[robot_id]
+        bounds = contrib.touched_cell_bounds()
+        if weight == 0.0 or bounds is None:
+            continue
+        ct = contrib.tile_cells
+        for tx, ty in contrib.tile_keys():
+            fine = contrib.get_tile(tx, ty)
+            assert fine is not None
+            if k == 1:
+                out.add_cells(tx * ct, ty * ct, fine, weight=weight)
+            else:
+                # Local contribution tiles are 256 cells, a multiple of any k that divides 256; other k go
+                # through an aligned read.
+                box = _aligned((tx * ct, ty * ct, tx * ct + ct - 1, ty * ct + ct - 1), k)
+                cells = contrib.read_cells(box[0], box[1], box[2] - box[0] + 1, box[3] - box[1] + 1)
+                coarse = reduce_cells(cells, k)
+                # Overlapping aligned boxes of neighbouring tiles would count twice: take each coarse
+                # cell from the tile holding its lower-left fine cell only.
+                mask = np.zeros_like(coarse, dtype=bool)
+                cx0, cy0 = box[0] // k, box[1] // k
+                gx = np.arange(coarse.shape[1]) + cx0
+                gy = np.arange(coarse.shape[0]) + cy0
+                own_x = (gx * k >= tx * ct) & (gx * k < (tx + 1) * ct)
+                own_y = (gy * k >= ty * ct) & (gy * k < (ty + 1) * ct)
+                mask[np.ix_(own_y, own_x)] = True
+                out.add_cells(cx0, cy0, np.where(mask, coarse, 0.0).astype(np.float32), weight=weight)
+    return out
+
+
+def clamp_read(cells: np.ndarray) -> np.ndarray:
+    """Stored sums are unclamped (10.3); every read-out applies +-L_MAX."""
+    out: np.ndarray = np.clip(cells, -L_MAX, L_MAX, out=cells)
+    return out
