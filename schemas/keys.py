@@ -43,6 +43,34 @@ class KeySpace:
     def tile(self, map_id: str, tx: int, ty: int) -> str:
         return f"{self.root}/maps/{map_id}/tiles/{tx}/{ty}"
 
+    # -- between the server's roles (ARCHITECTURE.md 2): ingest -> mapper -> api
+
+    def observations(self, map_id: str) -> str:
+        """Released observations of one map, in release order (ingest publishes, its mapper subscribes)."""
+        return f"{self.root}/maps/{map_id}/observations"
+
+    def released(self, map_id: str) -> str:
+        """Ingest queryable: released observations of a map from a release number on (catch-up)."""
+        return f"{self.root}/ingest/released/{map_id}"
+
+    def ingest_query(self, op: str) -> str:
+        return f"{self.root}/ingest/q/{op}"
+
+    def map_changes(self, map_id: str) -> str:
+        """Tile-change notices of a map (the mapper publishes after each batch)."""
+        return f"{self.root}/maps/{map_id}/changes"
+
+    def map_query(self, map_id: str, op: str) -> str:
+        """Mapper queryables of one map: summary, region, tile, changes, contributions, ..."""
+        return f"{self.root}/maps/{map_id}/q/{op}"
+
+    def robot_query(self, robot_id: str, op: str) -> str:
+        """Mapper queryables of one robot: pose, local-grid."""
+        return f"{self.root}/robots/{robot_id}/q/{op}"
+
+    def mapper_query(self, node_id: str, op: str) -> str:
+        return f"{self.root}/mappers/{node_id}/q/{op}"
+
     def parse_robot_key(self, key: str) -> tuple[str, RobotKeyKind] | None:
         """(robot_id, kind) of a robot key under this prefix, or None if the key is not one."""
         head = f"{self.root}/robots/"

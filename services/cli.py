@@ -11,10 +11,14 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
 from services.logs import setup_logging
+
+if TYPE_CHECKING:
+    from services.mapper.service import MapperSettings
 
 log = logging.getLogger("sonarmap")
 
@@ -32,6 +36,20 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="zenoh endpoint (router or peer) to connect to, repeatable")
     p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
                    help="directory of the journal (default ./sonarmap-data)")
+    add_mapping_flags(p)
+    p.add_argument("--simulate", type=int, default=0, metavar="N", help="also drive N simulated robots (default 0)")
+    p.add_argument("--world", default="office", help="world of the simulated robots: office, room, min1997_g1, "
+                   "min1997_g2 (default office)")
+    p.add_argument("--sim-rate", type=float, default=10.0, help="scan rate of each simulated robot in Hz")
+    p.add_argument("--seed", type=int, default=1, help="seed of the simulated fleet")
+    p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    p.add_argument("--status-every", type=float, default=10.0, help="seconds between status lines")
+    p.add_argument("--log-json", action="store_true", help="log one JSON object per line")
+    p.set_defaults(func=cmd_serve)
+
+
+def add_mapping_flags(p: argparse.ArgumentParser) -> None:
+    """The mapper's flags, shared by ``serve`` and ``mapper``."""
     p.add_argument("--resolution", type=float, default=0.05, help="cell size of new maps in metres (default 0.05)")
     p.add_argument("--model", choices=MODELS, default="halting",
                    help="sensor model of new maps: halting (the conventional Bayesian update, exact O(N) per "
@@ -49,15 +67,27 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="keep the short-term dynamic layer (moving obstacles) for this map ('*': all)")
     p.add_argument("--ordering", choices=["hard", "soft", "soft_pblk"], default="hard",
                    help="cell ordering of the uncertainty model (default hard: it scored best, see docs)")
-    p.add_argument("--simulate", type=int, default=0, metavar="N", help="also drive N simulated robots (default 0)")
-    p.add_argument("--world", default="office", help="world of the simulated robots: office, room, min1997_g1, "
-                   "min1997_g2 (default office)")
-    p.add_argument("--sim-rate", type=float, default=10.0, help="scan rate of each simulated robot in Hz")
-    p.add_argument("--seed", type=int, default=1, help="seed of the simulated fleet")
-    p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
-    p.add_argument("--status-every", type=float, default=10.0, help="seconds between status lines")
-    p.add_argument("--log-json", action="store_true", help="log one JSON object per line")
-    p.set_defaults(func=cmd_serve)
+    p.add_argument("--local-resolution", type=float, default=None,
+                   help="cell size of the robots' local grids in metres (default: the map's; e.g. 0.02 as in "
+                   "the papers for close-range work, with a map resolution that is a multiple of it)")
+    p.add_argument("--local-size", type=int, default=200, help="local grid window in cells (default 200)")
+    p.add_argument("--anchor-policy", choices=["hold", "insert"], default="hold",
+                   help="evidence whose anchor pose is more uncertain than half a cell (ALGORITHMS.md 10.4): "
+                   "hold it in the local grid until the pose is certain again, or insert it anyway "
+                   "(default hold; maps with the uncertainty model account for the pose error per reading)")
+
+
+def mapper_settings(args: argparse.Namespace) -> MapperSettings:
+    from services.mapper.service import MapperSettings
+
+    return MapperSettings(
+        resolution_m=args.resolution, model=args.model,
+        map_models=_per_map(args.map_model, MODELS, "--map-model"),  # type: ignore[arg-type]
+        ordering=args.ordering, fusion=args.fusion,
+        map_fusion=_per_map(args.map_fusion, FUSIONS, "--map-fusion"),  # type: ignore[arg-type]
+        dynamic_maps=tuple(args.dynamic_map), local_resolution_m=args.local_resolution,
+        local_size_cells=args.local_size, anchor_policy=args.anchor_policy,
+    )
 
 
 def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -138,6 +168,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_schema(sub)
     _add_groundtruth(sub)
     _add_reproduce(sub)
+    from services.roles import add_api, add_ingest, add_mapper, add_router
+
+    add_ingest(sub)
+    add_mapper(sub)
+    add_api(sub)
+    add_router(sub)
     return parser
 
 
@@ -149,10 +185,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         http_host=args.http_host, http_port=args.http_port,
         zenoh_listen=tuple(args.zenoh_listen or [DEFAULT_SERVER_LISTEN]),
         zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
-        resolution_m=args.resolution, model=args.model,
-        map_models=_per_map(args.map_model, MODELS, "--map-model"),  # type: ignore[arg-type]
-        fusion=args.fusion, map_fusion=_per_map(args.map_fusion, FUSIONS, "--map-fusion"),  # type: ignore[arg-type]
-        dynamic_maps=tuple(args.dynamic_map), ordering=args.ordering, simulate=args.simulate, world=args.world,
+        mapper=mapper_settings(args), simulate=args.simulate, world=args.world,
         sim_rate_hz=args.sim_rate, sim_seed=args.seed, status_every_s=args.status_every, log_json=args.log_json,
     )
     setup_logging(settings.log_json)

@@ -16,7 +16,7 @@ from services.api.app import ApiSettings, create_app
 from services.embedded import EmbeddedBackend
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
-from services.mapper.service import MapperService, MapperSettings
+from services.mapper.service import MapperService
 from services.settings import ServerSettings
 
 log = logging.getLogger("sonarmap.server")
@@ -29,11 +29,7 @@ class EmbeddedServer:
         self.settings = settings
         self.keys = KeySpace(settings.key_prefix)
         self.session: zenoh.Session | None = None
-        self.mapper = MapperService(MapperSettings(
-            resolution_m=settings.resolution_m, model=settings.model, map_models=settings.map_models,
-            ordering=settings.ordering, fusion=settings.fusion, map_fusion=settings.map_fusion,
-            dynamic_maps=settings.dynamic_maps,
-        ))
+        self.mapper = MapperService(settings.mapper, weights_path=settings.data_dir / "contribution-weights.json")
         self.journal = Journal(settings.journal_path)
         self.ingest: IngestService | None = None
         self.http: uvicorn.Server | None = None

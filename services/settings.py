@@ -7,8 +7,7 @@ from pathlib import Path
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
-from services.mapper.fusion import FusionMode
-from services.mapper.service import OrderingName, SensorModelName
+from services.mapper.service import MapperSettings
 
 
 @dataclass(frozen=True)
@@ -19,13 +18,7 @@ class ServerSettings:
     zenoh_connect: tuple[str, ...] = ()
     data_dir: Path = field(default_factory=lambda: Path("sonarmap-data"))
     key_prefix: str = DEFAULT_PREFIX
-    resolution_m: float = 0.05
-    model: SensorModelName = "halting"
-    map_models: tuple[tuple[str, SensorModelName], ...] = ()
-    ordering: OrderingName = "hard"
-    fusion: FusionMode = "independent"
-    map_fusion: tuple[tuple[str, FusionMode], ...] = ()
-    dynamic_maps: tuple[str, ...] = ()
+    mapper: MapperSettings = field(default_factory=MapperSettings)
     simulate: int = 0
     world: str = "office"
     sim_rate_hz: float = 10.0

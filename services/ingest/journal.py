@@ -109,6 +109,18 @@ class Journal:
                 yield JournalEntry(int(jseq), str(robot_id), kind, epoch, seq, bytes(payload))
             cursor = int(rows[-1][0])
 
+    def payloads(self, jseqs: list[int]) -> dict[int, bytes]:
+        """jseq -> payload of the given rows (read by range, for a mapper catching up)."""
+        out: dict[int, bytes] = {}
+        for k in range(0, len(jseqs), 900):  # under SQLite's bound on query parameters
+            chunk = jseqs[k : k + 900]
+            marks = ",".join("?" * len(chunk))
+            with self._lock:
+                rows = self._db.execute(f"SELECT jseq, payload FROM journal WHERE jseq IN ({marks})",
+                                        chunk).fetchall()
+            out.update((int(j), bytes(p)) for j, p in rows)
+        return out
+
     def count(self) -> int:
         with self._lock:
             return int(self._db.execute("SELECT COUNT(*) FROM journal").fetchone()[0])

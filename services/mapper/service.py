@@ -7,13 +7,16 @@ GIL, so zenoh and uvicorn threads keep serving meanwhile. Readers copy regions u
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 import queue
 import threading
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -172,6 +175,7 @@ class MapState:
         # (version, changed tiles) of recent changes, for followers of the map (updates stream).
         self.changes: deque[tuple[int, tuple[tuple[int, int], ...]]] = deque(maxlen=CHANGE_LOG)
         self._pending_changes: set[tuple[int, int]] = set()
+        self.changes_floor = 0  # every change after this version is in the log
         self.publish()
 
     def local_for(self, robot_id: str) -> LocalGrid:
@@ -214,6 +218,9 @@ class MapState:
     def flush_changes(self) -> None:
         """Close the batch's change record (caller holds the lock)."""
         if self._pending_changes:
+            if len(self.changes) == self.changes.maxlen:
+                # The oldest record goes: followers behind its version can no longer be served.
+                self.changes_floor = self.changes[0][0]
             self.changes.append((self.version, tuple(sorted(self._pending_changes))))
             self._pending_changes = set()
 
@@ -316,12 +323,36 @@ class MapState:
             version = self._version_of((ix0, iy0, ix0 + width - 1, iy0 + height - 1), self.tile_versions)
             return data, ix0 * res, iy0 * res, version
 
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write a file so a crash leaves the old or the new content: temp file, fsync, rename, fsync dir."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 class MapperService:
     def __init__(
         self, settings: MapperSettings | None = None,
         on_applied: Callable[[list[Observation]], None] | None = None,
+        weights_path: Path | None = None,
     ) -> None:
         self.settings = settings or MapperSettings()
+        # Contribution weights set by an operator survive restarts in this file (a replay applies the
+        # final weights from the start, so the rebuilt map equals the live one within float rounding).
+        self._weights_path = weights_path
+        if weights_path is not None and weights_path.exists():
+            stored = json.loads(weights_path.read_text())
+            extra = tuple((m, r, float(w)) for m, rw in sorted(stored.items()) for r, w in sorted(rw.items()))
+            self.settings = replace(self.settings, contribution_weights=self.settings.contribution_weights + extra)
         # Called on the mapper thread after each batch is integrated (benchmarks measure latency here).
         self._on_applied = on_applied
         self.last_jseq = 0
@@ -642,9 +673,18 @@ class MapperService:
                 raise NotFoundError(msg)
             state.set_weight(robot_id, weight)
             state.publish()
+            self._save_weights()
             log.info("map %s: contribution of %s weighted %.3f (version %d)", map_id, robot_id, weight,
                      state.version, extra={"map_id": map_id, "robot_id": robot_id})
             return state.version
+
+    def _save_weights(self) -> None:
+        if self._weights_path is None:
+            return
+        with self._maps_lock:
+            maps = dict(self._maps)
+        stored = {m: {r: w for r, w in sorted(st.weights.items()) if w != 1.0} for m, st in sorted(maps.items())}
+        atomic_write(self._weights_path, json.dumps({m: rw for m, rw in stored.items() if rw}, indent=1).encode())
 
     def contributions(self, map_id: str) -> dict[str, float]:
         state = self.get_map(map_id)
@@ -665,9 +705,7 @@ class MapperService:
         state = self.get_map(map_id)
         with state.lock:
             records = [c for c in state.changes if c[0] > version]
-            complete = version >= state.version or (bool(state.changes) and state.changes[0][0] <= version + 1) \
-                or (not state.changes and version >= 0 and state.version == 0)
-            return records, complete
+            return records, version >= state.changes_floor
 
     def render_at(self, map_id: str, resolution_m: float) -> TileMap:
         state = self.get_map(map_id)

@@ -126,3 +126,116 @@ def wait_until(predicate: Any, timeout_s: float, interval_s: float = 0.2) -> boo
 def run_sim(endpoint: str, *args: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
     cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, *args]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False)
+
+
+class RoleProcess:
+    """``sonarmap ingest|mapper|api|router`` in a subprocess; ``start`` waits for its ready line."""
+
+    def __init__(self, role: str, args: list[str]) -> None:
+        self.role = role
+        self.args = args
+        self.proc: subprocess.Popen[str] | None = None
+        self.lines: list[str] = []
+        self.base_url = ""
+
+    def start(self, timeout_s: float = 180.0) -> RoleProcess:
+        cmd = [sys.executable, "-m", "services.cli", self.role, *self.args]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        ready = threading.Event()
+
+        def reader() -> None:
+            assert self.proc is not None and self.proc.stdout is not None
+            for line in self.proc.stdout:
+                self.lines.append(line.rstrip())
+                if "listening on http" in line:
+                    self.base_url = line.split("listening on ")[1].split()[0]
+                    ready.set()
+                elif f"sonarmap {self.role}: ready" in line:
+                    ready.set()
+
+        self._reader = threading.Thread(target=reader, daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + timeout_s
+        while not ready.wait(0.2):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.kill()
+                raise RuntimeError(f"sonarmap {self.role} did not start:\n" + "\n".join(self.lines[-40:]))
+        return self
+
+    def stop(self, timeout_s: float = 30.0) -> int:
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._close()
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc is not None:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait(10)
+            self._close()
+
+    def _close(self) -> None:
+        assert self.proc is not None
+        self._reader.join(timeout=5)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+    def get_json(self, path: str) -> Any:
+        with urllib.request.urlopen(self.base_url + path, timeout=30) as resp:
+            return json.loads(resp.read())
+
+    def get_bytes(self, path: str) -> tuple[int, dict[str, str], bytes]:
+        try:
+            with urllib.request.urlopen(self.base_url + path, timeout=30) as resp:
+                return resp.status, {k.lower(): v for k, v in resp.headers.items()}, resp.read()
+        except urllib.error.HTTPError as err:
+            return err.code, {k.lower(): v for k, v in err.headers.items()}, err.read()
+
+
+class Topology:
+    """router + ingest + mappers + api replicas on loopback (the deploy/one-host layout, in a temp dir)."""
+
+    def __init__(self, data_dir: Path, mappers: dict[str, str], apis: int = 2, mapper_args: list[str] | None = None):
+        self.data_dir = data_dir
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.mapper_maps = mappers
+        self.mapper_args = mapper_args or []
+        self.router = RoleProcess("router", ["--listen", self.endpoint])
+        self.ingest = RoleProcess("ingest", ["--zenoh-connect", self.endpoint, "--data-dir", str(data_dir)])
+        self.mappers = {name: self._mapper(name) for name in mappers}
+        self.apis = [RoleProcess("api", ["--zenoh-connect", self.endpoint, "--http-port", "0"]) for _ in range(apis)]
+
+    def _mapper(self, name: str) -> RoleProcess:
+        return RoleProcess("mapper", ["--zenoh-connect", self.endpoint, "--maps", self.mapper_maps[name],
+                                      "--node-id", name, *self.mapper_args])
+
+    def restart_mapper(self, name: str, *, hard: bool) -> None:
+        old = self.mappers[name]
+        if hard:
+            old.kill()
+        else:
+            old.stop()
+        self.mappers[name] = self._mapper(name).start()
+
+    def __enter__(self) -> Topology:
+        self.router.start()
+        self.ingest.start()
+        for m in self.mappers.values():
+            m.start()
+        for a in self.apis:
+            a.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for p in [*self.apis, *self.mappers.values(), self.ingest, self.router]:
+            p.stop()

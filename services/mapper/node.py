@@ -1,0 +1,286 @@
+"""``sonarmap mapper``: the mapper role as its own process, owning maps by configuration.
+
+It subscribes to the released observations of the maps it owns, applies them in release order
+(``rseq``) and fetches any gap from the ingest's journal-backed ``released`` queryable: on start (a
+mapper keeps its maps in memory and rebuilds them from the journal), when a batch arrives ahead of
+the expected number, and every few seconds as a check, so a notice lost with a zenoh link costs
+latency, never data. After each batch it announces the tiles that changed; its queryables answer the
+api's reads (summaries, regions, tiles, changes, local grids, poses) and the admin re-weighting.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from schemas.keys import KeySpace
+from schemas.wire import RobotConfig
+from services.embedded import region_at
+from services.errors import BadRequestError, NotFoundError, UnavailableError
+from services.mapper.service import MapperService, MapperSettings
+from services.observation import Observation
+from services.transport import (
+    Handler,
+    QueryServer,
+    array_frame,
+    decode_observations,
+    frame,
+    get_one,
+    int_param,
+    param,
+)
+
+log = logging.getLogger("sonarmap.mapper")
+
+# Largest region a query may read (as the api's limit).
+MAX_REGION_CELLS = 4096 * 4096
+SYNC_EVERY_S = 5.0
+CATCHUP_PAGE = 4096
+
+
+def parse_bbox(text: str | None) -> tuple[float, float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        x0, y0, x1, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        msg = "bbox must be four comma-separated numbers"
+        raise BadRequestError(msg) from None
+    return x0, y0, x1, y1
+
+
+class MapperNode:
+    def __init__(
+        self, session: zenoh.Session, keys: KeySpace, settings: MapperSettings, owned: tuple[str, ...] = ("*",),
+        node_id: str = "mapper1", *, weights_path: Path | None = None,
+    ) -> None:
+        self._session = session
+        self._keys = keys
+        self.owned = owned
+        self.node_id = node_id
+        self.mapper = MapperService(settings, on_applied=self._on_applied, weights_path=weights_path)
+        self._expected: dict[str, int] = {}  # next rseq to hand to the mapper, per map
+        self._inbox: queue.Queue[bytes] = queue.Queue(4096)
+        self._configs: dict[bytes, RobotConfig] = {}
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._subs: list[zenoh.Subscriber] = []  # type: ignore[type-arg]
+        self._queries: QueryServer | None = None
+        self._announced: dict[str, int] = {}
+        self._change_pubs: dict[str, zenoh.Publisher] = {}
+        self.caught_up = threading.Event()
+
+    def owns(self, map_id: str) -> bool:
+        return "*" in self.owned or map_id in self.owned
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        self.mapper.start()
+        keys = [self._keys.observations("*")] if "*" in self.owned else [self._keys.observations(m) for m in self.owned]
+        for key in keys:
+            self._subs.append(self._session.declare_subscriber(key, self._on_observations))
+        map_keys = [self._keys.map_query("*", "*")] if "*" in self.owned else [
+            self._keys.map_query(m, "*") for m in self.owned]
+        routes: dict[str, Handler] = dict.fromkeys(map_keys, self._q_map)
+        routes[self._keys.robot_query("*", "*")] = self._q_robot
+        routes[self._keys.mapper_query(self.node_id, "*")] = self._q_node
+        self._queries = QueryServer(self._session, routes)
+        self._worker = threading.Thread(target=self._run, name="mapper-node", daemon=True)
+        self._worker.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for sub in self._subs:
+            sub.undeclare()  # type: ignore[no-untyped-call]
+        if self._worker is not None:
+            self._worker.join(timeout=30.0)
+        if self._queries is not None:
+            self._queries.close()
+        self.mapper.wait_idle(timeout_s=30.0)
+        self.mapper.stop()
+
+    # ------------------------------------------------------------------ observations in
+
+    def _on_observations(self, sample: zenoh.Sample) -> None:
+        # zenoh's thread: hand on only. A full inbox blocks zenoh (BLOCK publisher): backpressure.
+        self._inbox.put(sample.payload.to_bytes())
+
+    def _run(self) -> None:
+        next_sync = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() >= next_sync:
+                try:
+                    self._sync()
+                    self.caught_up.set()
+                except UnavailableError as exc:
+                    log.warning("cannot reach the ingest to catch up (%s); retrying", exc)
+                next_sync = time.monotonic() + SYNC_EVERY_S
+            try:
+                payload = self._inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                batch = decode_observations(payload, self._configs)
+            except Exception:
+                log.exception("undecodable observation batch dropped (the periodic sync refetches it)")
+                continue
+            if not self.owns(batch.map_id):
+                continue
+            try:
+                self._take(batch.map_id, batch.first_rseq, batch.observations)
+            except UnavailableError as exc:
+                log.warning("gap in map %s not filled yet (%s)", batch.map_id, exc)
+
+    def _take(self, map_id: str, first: int, observations: list[Observation]) -> None:
+        expected = self._expected.get(map_id, 0)
+        if first > expected:
+            self._catch_up(map_id, first)
+            expected = self._expected.get(map_id, 0)
+            if first > expected:
+                return  # still missing: the next sync fetches it (nothing applied out of order)
+        fresh = observations[expected - first :]
+        if fresh:
+            self.mapper.submit(fresh)
+            self._expected[map_id] = first + len(observations)
+
+    def _sync(self) -> None:
+        header, _ = get_one(self._session, self._keys.ingest_query("health"), what="the ingest")
+        for map_id, count in dict(header.get("released", {})).items():
+            if self.owns(map_id) and count > self._expected.get(map_id, 0):
+                self._catch_up(map_id, int(count))
+
+    def _catch_up(self, map_id: str, until: int) -> None:
+        """Fetch and apply released observations expected .. until - 1 from the ingest, in pages."""
+        t0 = time.monotonic()
+        start = self._expected.get(map_id, 0)
+        while self._expected.get(map_id, 0) < until and not self._stop.is_set():
+            expected = self._expected.get(map_id, 0)
+            selector = f"{self._keys.released(map_id)}?from={expected};limit={min(CATCHUP_PAGE, until - expected)}"
+            replies = self._session.get(selector, timeout=30.0)
+            payload = None
+            for r in replies:
+                if r.ok is not None:
+                    payload = r.ok.payload.to_bytes()
+            if payload is None:
+                msg = "no reply from the ingest's released queryable"
+                raise UnavailableError(msg)
+            batch = decode_observations(payload, self._configs)
+            if not batch.observations:
+                break
+            fresh = batch.observations[expected - batch.first_rseq :]
+            self.mapper.submit(fresh)
+            self._expected[map_id] = batch.first_rseq + len(batch.observations)
+        done = self._expected.get(map_id, 0) - start
+        if done > 1000:
+            log.info("map %s: caught up %d observations from the journal in %.1f s", map_id, done,
+                     time.monotonic() - t0, extra={"map_id": map_id})
+
+    # ------------------------------------------------------------------ changes out
+
+    def _on_applied(self, batch: list[Observation]) -> None:
+        for map_id in sorted({o.map_id for o in batch}):
+            state = self.mapper.get_map(map_id)
+            version = state.summary().version
+            previous = self._announced.get(map_id, 0)
+            if previous == version:
+                continue
+            self._announced[map_id] = version
+            records, _ = self.mapper.changes_since(map_id, previous)
+            tiles = sorted({t for _, ts in records for t in ts})
+            pub = self._change_pubs.get(map_id)
+            if pub is None:
+                pub = self._change_pubs[map_id] = self._session.declare_publisher(self._keys.map_changes(map_id))
+            pub.put(frame({"map_id": map_id, "version": version, "tiles": tiles}))
+
+    # ------------------------------------------------------------------ queryables
+
+    def _q_map(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
+        key = str(query.key_expr)
+        parts = key.split("/")
+        map_id, op = parts[-3], parts[-1]
+        mapper = self.mapper
+        if map_id == "*":  # a listing: one reply per map held here
+            if op != "summary":
+                msg = "only summaries can be listed"
+                raise BadRequestError(msg)
+            return [(self._keys.map_query(m, "summary"), frame(mapper.get_map(m).summary().model_dump(mode="json")))
+                    for m in mapper.map_ids() if self.owns(m)]
+        state = mapper.get_map(map_id)  # NotFoundError -> 404 reply
+        bbox = parse_bbox(param(query, "bbox"))
+        if op == "summary":
+            return [(key, frame(state.summary().model_dump(mode="json")))]
+        if op == "region_version":
+            return [(key, frame({"version": state.region_version(bbox)}))]
+        if op == "region":
+            data, ox, oy, version = state.read_region(bbox, MAX_REGION_CELLS)
+            return [(key, array_frame({"origin": [ox, oy], "resolution_m": state.tiles.resolution_m,
+                                       "version": version}, data))]
+        if op == "dynamic":
+            data, ox, oy, version = mapper.read_dynamic(map_id, bbox, MAX_REGION_CELLS)
+            return [(key, array_frame({"origin": [ox, oy], "resolution_m": state.local_res_m,
+                                       "version": version}, data))]
+        if op == "tile":
+            tile, version = mapper.read_tile(map_id, int_param(query, "tx", 0), int_param(query, "ty", 0))
+            return [(key, array_frame({"version": version, "resolution_m": state.tiles.resolution_m,
+                                       "tile_cells": state.tiles.tile_cells}, tile))]
+        if op == "changes":
+            records, complete = mapper.changes_since(map_id, int_param(query, "since", 0))
+            return [(key, frame({"records": [[v, [list(t) for t in ts]] for v, ts in records],
+                                 "complete": complete, "version": state.summary().version}))]
+        if op == "contributions":
+            return [(key, frame({"weights": mapper.contributions(map_id)}))]
+        if op == "weight":
+            robot_id = param(query, "robot") or ""
+            try:
+                weight = float(param(query, "weight") or "0")
+            except ValueError:
+                msg = "weight must be a number"
+                raise BadRequestError(msg) from None
+            return [(key, frame({"version": mapper.set_contribution_weight(map_id, robot_id, weight)}))]
+        if op == "render_at":
+            try:
+                res = float(param(query, "resolution_m") or "nan")
+            except ValueError:
+                res = float("nan")
+            if not res > 0:
+                msg = "resolution_m must be a positive number"
+                raise BadRequestError(msg)
+            region = region_at(mapper, map_id, res, bbox)
+            return [(key, array_frame({"origin": [region.origin_x_m, region.origin_y_m], "resolution_m": res,
+                                       "version": region.version}, region.log_odds))]
+        msg = f"unknown map query {op!r}"
+        raise NotFoundError(msg)
+
+    def _q_robot(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
+        key = str(query.key_expr)
+        parts = key.split("/")
+        robot_id, op = parts[-3], parts[-1]
+        if op == "pose":
+            tracked = self.mapper.robot_pose(robot_id)
+            if tracked is None:
+                msg = f"robot {robot_id!r} is not tracked here"
+                raise NotFoundError(msg)
+            pose, cov = tracked
+            return [(key, frame({"pose": [float(v) for v in pose], "covariance": [float(v) for v in np.ravel(cov)]}))]
+        if op == "local-grid":
+            map_id, data, ox, oy, res, pose, cov = self.mapper.local_grid(robot_id)
+            return [(key, array_frame({"map_id": map_id, "origin": [ox, oy], "resolution_m": res,
+                                       "anchor_pose": [float(v) for v in pose],
+                                       "anchor_covariance": [float(v) for v in np.ravel(cov)]}, data))]
+        msg = f"unknown robot query {op!r}"
+        raise NotFoundError(msg)
+
+    def _q_node(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
+        key = str(query.key_expr)
+        return [(key, frame({
+            "node_id": self.node_id, "owned": list(self.owned), "maps": self.mapper.map_ids(),
+            "expected": dict(self._expected), "lag": self.mapper.lag, "last_jseq": self.mapper.last_jseq,
+            "applied": self.mapper.applied, "caught_up": self.caught_up.is_set(),
+        }))]
