@@ -24,7 +24,7 @@ import numpy as np
 
 from schemas.grid import L_MAX
 from services.errors import BadRequestError
-from services.mapper.local_grid import Box, LocalGrid
+from services.mapper.local_grid import Box, LocalGrid, union
 from services.mapper.tiles import TileMap
 
 AnchorPolicy = Literal["hold", "insert"]
@@ -102,12 +102,14 @@ def rebuild(
 ) -> TileMap:
     """The global map as the weighted sum of the robots' contributions (sorted by robot id: deterministic)."""
     out = TileMap(resolution_m, tile_cells)
+    touched = None
     for robot_id in sorted(contributions):
         weight = weights.get(robot_id, 1.0)
         contrib = contributions[robot_id]
         bounds = contrib.touched_cell_bounds()
         if weight == 0.0 or bounds is None:
             continue
+        touched = union(touched, (bounds[0] // k, bounds[1] // k, bounds[2] // k, bounds[3] // k))
         ct = contrib.tile_cells
         for tx, ty in contrib.tile_keys():
             fine = contrib.get_tile(tx, ty)
@@ -130,6 +132,8 @@ def rebuild(
                 own_y = (gy * k >= ty * ct) & (gy * k < (ty + 1) * ct)
                 mask[np.ix_(own_y, own_x)] = True
                 out.add_cells(cx0, cy0, np.where(mask, coarse, 0.0).astype(np.float32), weight=weight)
+    # Bounds as a live map's: the robots' footprints, not whole tiles.
+    out.set_touched(touched)
     return out
 
 

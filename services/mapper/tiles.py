@@ -182,6 +182,9 @@ class TileMap:
             a, b, c, d = self._touched
             self._touched = (min(a, ix0), min(b, iy0), max(c, ix1), max(d, iy1))
 
+    def set_touched(self, bounds: tuple[int, int, int, int] | None) -> None:
+        self._touched = bounds
+
     def touched_cell_bounds(self) -> tuple[int, int, int, int] | None:
         """Inclusive (ix0, iy0, ix1, iy1) covering every updated cell (a superset: footprint boxes)."""
         return self._touched

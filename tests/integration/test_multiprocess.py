@@ -1,0 +1,90 @@
+"""The multi-process topology on loopback: router, ingest, two mappers owning two maps, two api replicas.
+
+Five simulated robots (three on map a, two on map b) stream through the router; the maps served by
+the api replicas must equal, bit for bit, the maps ``sonarmap serve`` rebuilds from the same journal;
+an api replica killed leaves the other answering; a mapper killed and restarted catches up from the
+journal and serves the same bytes again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.integration.procs import ROOT, RoleProcess, Topology, serving, wait_until
+
+pytestmark = pytest.mark.integration
+
+FLEETS = {"a": ("a", 3, "11"), "b": ("b", 2, "12")}  # map -> (robot prefix, robots, seed)
+SCANS_PER_ROBOT = 150  # 15 simulated seconds at 10 Hz
+
+
+def run_fleets(endpoint: str) -> None:
+    procs = []
+    for map_id, (prefix, robots, seed) in FLEETS.items():
+        cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, "--robots", str(robots),
+               "--map-id", map_id, "--robot-prefix", prefix, "--duration", str(SCANS_PER_ROBOT / 10),
+               "--speedup", "5", "--seed", seed]
+        procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    for p in procs:
+        out, _ = p.communicate(timeout=300)
+        assert p.returncode == 0 and " 0 unacked, 0 refused" in out, out[-2000:]
+
+
+def grid_digest(srv: RoleProcess, map_id: str) -> tuple[str, dict[str, str]]:
+    status, headers, body = srv.get_bytes(f"/v1/maps/{map_id}/grid?format=npy")
+    assert status == 200, body[:300]
+    return hashlib.sha256(body).hexdigest(), headers
+
+
+def settled(api: RoleProcess) -> bool:
+    try:
+        maps = {m["map_id"]: m for m in api.get_json("/v1/maps")["maps"]}
+        health = api.get_json("/healthz")
+    except OSError:
+        return False
+    want = {m: n * SCANS_PER_ROBOT for m, (_, n, _) in FLEETS.items()}
+    return health["mapper_lag"] == 0 and {m: maps.get(m, {}).get("scans_integrated") for m in want} == want
+
+
+def test_topology_matches_embedded_and_survives_replica_and_mapper_loss(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    with Topology(data, mappers={"m1": "a", "m2": "b"}) as topo:
+        run_fleets(topo.endpoint)
+        api1, api2 = topo.apis
+        assert wait_until(lambda: settled(api1), 120), api1.get_json("/healthz")
+        digests = {m: grid_digest(api1, m)[0] for m in FLEETS}
+        # Both replicas serve the same bytes (they hold nothing: both ask the owning mapper).
+        assert {m: grid_digest(api2, m)[0] for m in FLEETS} == digests
+        robots = {r["robot_id"]: r for r in api2.get_json("/v1/robots")["robots"]}
+        assert sorted(robots) == ["a1", "a2", "a3", "b1", "b2"]
+        assert all(r["counts"]["accepted"] == SCANS_PER_ROBOT and r["pose_covariance"] for r in robots.values())
+        status, headers, _ = api2.get_bytes("/v1/robots/a1/local-grid?format=npy")
+        assert status == 200 and headers["x-map-id"] == "a"
+
+        # One replica dies (SIGKILL): the other keeps answering.
+        assert api1.proc is not None
+        api1.proc.send_signal(signal.SIGKILL)
+        api1.proc.wait(10)
+        assert grid_digest(api2, "a")[0] == digests["a"]
+
+        # The mapper of map a crashes and restarts: it catches up from the journal, same bytes.
+        topo.restart_mapper("m1", hard=True)
+        assert wait_until(lambda: settled(api2), 120)
+        assert grid_digest(api2, "a")[0] == digests["a"]
+        assert grid_digest(api2, "b")[0] == digests["b"]
+
+    # Embedded mode on a copy of the same journal: the same maps, bit for bit.
+    copy = tmp_path / "copy"
+    shutil.copytree(data, copy)
+    with serving(copy) as srv:
+        assert wait_until(lambda: srv.get_json("/healthz")["mapper_lag"] == 0, 120)
+        for map_id, digest in digests.items():
+            status, _, body = srv.get_bytes(f"/v1/maps/{map_id}/grid?format=npy")
+            assert status == 200 and hashlib.sha256(body).hexdigest() == digest, map_id
