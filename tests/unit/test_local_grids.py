@@ -137,7 +137,7 @@ def test_local_window_is_robot_centred_and_memory_is_bounded() -> None:
     service = MapperService()
     obs = observations("r1", 600, 5)
     service.apply(obs)
-    map_id, window, ox, oy, res, pose, _ = service.local_grid("r1")
+    map_id, window, ox, oy, res, _pose, _ = service.local_grid("r1")
     assert map_id == "m" and window.shape == (200, 200) and res == 0.05
     last = obs[-1].scan.odom
     assert ox <= last.x_m < ox + 200 * res and oy <= last.y_m < oy + 200 * res
