@@ -42,7 +42,8 @@ def resolution_factor(global_m: float, local_m: float) -> int:
 
 def sigma_eff_m(cov: np.ndarray, rho_m: float) -> float:
     """Effective position spread at distance rho from the anchor (10.4), with the xy block's major axis."""
-    sxy = float(np.linalg.eigvalsh(cov[:2, :2])[-1])
+    a, b, c = float(cov[0, 0]), float(cov[1, 1]), float(cov[0, 1])
+    sxy = 0.5 * (a + b) + math.hypot(0.5 * (a - b), c)  # larger eigenvalue of the 2x2 block
     return math.sqrt(max(sxy, 0.0) + rho_m * rho_m * max(float(cov[2, 2]), 0.0))
 
 
@@ -79,15 +80,15 @@ def fuse_box(  # noqa: PLR0917 (one call site)
     """
     if k == 1:
         ix0, iy0, inc = local.take_increment(box)
-        if not inc.any():
+        if inc is None:
             return []
-        contribution.add_cells(ix0, iy0, inc)
-        return global_tiles.add_cells(ix0, iy0, inc, weight=weight) if weight != 0.0 else []
+        changed = contribution.add_cells(ix0, iy0, inc)
+        return global_tiles.add_cells(ix0, iy0, inc, weight=weight, changed=changed) if weight != 0.0 else []
     abox = _aligned(box, k)
     ax0, ay0, ax1, ay1 = abox
     w, h = ax1 - ax0 + 1, ay1 - ay0 + 1
     ix0, iy0, inc = local.take_increment(abox)
-    if not inc.any():
+    if inc is None:
         return []
     before = reduce_cells(contribution.read_cells(ax0, ay0, w, h), k)
     contribution.add_cells(ix0, iy0, inc)

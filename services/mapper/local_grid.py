@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.mapper import kernels_assembly
 from services.mapper.tiles import TileMap
 
 # Local tiles are small so the window (200 cells) spans few of them and freeing is fine-grained.
@@ -57,6 +58,7 @@ class LocalGrid:
     anchor_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     centre_cell: tuple[int, int] = (0, 0)
     stats: LocalGridStats = field(default_factory=LocalGridStats)
+    _scrolled_at: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         self.tiles = TileMap(self.resolution_m, LOCAL_TILE_CELLS)
@@ -75,14 +77,18 @@ class LocalGrid:
         res = self.resolution_m
         self.centre_cell = (math.floor(pose[0] / res), math.floor(pose[1] / res))
 
-    def take_increment(self, box: Box) -> tuple[int, int, np.ndarray]:
-        """(ix0, iy0, cumulative - fused) over the box, and the snapshot moves to the cumulative."""
+    def take_increment(self, box: Box) -> tuple[int, int, np.ndarray | None]:
+        """(ix0, iy0, cumulative - fused) over the box (None: no change), and the snapshot moves to the
+        cumulative."""
         ix0, iy0, ix1, iy1 = box
-        w, h = ix1 - ix0 + 1, iy1 - iy0 + 1
-        now = self.tiles.read_cells(ix0, iy0, w, h)
-        inc = now - self.fused.read_cells(ix0, iy0, w, h)
-        self.fused.write_cells(ix0, iy0, now)
-        return ix0, iy0, inc
+        inc = np.zeros((iy1 - iy0 + 1, ix1 - ix0 + 1), np.float32)
+        src_pool, src_lut, tx0, ty0 = self.tiles.window(ix0, iy0, ix1, iy1, allocate=False)
+        # The snapshot needs a tile wherever the grid has one (and only there).
+        self.fused.ensure_tiles([(tx0 + c, ty0 + r) for r, c in zip(*np.nonzero(src_lut >= 0), strict=True)])
+        dst_pool, dst_lut, _, _ = self.fused.window(ix0, iy0, ix1, iy1, allocate=False)
+        nnz = kernels_assembly._take_increment(src_pool, src_lut, dst_pool, dst_lut, tx0, ty0,
+                                               self.tiles.tile_cells, ix0, iy0, inc)
+        return ix0, iy0, (inc if nnz else None)
 
     def window_box(self) -> Box:
         half = self.size_cells // 2
@@ -96,8 +102,14 @@ class LocalGrid:
         return self.tiles.read_cells(ix0, iy0, self.size_cells, self.size_cells), ix0 * res, iy0 * res
 
     def scroll(self) -> None:
-        """Free tiles wholly outside the window whose evidence is fused (held ones stay, bounded)."""
+        """Free tiles wholly outside the window whose evidence is fused (held ones stay, bounded).
+
+        Looked at only when the robot has moved a quarter tile since the last look (cheap otherwise)."""
         tc = self.tiles.tile_cells
+        last = self._scrolled_at
+        if last is not None and max(abs(last[0] - self.centre_cell[0]), abs(last[1] - self.centre_cell[1])) < tc // 4:
+            return
+        self._scrolled_at = self.centre_cell
         wx0, wy0, wx1, wy1 = self.window_box()
         outside = [(tx, ty) for tx, ty in self.tiles.tile_keys()
                    if tx * tc > wx1 or (tx + 1) * tc - 1 < wx0 or ty * tc > wy1 or (ty + 1) * tc - 1 < wy0]

@@ -552,8 +552,7 @@ class MapperService:
                 self._integrate_scan(state, grid, table.layout, pose, ranges, scan.stamp_ns)
             else:
                 self.readings_skipped += len(ranges)
-            state.fuse(grid, pose, residual)
-            grid.scroll()
+            self._fuse(state, grid, pose, residual)
             return
         poses = sensor_world_poses(pose, table.mounts)
         echo = ~np.isnan(ranges)
@@ -579,7 +578,14 @@ class MapperService:
             # On an uncertainty-aware map IR readings enter independently, with the IR ray model.
             state.readings_integrated += int(ir.sum())
             integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
-            self._mark_sensors(grid, poses[ir], table.rmax[ir])
+        self._fuse(state, grid, pose, residual)
+
+    @staticmethod
+    def _fuse(state: MapState, grid: LocalGrid, pose: np.ndarray, residual: np.ndarray | None) -> None:
+        # The update wrappers report the footprint they wrote; only that box is diffed and fused.
+        box = grid.tiles.take_dirty()
+        if box is not None:
+            grid.note_changed(box)
         state.fuse(grid, pose, residual)
         grid.scroll()
 
@@ -605,16 +611,6 @@ class MapperService:
         else:
             integrate_readings(grid.tiles, model, poses, ranges, echo, beam, rmin, rmax, self.settings.params)
         state.readings_integrated += len(ranges)
-        self._mark_sensors(grid, poses, rmax)
-
-    @staticmethod
-    def _mark_sensors(grid: LocalGrid, sensor_poses: np.ndarray, max_range_m: np.ndarray) -> None:
-        # Every cell a reading touches lies within its max range (plus the range window) of the sensor.
-        reach = float(max_range_m.max()) + 0.5
-        grid.note_changed(grid.cell_box_m(
-            float(sensor_poses[:, 0].min()) - reach, float(sensor_poses[:, 1].min()) - reach,
-            float(sensor_poses[:, 0].max()) + reach, float(sensor_poses[:, 1].max()) + reach,
-        ))
 
     def _integrate_scan(  # noqa: PLR0917 (one call site)
         self, state: MapState, grid: LocalGrid, layout: SensorLayout, pose: np.ndarray, ranges: np.ndarray,
@@ -627,7 +623,6 @@ class MapperService:
             integrate_scan(grid.tiles, layout, pose, ranges, state.fusion, sonar_params=self.settings.params,
                            sonar_model=model)
         state.readings_integrated += int(np.isfinite(ranges).sum())
-        self._mark_sensors(grid, sensor_world_poses(pose, layout.mounts), layout.max_range_m)
 
     def read_dynamic(self, map_id: str, bbox_m: tuple[float, float, float, float] | None,
                      max_cells: int) -> tuple[np.ndarray, float, float, int]:

@@ -18,6 +18,7 @@ import numpy as np
 
 from schemas.grid import TILE_CELLS
 from services.errors import BadRequestError
+from services.mapper import kernels_assembly
 
 _INITIAL_CAPACITY = 4
 
@@ -35,6 +36,7 @@ class TileMap:
         self._pool = np.zeros((_INITIAL_CAPACITY, self._tc, self._tc), dtype=np.float32)
         self._slots: dict[tuple[int, int], int] = {}
         self._touched: tuple[int, int, int, int] | None = None
+        self._dirty: tuple[int, int, int, int] | None = None
 
     @property
     def resolution_m(self) -> float:
@@ -120,29 +122,34 @@ class TileMap:
                             min(ix1, tx * tc + tc - 1), min(iy1, ty * tc + tc - 1)))
         return out
 
-    def add_cells(self, ix0: int, iy0: int, block: np.ndarray, *, weight: float = 1.0) -> list[tuple[int, int]]:
+    def add_cells(
+        self, ix0: int, iy0: int, block: np.ndarray, *, weight: float = 1.0,
+        changed: list[tuple[int, int]] | None = None,
+    ) -> list[tuple[int, int]]:
         """cells += weight * block (float32, unclamped) over [ix0, ix0 + w) x [iy0, iy0 + h).
 
         Tiles are allocated only where the block has a non-zero value; returns the keys of the tiles
-        that changed (the assembly gives exactly those a new version).
+        that changed (the assembly gives exactly those a new version). ``changed``: those keys, when a
+        call on a map of the same tile size already found them.
         """
         height, width = block.shape
-        changed = []
-        for tx, ty, cx0, cy0, cx1, cy1 in self._blocks(ix0, iy0, width, height):
-            sub = block[cy0 - iy0 : cy1 - iy0 + 1, cx0 - ix0 : cx1 - ix0 + 1]
-            if not sub.any():
-                continue
-            slot = self._allocate((tx, ty))
-            tc = self._tc
-            view = self._pool[slot, cy0 - ty * tc : cy1 - ty * tc + 1, cx0 - tx * tc : cx1 - tx * tc + 1]
-            if weight == 1.0:
-                view += sub
-            else:
-                view += np.float32(weight) * sub
-            changed.append((tx, ty))
-        if changed:
-            self.mark_touched(ix0, iy0, ix0 + width - 1, iy0 + height - 1)
-        return changed
+        if height == 0 or width == 0:
+            return []
+        block = np.ascontiguousarray(block, dtype=np.float32)
+        tc = self._tc
+        tx0, ty0 = ix0 // tc, iy0 // tc
+        if changed is None:
+            flags = np.zeros(((iy0 + height - 1) // tc - ty0 + 1, (ix0 + width - 1) // tc - tx0 + 1), np.uint8)
+            kernels_assembly._nonzero_tiles(block, ix0, iy0, tc, tx0, ty0, flags)
+            changed = [(int(tx0 + c), int(ty0 + r)) for r, c in zip(*np.nonzero(flags), strict=True)]
+        if not changed:
+            return []
+        for key in changed:
+            self._allocate(key)
+        pool, lut, _, _ = self.window(ix0, iy0, ix0 + width - 1, iy0 + height - 1, allocate=False)
+        kernels_assembly._add_block(pool, lut, tx0, ty0, tc, ix0, iy0, block, float(weight))
+        self.mark_touched(ix0, iy0, ix0 + width - 1, iy0 + height - 1)
+        return sorted(changed)
 
     def write_cells(self, ix0: int, iy0: int, block: np.ndarray) -> None:
         """cells = block over the box (allocating tiles only where the block is non-zero or a tile exists)."""
@@ -173,14 +180,24 @@ class TileMap:
         self._slots.clear()
         self._pool[:] = 0.0
         self._touched = None
+        self._dirty = None
 
     def mark_touched(self, ix0: int, iy0: int, ix1: int, iy1: int) -> None:
-        """Grow the touched bounds by an inclusive cell box (the update wrapper calls this)."""
+        """Grow the touched bounds by an inclusive cell box (the update wrappers call this with the
+        footprint of what they wrote); the same box grows the dirty box ``take_dirty`` hands out."""
+        d = self._dirty
+        self._dirty = (ix0, iy0, ix1, iy1) if d is None else (
+            min(d[0], ix0), min(d[1], iy0), max(d[2], ix1), max(d[3], iy1))
         if self._touched is None:
             self._touched = (ix0, iy0, ix1, iy1)
         else:
             a, b, c, d = self._touched
             self._touched = (min(a, ix0), min(b, iy0), max(c, ix1), max(d, iy1))
+
+    def take_dirty(self) -> tuple[int, int, int, int] | None:
+        """The cells written since the last call (a covering box), and reset."""
+        box, self._dirty = self._dirty, None
+        return box
 
     def set_touched(self, bounds: tuple[int, int, int, int] | None) -> None:
         self._touched = bounds

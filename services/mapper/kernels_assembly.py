@@ -1,0 +1,91 @@
+"""Numba kernels of the assembly (mapper.assembly): cell-box copies and sums over tile pools.
+
+Each kernel addresses cells of a tiled map through a slot table ``lut[ty - ty0, tx - tx0]`` (-1: no
+tile) as TileMap.window returns it, and walks a cell box [ix0, ix0 + w) x [iy0, iy0 + h). Pure: arrays
+in, arrays out, no Python objects, never raise (the wrappers in tiles.py and local_grid.py check).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# ruff: noqa: PLR0917  (numba kernels: arrays and scalars in, positionally, as the wrappers pass them)
+
+_kernel = njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_kernel
+def _take_increment(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.ndarray, dst_lut: np.ndarray,
+                    tx0: int, ty0: int, tc: int, ix0: int, iy0: int, out: np.ndarray) -> int:
+    """out = src - dst over the box, then dst = src there (both maps share tile size and window).
+
+    A missing src tile reads as 0; dst must hold every tile where src does. Tile by tile, so the inner
+    loops run over contiguous rows. Returns the non-zeros of out.
+    """
+    h, w = out.shape
+    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
+    nnz = 0
+    for ty in range(iy0 // tc, iy1 // tc + 1):
+        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
+        for tx in range(ix0 // tc, ix1 // tc + 1):
+            s = src_lut[ty - ty0, tx - tx0]
+            if s < 0:
+                continue  # out stays 0: no evidence there (dst has no tile either)
+            d = dst_lut[ty - ty0, tx - tx0]
+            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            for iy in range(cy0, cy1 + 1):
+                ry = iy - ty * tc
+                oj = iy - iy0
+                for ix in range(cx0, cx1 + 1):
+                    rx = ix - tx * tc
+                    v = src_pool[s, ry, rx]
+                    inc = v - dst_pool[d, ry, rx]
+                    if inc != 0.0:
+                        out[oj, ix - ix0] = inc
+                        dst_pool[d, ry, rx] = v
+                        nnz += 1
+    return nnz
+
+
+@_kernel
+def _nonzero_tiles(block: np.ndarray, ix0: int, iy0: int, tc: int, tx0: int, ty0: int, flags: np.ndarray) -> None:
+    """flags[ty - ty0, tx - tx0] = 1 for every tile of tile size tc holding a non-zero of block."""
+    h, w = block.shape
+    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
+    for ty in range(iy0 // tc, iy1 // tc + 1):
+        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
+        for tx in range(ix0 // tc, ix1 // tc + 1):
+            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            found = False
+            for iy in range(cy0, cy1 + 1):
+                for ix in range(cx0, cx1 + 1):
+                    if block[iy - iy0, ix - ix0] != 0.0:
+                        found = True
+                        break
+                if found:
+                    break
+            if found:
+                flags[ty - ty0, tx - tx0] = 1
+
+
+@_kernel
+def _add_block(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tc: int, ix0: int, iy0: int,
+               block: np.ndarray, weight: float) -> None:
+    """cells += weight * block wherever the block is non-zero (their tiles exist in lut)."""
+    h, w = block.shape
+    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
+    wt = np.float32(weight)
+    for ty in range(iy0 // tc, iy1 // tc + 1):
+        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
+        for tx in range(ix0 // tc, ix1 // tc + 1):
+            s = lut[ty - ty0, tx - tx0]
+            if s < 0:
+                continue
+            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            for iy in range(cy0, cy1 + 1):
+                ry = iy - ty * tc
+                for ix in range(cx0, cx1 + 1):
+                    v = block[iy - iy0, ix - ix0]
+                    if v != 0.0:
+                        pool[s, ry, ix - tx * tc] += v if weight == 1.0 else wt * v
