@@ -186,8 +186,10 @@ class TileMap:
         """Grow the touched bounds by an inclusive cell box (the update wrappers call this with the
         footprint of what they wrote); the same box grows the dirty box ``take_dirty`` hands out."""
         d = self._dirty
-        self._dirty = (ix0, iy0, ix1, iy1) if d is None else (
-            min(d[0], ix0), min(d[1], iy0), max(d[2], ix1), max(d[3], iy1))
+        if d is None:
+            self._dirty = (ix0, iy0, ix1, iy1)
+        else:
+            self._dirty = (min(d[0], ix0), min(d[1], iy0), max(d[2], ix1), max(d[3], iy1))
         if self._touched is None:
             self._touched = (ix0, iy0, ix1, iy1)
         else:
