@@ -185,11 +185,11 @@ class TileMap:
     def mark_touched(self, ix0: int, iy0: int, ix1: int, iy1: int) -> None:
         """Grow the touched bounds by an inclusive cell box (the update wrappers call this with the
         footprint of what they wrote); the same box grows the dirty box ``take_dirty`` hands out."""
-        d = self._dirty
-        if d is None:
+        dirty = self._dirty
+        if dirty is None:
             self._dirty = (ix0, iy0, ix1, iy1)
         else:
-            self._dirty = (min(d[0], ix0), min(d[1], iy0), max(d[2], ix1), max(d[3], iy1))
+            self._dirty = (min(dirty[0], ix0), min(dirty[1], iy0), max(dirty[2], ix1), max(dirty[3], iy1))
         if self._touched is None:
             self._touched = (ix0, iy0, ix1, iy1)
         else:
