@@ -174,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_mapper(sub)
     add_api(sub)
     add_router(sub)
+    from services.topology import add_topology
+
+    add_topology(sub)
     return parser
 
 

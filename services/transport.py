@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
 import struct
 import threading
 from collections.abc import Callable, Iterable
@@ -187,34 +188,41 @@ Handler = Callable[[zenoh.Query], list[tuple[str, bytes]]]
 
 
 class QueryServer:
-    """Queryables served by our own threads (zenoh's callback threads never do the work).
+    """Queryables served by our own threads (zenoh's callback threads only enqueue).
 
     Each route is a key expression and a handler returning (key, payload) replies; a SonarmapError
     becomes an error reply. Every query is dropped explicitly once answered, which is what sends the
     final reply to the asker.
     """
 
-    def __init__(self, session: zenoh.Session, routes: dict[str, Handler], threads_per_route: int = 2) -> None:
+    def __init__(self, session: zenoh.Session, routes: dict[str, Handler], threads: int = 2) -> None:
+        self._queue: queue.Queue[tuple[zenoh.Query, Handler]] = queue.Queue(1024)
+        self._stop = threading.Event()
         self._queryables: list[Any] = []
-        self._threads: list[threading.Thread] = []
         for key, handler in routes.items():
-            qbl = session.declare_queryable(key)
-            self._queryables.append(qbl)
-            for k in range(threads_per_route):
-                t = threading.Thread(target=self._serve, args=(qbl, handler), name=f"query-{key}-{k}", daemon=True)
-                t.start()
-                self._threads.append(t)
+            self._queryables.append(session.declare_queryable(key, self._enqueue(handler)))
+        self._threads = [threading.Thread(target=self._serve, name=f"query-{k}", daemon=True) for k in range(threads)]
+        for t in self._threads:
+            t.start()
 
-    @staticmethod
-    def _serve(qbl: Any, handler: Handler) -> None:
-        while True:
+    def _enqueue(self, handler: Handler) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
             try:
-                query = qbl.recv()
-            except Exception:
-                return
+                self._queue.put_nowait((query, handler))
+            except queue.Full:
+                query.reply_err(json.dumps({"status": 503, "detail": "too many queries in flight"}).encode())
+                query.drop()  # type: ignore[no-untyped-call]
+
+        return on_query
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
             try:
-                replies = handler(query)
-                for key, payload in replies:
+                query, handler = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                for key, payload in handler(query):
                     query.reply(key, payload)
             except SonarmapError as exc:
                 query.reply_err(error_payload(exc))
@@ -222,11 +230,12 @@ class QueryServer:
                 log.exception("query %s failed", query.selector)
                 query.reply_err(json.dumps({"status": 500, "detail": f"internal error: {type(exc).__name__}"}).encode())
             finally:
-                query.drop()
+                query.drop()  # type: ignore[no-untyped-call]
 
     def close(self) -> None:
         for qbl in self._queryables:
             qbl.undeclare()
+        self._stop.set()
         for t in self._threads:
             t.join(timeout=2.0)
 

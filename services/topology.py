@@ -1,0 +1,133 @@
+"""``sonarmap topology``: the one-host deployment in one command (deploy/README.md).
+
+Starts a zenoh router, the ingest, one mapper per ``--mapper NAME=MAPS`` and ``--apis`` api replicas as
+child processes, each the same ``sonarmap <role>`` a service unit would run, wires them to the router on
+loopback, prints where the api replicas listen, and stops them all (apis first, router last) on
+SIGTERM or SIGINT. A child that exits on its own is reported and the rest keep running, so the
+topology degrades the way a multi-host one does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
+from services.logs import setup_logging
+
+log = logging.getLogger("sonarmap.topology")
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    ready_marker: str
+    proc: subprocess.Popen[str] | None = None
+    lines: list[str] = field(default_factory=list)
+    ready: threading.Event = field(default_factory=threading.Event)
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.cli", *self.argv], stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True)
+        threading.Thread(target=self._pump, name=f"out-{self.name}", daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for raw in self.proc.stdout:
+            line = raw.rstrip()
+            self.lines.append(line)
+            del self.lines[:-200]
+            print(f"[{self.name}] {line}", flush=True)
+            if self.ready_marker in line:
+                self.ready.set()
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.ready.wait(0.1):
+            if self.proc is None or self.proc.poll() is not None or time.monotonic() > deadline:
+                return False
+        return True
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+def add_topology(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("topology", help="start router, ingest, mappers and api replicas on this host (one command)")
+    p.add_argument("--router", default=DEFAULT_SERVER_LISTEN, help=f"router endpoint (default {DEFAULT_SERVER_LISTEN})")
+    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"), help="journal and mapper settings")
+    p.add_argument("--mapper", action="append", metavar="NAME=MAPS",
+                   help="a mapper and the maps it owns (comma-separated, '*' for all), repeatable "
+                   "(default: one mapper m1 owning every map)")
+    p.add_argument("--apis", type=int, default=2, help="api replicas (default 2)")
+    p.add_argument("--http-port", type=int, default=8080,
+                   help="port of the first api replica; the others take the next ports (0: free ports)")
+    p.add_argument("--mapper-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for every mapper, repeatable (e.g. --mapper-arg=--model=uncertainty)")
+    p.add_argument("--log-json", action="store_true", help="children log one JSON object per line")
+    p.set_defaults(func=cmd_topology)
+
+
+def children(args: argparse.Namespace) -> list[Child]:
+    connect = ["--zenoh-connect", args.router]
+    extra = ["--log-json"] if args.log_json else []
+    out = [
+        Child("router", ["router", "--listen", args.router, *extra], "sonarmap router: ready"),
+        Child("ingest", ["ingest", *connect, "--data-dir", str(args.data_dir), *extra], "sonarmap ingest: ready"),
+    ]
+    for spec in args.mapper or ["m1=*"]:
+        name, _, maps = spec.partition("=")
+        if not name or not maps:
+            msg = f"--mapper wants NAME=MAPS, got {spec!r}"
+            raise SystemExit(msg)
+        out.append(Child(name, ["mapper", *connect, "--maps", maps, "--node-id", name, "--data-dir",
+                                str(args.data_dir), *args.mapper_arg, *extra], "sonarmap mapper: ready"))
+    for k in range(args.apis):
+        port = 0 if args.http_port == 0 else args.http_port + k
+        out.append(Child(f"api{k + 1}", ["api", *connect, "--http-port", str(port), *extra], "listening on http"))
+    return out
+
+
+def cmd_topology(args: argparse.Namespace) -> int:
+    setup_logging(False)
+    procs = children(args)
+    stop = threading.Event()
+
+    def on_signal(_sig: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        for child in procs:
+            child.start()
+            if not child.wait_ready(180.0):
+                log.error("%s did not start:\n%s", child.name, "\n".join(child.lines[-20:]))
+                return 1
+        print("sonarmap topology: ready (" + ", ".join(c.name for c in procs) + ")", flush=True)
+        reported: set[str] = set()
+        while not stop.wait(0.5):
+            for child in procs:
+                if child.proc is not None and child.proc.poll() is not None and child.name not in reported:
+                    reported.add(child.name)
+                    log.warning("%s exited with status %s; the others keep running", child.name,
+                                child.proc.returncode)
+    finally:
+        for child in reversed(procs):  # apis first, router last
+            child.stop()
+    return 0
