@@ -50,8 +50,8 @@ class EmbeddedBackend:
         records, complete = self._mapper.changes_since(map_id, version)
         return ChangeBatch(map_id, records, complete, self._mapper.get_map(map_id).summary().version)
 
-    def local_grid(self, robot_id: str) -> LocalGridData:
-        map_id, data, ox, oy, res, pose, cov = self._mapper.local_grid(robot_id)
+    def local_grid(self, robot_id: str, *, blurred: bool = False) -> LocalGridData:
+        map_id, data, ox, oy, res, pose, cov = self._mapper.local_grid(robot_id, blurred=blurred)
         return LocalGridData(robot_id, map_id, data, ox, oy, res, (float(pose[0]), float(pose[1]), float(pose[2])),
                              tuple(float(v) for v in cov.ravel()))
 

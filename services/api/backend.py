@@ -111,8 +111,9 @@ class MapBackend(Protocol):
         """Raises NotFoundError for an unknown map."""
         ...
 
-    def local_grid(self, robot_id: str) -> LocalGridData:
-        """Raises NotFoundError for a robot without a local grid."""
+    def local_grid(self, robot_id: str, *, blurred: bool = False) -> LocalGridData:
+        """Raises NotFoundError for a robot without a local grid. ``blurred``: the predictive form under
+        the anchor's pose error (ALGORITHMS.md 10.4), for navigation queries only."""
         ...
 
     def set_contribution_weight(self, map_id: str, robot_id: str, weight: float) -> int:

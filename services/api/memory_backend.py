@@ -200,7 +200,7 @@ class MemoryBackend:
         # No change log is kept: a follower behind the current version must reload.
         return ChangeBatch(map_id, [], version >= stored.version, stored.version)
 
-    def local_grid(self, robot_id: str) -> LocalGridData:
+    def local_grid(self, robot_id: str, *, blurred: bool = False) -> LocalGridData:
         self._check_available()
         msg = f"robot {robot_id!r} has no local grid here"
         raise NotFoundError(msg)

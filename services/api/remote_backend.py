@@ -122,9 +122,9 @@ class RemoteBackend:
 
     # ------------------------------------------------------------------ robots
 
-    def local_grid(self, robot_id: str) -> LocalGridData:
-        header, body = get_one(self._session, self._keys.robot_query(robot_id, "local-grid"), timeout_s=self._timeout,
-                               what="a mapper tracking the robot")
+    def local_grid(self, robot_id: str, *, blurred: bool = False) -> LocalGridData:
+        selector = _sel(self._keys.robot_query(robot_id, "local-grid"), "blurred=1" if blurred else "")
+        header, body = get_one(self._session, selector, timeout_s=self._timeout, what="a mapper tracking the robot")
         data = array_of(header, body)
         assert data is not None
         ox, oy = header["origin"]

@@ -41,12 +41,15 @@ async def get_local_grid(
     robot_id: RobotIdPath,
     backend: BackendDep,
     fmt: Annotated[Literal["png", "npy"], Query(alias="format")] = "npy",
+    blurred: Annotated[bool, Query(description="the predictive form under the anchor's pose error")] = False,
 ) -> Response:
     """The robot's world-aligned, robot-centred window (200 x 200 cells by default) of its own recent
-    evidence, for its obstacle avoidance. npy: float32 probabilities, row 0 at the lowest y; png as the
+    evidence, for its obstacle avoidance. With **blurred**, the probabilities are blurred by the
+    anchor's effective pose spread (ALGORITHMS.md 10.4): the form for navigation queries.
+    npy: float32 probabilities, row 0 at the lowest y; png as the
     map grid. Headers: origin and resolution as the grid route, X-Map-Id, X-Anchor-Pose (x_m,y_m,yaw_rad)
     and X-Anchor-Covariance (9 row-major values) of the anchor the grid was last fused at."""
-    data = await run_in_threadpool(backend.local_grid, robot_id)
+    data = await run_in_threadpool(lambda: backend.local_grid(robot_id, blurred=blurred))
     region = Region(data.map_id, data.log_odds, data.origin_x_m, data.origin_y_m, data.resolution_m)
     body = render.render_png(region) if fmt == "png" else render.render_npy(region)
     headers = {

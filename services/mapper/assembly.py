@@ -138,6 +138,31 @@ def rebuild(
     return out
 
 
+def blurred_for_navigation(log_odds: np.ndarray, cov: np.ndarray, res_m: float) -> np.ndarray:
+    """The predictive form of a local grid under its anchor's pose error (10.4), for navigation only.
+
+    An isotropic Gaussian blur of the probabilities with sigma_eff at the grid's half-width (the
+    cheaper approximation of 10.4), converted back to log-odds; blurring log-odds would be
+    over-confident. Never fused into a map: it erodes thin walls.
+    """
+    h, w = log_odds.shape
+    sigma_cells = sigma_eff_m(cov, 0.5 * max(h, w) * res_m) / res_m
+    if sigma_cells < 0.5 or log_odds.size == 0:
+        return log_odds
+    radius = min(math.ceil(3.0 * sigma_cells), max(h, w))
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    kernel = np.exp(-0.5 * (x / sigma_cells) ** 2)
+    kernel /= kernel.sum()
+    p = 1.0 / (1.0 + np.exp(-np.clip(log_odds.astype(np.float64), -L_MAX, L_MAX)))
+    # Edges: the grid's surroundings are unknown (p = 0.5), so pad with it.
+    padded = np.pad(p, radius, constant_values=0.5)
+    rows = np.apply_along_axis(lambda r: np.convolve(r, kernel, mode="valid"), 1, padded)
+    both = np.apply_along_axis(lambda c: np.convolve(c, kernel, mode="valid"), 0, rows)
+    q = np.clip(both, 1e-6, 1.0 - 1e-6)
+    out: np.ndarray = np.log(q / (1.0 - q)).astype(np.float32)
+    return out
+
+
 def clamp_read(cells: np.ndarray) -> np.ndarray:
     """Stored sums are unclamped (10.3); every read-out applies +-L_MAX."""
     out: np.ndarray = np.clip(cells, -L_MAX, L_MAX, out=cells)

@@ -270,7 +270,8 @@ class MapperNode:
             pose, cov = tracked
             return [(key, frame({"pose": [float(v) for v in pose], "covariance": [float(v) for v in np.ravel(cov)]}))]
         if op == "local-grid":
-            map_id, data, ox, oy, res, pose, cov = self.mapper.local_grid(robot_id)
+            blurred = param(query, "blurred") == "1"
+            map_id, data, ox, oy, res, pose, cov = self.mapper.local_grid(robot_id, blurred=blurred)
             return [(key, array_frame({"map_id": map_id, "origin": [ox, oy], "resolution_m": res,
                                        "anchor_pose": [float(v) for v in pose],
                                        "anchor_covariance": [float(v) for v in np.ravel(cov)]}, data))]

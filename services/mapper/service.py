@@ -27,6 +27,7 @@ from schemas.wire import RobotConfig
 from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
 from services.mapper.assembly import (
     AnchorPolicy,
+    blurred_for_navigation,
     clamp_read,
     farthest_m,
     fuse_box,
@@ -93,6 +94,12 @@ class MapperSettings:
     @property
     def local_res_m(self) -> float:
         return self.local_resolution_m if self.local_resolution_m is not None else self.resolution_m
+
+    def __post_init__(self) -> None:
+        resolution_factor(self.resolution_m, self.local_res_m)  # refuse a bad pair at start, not per map
+        if not 20 <= self.local_size_cells <= 4000:
+            msg = f"local_size_cells must be within [20, 4000], got {self.local_size_cells}"
+            raise BadRequestError(msg)
 
     def model_for(self, map_id: str) -> SensorModelName:
         return dict(self.map_models).get(map_id, self.model)
@@ -642,9 +649,12 @@ class MapperService:
 
     # ------------------------------------------------------------------ local grids, tiles, contributions
 
-    def local_grid(self, robot_id: str) -> tuple[str, np.ndarray, float, float, float, np.ndarray, np.ndarray]:
+    def local_grid(
+        self, robot_id: str, *, blurred: bool = False
+    ) -> tuple[str, np.ndarray, float, float, float, np.ndarray, np.ndarray]:
         """(map_id, window (size, size) float32 clamped, origin_x_m, origin_y_m, resolution_m, anchor pose,
-        anchor covariance) of the robot's local grid on the map it last mapped. Raises NotFoundError."""
+        anchor covariance) of the robot's local grid on the map it last mapped; ``blurred``: its
+        predictive form under the anchor's pose error (navigation only). Raises NotFoundError."""
         table = self._tables.get(robot_id)
         state = self._maps.get(table.config.map_id) if table is not None else None
         if state is None or robot_id not in state.locals:
@@ -653,8 +663,15 @@ class MapperService:
         with state.lock:
             grid = state.locals[robot_id]
             data, ox, oy = grid.read_window()
-            return (state.map_id, clamp_read(data), ox, oy, grid.resolution_m, grid.anchor_pose.copy(),
-                    grid.anchor_cov.copy())
+            pose, cov = grid.anchor_pose.copy(), grid.anchor_cov.copy()
+            # The anchor's full pose error, also on uncertainty maps (their residual is zero by design).
+            tracked = self.robot_pose(robot_id)
+            if tracked is not None:
+                cov = tracked[1].copy()
+        data = clamp_read(data)
+        if blurred:
+            data = blurred_for_navigation(data, cov, grid.resolution_m)
+        return state.map_id, data, ox, oy, grid.resolution_m, pose, cov
 
     def set_contribution_weight(self, map_id: str, robot_id: str, weight: float) -> int:
         """Re-weight (0: remove) one robot's contribution to a map and rebuild it; returns the new version."""

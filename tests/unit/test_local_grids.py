@@ -167,3 +167,21 @@ def test_tile_versions_and_change_log() -> None:
     state = service.get_map("m")
     state.changes_floor = v50 + 10  # as if the log had been trimmed
     assert service.changes_since("m", v50)[1] is False
+
+
+def test_blurred_form_for_navigation_is_a_probability_blur() -> None:
+    from services.mapper.assembly import blurred_for_navigation
+
+    grid = np.full((41, 41), -2.2, np.float32)  # free, p = 0.1
+    grid[:, 20] = 4.6  # a one-cell wall, p = 0.99
+    tight = np.diag([1e-6, 1e-6, 0.0])
+    assert blurred_for_navigation(grid, tight, 0.05) is grid  # under half a cell: unchanged
+    cov = np.diag([0.05**2, 0.05**2, 0.0])  # sigma_eff = one cell
+    out = blurred_for_navigation(grid, cov, 0.05)
+    # 10.4: blurring the probabilities all but erases a one-cell wall at sigma = one cell (p about 0.45
+    # here), which is why this form is for navigation only; blurring log-odds would keep it confident.
+    assert -1.0 < out[20, 20] < 1.0
+    assert out[20, 10] == pytest.approx(-2.2, abs=0.05)
+    logodds_blur = float(np.convolve(grid[20], np.exp(-0.5 * np.arange(-3, 4) ** 2) /
+                                     np.exp(-0.5 * np.arange(-3, 4) ** 2).sum(), "same")[20])
+    assert logodds_blur > out[20, 20]
