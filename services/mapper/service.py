@@ -10,10 +10,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import queue
 import threading
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -21,25 +19,20 @@ from typing import Literal
 
 import numpy as np
 
-from schemas.api import Bounds, MapSummary
 from schemas.grid import TILE_CELLS
 from schemas.wire import RobotConfig
-from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
+from services.errors import BadRequestError, NotFoundError
 from services.mapper.assembly import (
     AnchorPolicy,
     blurred_for_navigation,
     clamp_read,
-    farthest_m,
-    fuse_box,
-    rebuild,
     resolution_factor,
-    sigma_eff_m,
 )
-from services.mapper.dynamic import DynamicLayer, integrate_scan_layers
+from services.mapper.dynamic import integrate_scan_layers
 from services.mapper.fusion import FusionMode, SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
-from services.mapper.local_grid import union as union_box
+from services.mapper.map_state import MapState, atomic_write
 from services.mapper.pose import MotionModel, PoseTracker, ellipse90
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
@@ -49,8 +42,6 @@ from services.observation import Observation
 
 log = logging.getLogger("sonarmap.mapper")
 
-# Change records kept per map for followers that reconnect (beyond it they resync).
-CHANGE_LOG = 4096
 
 SensorModelName = Literal["halting", "simplified", "uncertainty", "case4"]
 OrderingName = Literal["hard", "soft", "soft_pblk"]
@@ -140,210 +131,6 @@ class _SensorTable:
     layout: SensorLayout
     has_ir: bool
     last_scan_pose: np.ndarray  # (3,) robot pose at the last scan taken by the per-scan path; NaN = never
-
-
-class MapState:
-    """One global map: tiles assembled from its robots' local grids, versions and the change log.
-
-    ``tiles`` holds the unclamped evidence sums at the map's resolution; ``locals`` the robots' local
-    grids (where the updates write) and ``contributions`` each robot's fused evidence at the local
-    resolution, from which the map can be rebuilt (other weights, another resolution).
-    """
-
-    def __init__(
-        self, map_id: str, resolution_m: float, model: SensorModelName, fusion: FusionMode = "independent",
-        dynamic: bool = False, *, local_resolution_m: float | None = None, local_size_cells: int = 200,
-        anchor_policy: AnchorPolicy = "hold", weights: dict[str, float] | None = None,
-    ) -> None:
-        self.map_id = map_id
-        self.model = model
-        self.fusion = fusion
-        self.local_res_m = local_resolution_m if local_resolution_m is not None else resolution_m
-        self.k = resolution_factor(resolution_m, self.local_res_m)
-        if dynamic and self.k != 1:
-            msg = "a dynamic layer needs the map and local resolutions to be equal"
-            raise BadRequestError(msg)
-        self.local_size_cells = local_size_cells
-        self.anchor_policy: AnchorPolicy = anchor_policy
-        self.dynamic = DynamicLayer(self.local_res_m) if dynamic else None
-        self.last_stamp_ns = 0
-        self.tiles = TileMap(resolution_m)
-        self.locals: dict[str, LocalGrid] = {}
-        self.contributions: dict[str, TileMap] = {}
-        self.weights: dict[str, float] = dict(weights or {})
-        self.lock = threading.Lock()
-        self.version = 0
-        self.robots: set[str] = set()
-        self.scans_integrated = 0
-        self.readings_integrated = 0
-        self.fusions_uncertain = 0  # fusions made over the 10.4 bound under the "insert" policy
-        # Map version at which each tile was last changed; region versions derive from it.
-        self.tile_versions: dict[tuple[int, int], int] = {}
-        # (version, changed tiles) of recent changes, for followers of the map (updates stream).
-        self.changes: deque[tuple[int, tuple[tuple[int, int], ...]]] = deque(maxlen=CHANGE_LOG)
-        self._pending_changes: set[tuple[int, int]] = set()
-        self.changes_floor = 0  # every change after this version is in the log
-        self.publish()
-
-    def local_for(self, robot_id: str) -> LocalGrid:
-        grid = self.locals.get(robot_id)
-        if grid is None:
-            grid = self.locals[robot_id] = LocalGrid(robot_id, self.local_res_m, self.local_size_cells)
-            self.contributions[robot_id] = TileMap(self.local_res_m)
-        return grid
-
-    def fuse(self, grid: LocalGrid, pose: np.ndarray, residual_cov: np.ndarray | None) -> None:
-        """Fuse a local grid's increments at its new anchor (10.3, 10.4); caller holds the lock.
-
-        ``residual_cov`` is the anchor's pose error the local evidence does not already account for
-        (None: none, the uncertainty-aware models spread each reading over the pose error).
-        """
-        box = grid.dirty
-        grid.set_anchor(pose, residual_cov if residual_cov is not None else np.zeros((3, 3)))
-        if box is None:
-            return
-        if residual_cov is not None:
-            spread = sigma_eff_m(residual_cov, farthest_m(box, pose, self.local_res_m))
-            if spread > 0.5 * self.local_res_m:
-                if self.anchor_policy == "hold":
-                    grid.held = union_box(grid.held, box)
-                    grid.dirty = None
-                    grid.stats.held_fusions += 1
-                    return
-                self.fusions_uncertain += 1
-        box = union_box(box, grid.held)
-        grid.held = None
-        grid.dirty = None
-        assert box is not None
-        changed = fuse_box(self.tiles, self.contributions[grid.robot_id], grid, box, self.k,
-                           self.weights.get(grid.robot_id, 1.0))
-        grid.stats.fusions += 1
-        for key in changed:
-            self.tile_versions[key] = self.version
-        self._pending_changes.update(changed)
-
-    def flush_changes(self) -> None:
-        """Close the batch's change record (caller holds the lock)."""
-        if self._pending_changes:
-            if len(self.changes) == self.changes.maxlen:
-                # The oldest record goes: followers behind its version can no longer be served.
-                self.changes_floor = self.changes[0][0]
-            self.changes.append((self.version, tuple(sorted(self._pending_changes))))
-            self._pending_changes = set()
-
-    def set_weight(self, robot_id: str, weight: float) -> None:
-        """Re-weight one robot's contribution (0 removes it) and rebuild the map; caller holds the lock."""
-        self.weights[robot_id] = weight
-        self.rebuild_tiles()
-
-    def rebuild_tiles(self) -> None:
-        old_keys = set(self.tiles.tile_keys())
-        self.tiles = rebuild(self.tiles.resolution_m, self.tiles.tile_cells, self.contributions, self.weights,
-                             self.k)
-        self.version += 1
-        changed = old_keys | set(self.tiles.tile_keys())
-        for key in changed:
-            self.tile_versions[key] = self.version
-        self._pending_changes.update(changed)
-        self.flush_changes()
-
-    def render_at(self, resolution_m: float) -> TileMap:
-        """The map rebuilt from the stored contributions at another resolution (10.5); lock held."""
-        k = resolution_factor(resolution_m, self.local_res_m)
-        return rebuild(resolution_m, self.tiles.tile_cells, self.contributions, self.weights, k)
-
-    def publish(self) -> None:
-        """Snapshot what readers need without the lock (caller holds it): summary, tile versions.
-
-        Readers on the api's event loop must never wait for the mapper's kernel (which runs under
-        the lock); they read this snapshot, replaced as a whole after every batch.
-        """
-        res = self.tiles.resolution_m
-        cb = self.tiles.touched_cell_bounds()
-        bounds = (
-            Bounds(x_min_m=cb[0] * res, y_min_m=cb[1] * res, x_max_m=(cb[2] + 1) * res, y_max_m=(cb[3] + 1) * res)
-            if cb is not None else Bounds(x_min_m=0.0, y_min_m=0.0, x_max_m=0.0, y_max_m=0.0)
-        )
-        summary = MapSummary(
-            map_id=self.map_id, resolution_m=res, tile_cells=self.tiles.tile_cells, model=self.model,
-            version=self.version, bounds=bounds, tiles=self.tiles.n_tiles, robots=sorted(self.robots),
-            scans_integrated=self.scans_integrated, readings_integrated=self.readings_integrated,
-        )
-        self._published = (summary, dict(self.tile_versions), cb)
-
-    def summary(self) -> MapSummary:
-        return self._published[0]
-
-    def _cell_range(
-        self, bbox_m: tuple[float, float, float, float] | None, touched: tuple[int, int, int, int] | None
-    ) -> tuple[int, int, int, int] | None:
-        """Inclusive cell range of bbox (None: the touched bounds; None result: the map is empty)."""
-        if bbox_m is None:
-            return touched
-        x0, y0, x1, y1 = bbox_m
-        if not all(math.isfinite(v) for v in bbox_m) or x1 <= x0 or y1 <= y0:
-            msg = "bbox must be finite with x_max > x_min and y_max > y_min"
-            raise BadRequestError(msg)
-        res = self.tiles.resolution_m
-        return math.floor(x0 / res), math.floor(y0 / res), math.ceil(x1 / res) - 1, math.ceil(y1 / res) - 1
-
-    def _version_of(self, cells: tuple[int, int, int, int] | None, versions: dict[tuple[int, int], int]) -> int:
-        if cells is None:
-            return 0
-        t = self.tiles.tile_cells
-        tx0, ty0, tx1, ty1 = cells[0] // t, cells[1] // t, cells[2] // t, cells[3] // t
-        if (tx1 - tx0 + 1) * (ty1 - ty0 + 1) > len(versions):
-            return max((v for (tx, ty), v in versions.items() if tx0 <= tx <= tx1 and ty0 <= ty <= ty1),
-                       default=0)
-        return max((versions.get((tx, ty), 0) for tx in range(tx0, tx1 + 1) for ty in range(ty0, ty1 + 1)),
-                   default=0)
-
-    def region_version(self, bbox_m: tuple[float, float, float, float] | None) -> int:
-        _, versions, touched = self._published
-        return self._version_of(self._cell_range(bbox_m, touched), versions)
-
-    def _region_cells(
-        self, bbox_m: tuple[float, float, float, float] | None, max_cells: int
-    ) -> tuple[int, int, int, int] | None:
-        """(ix0, iy0, width, height) of the cells meeting bbox, None for an empty map (lock held)."""
-        cells = self._cell_range(bbox_m, self.tiles.touched_cell_bounds())
-        if cells is None:
-            return None
-        ix0, iy0, ix1, iy1 = cells
-        width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
-        if width * height > max_cells:
-            msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
-            raise RegionTooLargeError(msg)
-        return ix0, iy0, width, height
-
-    def read_region(self, bbox_m: tuple[float, float, float, float] | None, max_cells: int) -> tuple[
-        np.ndarray, float, float, int
-    ]:
-        """(log_odds (h, w) float32 copy, origin_x_m, origin_y_m, region version) of the cells meeting bbox."""
-        res = self.tiles.resolution_m
-        with self.lock:
-            region = self._region_cells(bbox_m, max_cells)
-            if region is None:
-                return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
-            ix0, iy0, width, height = region
-            data = clamp_read(self.tiles.read_cells(ix0, iy0, width, height))
-            version = self._version_of((ix0, iy0, ix0 + width - 1, iy0 + height - 1), self.tile_versions)
-            return data, ix0 * res, iy0 * res, version
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write a file so a crash leaves the old or the new content: temp file, fsync, rename, fsync dir."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class MapperService:
