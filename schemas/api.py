@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Annotated, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class ApiModel(BaseModel):
@@ -139,3 +141,208 @@ class ContributionChange(BaseModel):
     robot_id: str
     weight: float
     version: int
+
+
+# -- planning (issue #5): requests are closed, strict and finite; bounds keep every number sane -------------
+
+PLAN_MAX_COORD_M = 1.0e6
+Coordinate = Annotated[float, Field(ge=-PLAN_MAX_COORD_M, le=PLAN_MAX_COORD_M)]
+UnknownPolicyName = Literal["allow", "penalise", "forbid"]
+CostModelName = Literal["octile", "uniform"]
+
+
+class PlanningRequestModel(BaseModel):
+    """Request bodies: unknown fields, NaN/Infinity and type coercions (\"1\" for 1, 1 for true) are refused."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+class PointIn(PlanningRequestModel):
+    x_m: Coordinate
+    y_m: Coordinate
+
+
+class PoseIn(PlanningRequestModel):
+    x_m: Coordinate
+    y_m: Coordinate
+    yaw_rad: Annotated[float, Field(ge=-100.0, le=100.0)]
+
+
+class BboxIn(PlanningRequestModel):
+    """An axis-aligned box in map metres, min < max."""
+
+    x_min_m: Coordinate
+    y_min_m: Coordinate
+    x_max_m: Coordinate
+    y_max_m: Coordinate
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if not (self.x_min_m < self.x_max_m and self.y_min_m < self.y_max_m):
+            msg = "bbox needs x_min_m < x_max_m and y_min_m < y_max_m"
+            raise ValueError(msg)
+        return self
+
+
+class PlanRequest(PlanningRequestModel):
+    """POST /v1/maps/{map_id}/plan. bbox_m: the region planned over (default: the map's bounds plus 1 m)."""
+
+    start: PointIn
+    goal: PointIn
+    robot_radius_m: Annotated[float, Field(gt=0.0, le=5.0)] = 0.25
+    inflation_m: Annotated[float, Field(ge=0.0, le=10.0, description="graded band beyond the radius")] = 0.5
+    unknown: UnknownPolicyName = "penalise"
+    cost_model: CostModelName = "octile"
+    smooth: bool = False
+    max_expansions: Annotated[int, Field(ge=1, le=1 << 40)] | None = None
+    time_limit_s: Annotated[float, Field(gt=0.0, le=30.0)] = 2.0
+    bbox_m: BboxIn | None = None
+
+
+class BboxOut(ApiModel):
+    x_min_m: float
+    y_min_m: float
+    x_max_m: float
+    y_max_m: float
+
+
+class PlanResponse(ApiModel):
+    """A least-cost path, cell centres in map metres from start to goal ([[x_m, y_m], ...])."""
+
+    map_id: str
+    map_version: int = Field(description="region version of the map the costmap was built from")
+    path_m: list[tuple[float, float]]
+    length_m: float
+    cost: float = Field(description="metres weighted by 1 + cost / 252 per step")
+    expansions: int
+    elapsed_s: float = Field(description="planner time (the costmap build not included)")
+    cost_model: CostModelName
+    smoothed_path_m: list[tuple[float, float]] | None = None
+    smoothed_length_m: float | None = None
+    costmap_bbox_m: BboxOut = Field(description="extent of the costmap planned on")
+    costmap_cached: bool = Field(description="the costmap came from the cache (unchanged map, same parameters)")
+    dynamic_layer: bool = Field(description="the map's dynamic layer was merged into the costmap")
+
+
+class VfhOverrides(PlanningRequestModel):
+    """A few VFH parameters (services/planning/vfh.py VfhParams); omitted ones keep their defaults."""
+
+    threshold: Annotated[float, Field(gt=0.0, le=1.0e5)] | None = None
+    smoothing_l: Annotated[int, Field(ge=1, le=36)] | None = None
+    s_max_sectors: Annotated[int, Field(ge=1, le=71)] | None = None
+    window_cells: Annotated[int, Field(ge=3, le=101, description="odd")] | None = None
+    robot_radius_m: Annotated[float, Field(ge=0.05, le=2.0)] | None = None
+    stop_margin_m: Annotated[float, Field(ge=0.0, le=2.0)] | None = None
+    clip_beyond_target_m: Annotated[float, Field(ge=0.0, le=10.0)] | None = None
+
+
+class RobotSteerRequest(PlanningRequestModel):
+    """POST /v1/robots/{robot_id}/steer: VFH on the robot's local grid at its last reported pose."""
+
+    target: PointIn
+    params: VfhOverrides | None = None
+
+
+class MapSteerRequest(PlanningRequestModel):
+    """POST /v1/maps/{map_id}/steer: VFH on the map region of half-size window_m around pose."""
+
+    pose: PoseIn
+    target: PointIn
+    params: VfhOverrides | None = None
+    window_m: Annotated[float, Field(ge=1.0, le=10.0)] = 4.0
+
+
+class SteerResponse(ApiModel):
+    """VFH steering: heading_rad None (with reason) when every direction is blocked."""
+
+    map_id: str
+    map_version: int | None = Field(description="region version (map steering); None for a local grid")
+    pose: PoseOut
+    pose_source: Literal["request", "last_pose", "anchor_pose"]
+    heading_rad: float | None
+    mode: str = Field(description="free | target | wide | narrow | blocked")
+    reason: str | None
+    speed_factor: float = Field(description="V / V_max in [0, 1]; 0 when blocked or the stop rule holds")
+    blocked_ahead: bool = Field(description="the stop rule: an obstacle within radius + margin ahead")
+    density_ahead: float
+    sector_rad: float
+    threshold: float
+    target_sector: int
+    histogram_raw: list[float] = Field(description="h_k per sector, sector k at [k, k + 1) sector_rad from +x")
+    histogram_smoothed: list[float]
+    valleys: list[tuple[int, int]] = Field(description="inclusive (start, end) sector runs, counter-clockwise")
+    masked_sectors: list[int] = Field(description="sectors closed by a cell near the robot")
+    vfh_resolution_m: float
+
+
+# ------------------------------------------------------------------ state graph (ALGORITHMS.md 9)
+
+
+class GraphNode(ApiModel):
+    id: str = Field(description="class@zone, e.g. corridor@4,3 (zone: the 2 m cell of the node)")
+    structure: str
+    zone: list[int] | None
+    position: list[float] | None = Field(description="mean observed position [x_m, y_m]")
+    visits: int
+
+
+class GraphEdge(ApiModel):
+    source: str
+    action_deg: int = Field(description="turning action: -90, -60, -30, 0, 30, 60 or 90")
+    target: str
+    count: int = Field(description="transitions observed, pooled over the fleet")
+    probability: float = Field(description="P(target | source, action): MLE, or Dirichlet-smoothed")
+
+
+class StateGraph(ApiModel):
+    map_id: str
+    version: int = Field(description="map version the graph was built from")
+    smoothing: float
+    actions_deg: list[int]
+    nodes: list[GraphNode]
+    edges: list[GraphEdge]
+    robots: dict[str, int] = Field(description="transitions counted per robot")
+
+
+class StateSpec(ApiModel):
+    """A state by id, several states, or a place: {x_m, y_m} (nearest node) or {x_m, y_m, radius_m}."""
+
+    state: Annotated[str, Field(max_length=100)] | None = None
+    states: Annotated[list[Annotated[str, Field(max_length=100)]], Field(max_length=1000)] | None = None
+    x_m: Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)] | None = None
+    y_m: Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)] | None = None
+    radius_m: Annotated[float, Field(allow_inf_nan=False, gt=0, le=1e4)] | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Self:
+        by_id = self.state is not None or self.states is not None
+        by_place = self.x_m is not None or self.y_m is not None
+        if by_id == by_place or (by_place and (self.x_m is None or self.y_m is None)):
+            msg = "give either state / states, or x_m and y_m (and optionally radius_m)"
+            raise ValueError(msg)
+        if self.state is not None and self.states is not None:
+            msg = "give state or states, not both"
+            raise ValueError(msg)
+        return self
+
+
+class RouteRequest(ApiModel):
+    start: StateSpec
+    goal: StateSpec
+    smoothing: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=100.0)] = 0.0
+
+
+class RouteStep(ApiModel):
+    action_deg: int
+    state: str
+    position: list[float] | None
+    probability: float
+
+
+class RouteResult(ApiModel):
+    map_id: str
+    version: int
+    start: str
+    goals: list[str]
+    steps: list[RouteStep]
+    probability: float = Field(description="product of the steps' transition probabilities")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -64,6 +65,12 @@ class EmbeddedBackend:
     def read_region_at(self, map_id: str, resolution_m: float,
                        bbox_m: tuple[float, float, float, float] | None) -> Region:
         return region_at(self._mapper, map_id, resolution_m, bbox_m)
+
+    def graph(self, map_id: str, smoothing: float) -> dict[str, Any]:
+        return self._mapper.graph(map_id, smoothing)
+
+    def graph_route(self, map_id: str, request: dict[str, Any]) -> dict[str, Any]:
+        return self._mapper.graph_route(map_id, request["start"], request["goal"], float(request.get("smoothing", 0)))
 
     def list_robots(self) -> list[RobotState]:
         out = []

@@ -7,7 +7,15 @@ from dataclasses import dataclass
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
-from services.api import routes_health, routes_maps, routes_planning, routes_quality, routes_robots, routes_tiles
+from services.api import (
+    routes_graph,
+    routes_health,
+    routes_maps,
+    routes_planning,
+    routes_quality,
+    routes_robots,
+    routes_tiles,
+)
 from services.api.backend import MapBackend
 from services.api.cache import RenderCache
 from services.api.errors import BodyLimitMiddleware, install_error_handlers
@@ -51,6 +59,7 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.include_router(routes_health.router)
     app.include_router(routes_maps.router)
     app.include_router(routes_tiles.router)
+    app.include_router(routes_graph.router)
     app.include_router(routes_robots.router)
     app.include_router(routes_quality.router)
     app.include_router(routes_planning.router)

@@ -8,7 +8,7 @@ see this protocol.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -128,6 +128,15 @@ class MapBackend(Protocol):
                        bbox_m: tuple[float, float, float, float] | None) -> Region:
         """The map rebuilt from its contributions at another resolution (an integer multiple of the
         local cells; ALGORITHMS.md 10.5). Raises BadRequestError for another ratio."""
+        ...
+
+    def graph(self, map_id: str, smoothing: float) -> dict[str, Any]:
+        """The map's state graph (schemas.api.StateGraph fields). Raises NotFoundError, BadRequestError."""
+        ...
+
+    def graph_route(self, map_id: str, request: dict[str, Any]) -> dict[str, Any]:
+        """Most probable action sequence (schemas.api.RouteRequest in, RouteResult fields out); raises
+        NotFoundError, BadRequestError (unknown states), planning.errors.NoPathError (unreachable)."""
         ...
 
     def list_robots(self) -> list[RobotState]: ...

@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -220,6 +221,16 @@ class MemoryBackend:
             msg = "this backend keeps no contributions to rebuild the map at another resolution"
             raise BadRequestError(msg)
         return self.read_region(map_id, bbox_m)
+
+    def graph(self, map_id: str, smoothing: float) -> dict[str, Any]:
+        stored = self._stored_checked(map_id)
+        return {"map_id": map_id, "version": stored.version, "smoothing": smoothing,
+                "actions_deg": [-90, -60, -30, 0, 30, 60, 90], "nodes": [], "edges": [], "robots": {}}
+
+    def graph_route(self, map_id: str, request: dict[str, Any]) -> dict[str, Any]:
+        self._stored_checked(map_id)
+        msg = "this backend keeps no trajectories, so its state graph is empty"
+        raise BadRequestError(msg)
 
     def _stored_checked(self, map_id: str) -> _StoredMap:
         self._check_available()

@@ -214,8 +214,9 @@ class PlanningService:
 
     def steer_robot(self, robot_id: str, request: RobotSteerRequest) -> SteerResponse:
         """VFH on the robot's local grid at its last reported pose (the grid's anchor if it has none, or if
-        that pose lies outside the window). Raises NotFoundError for a robot without a local grid."""
-        data = self._backend.local_grid(robot_id)
+        that pose lies outside the window). The grid is its blurred form, the one for navigation queries
+        (ALGORITHMS.md 10.4). Raises NotFoundError for a robot without a local grid."""
+        data = self._backend.local_grid(robot_id, blurred=True)
         region = Region(data.map_id, data.log_odds, data.origin_x_m, data.origin_y_m, data.resolution_m)
         pose, source = data.anchor_pose, "anchor_pose"
         last = self._backend.robot_state(robot_id).last_pose
@@ -249,12 +250,12 @@ class PlanningService:
         return _steer_response(map_id, region.version, pose, "request", result=result, params=params, vfh_res=vfh_res)
 
     def _with_dynamic(self, region: Region, bbox: Bbox) -> np.ndarray:
-        """The region's log-odds, raised to the map's dynamic layer where that is larger."""
+        """The region's log-odds, raised to the map's dynamic layer where that holds occupancy evidence."""
         dyn = self._dynamic_region(region.map_id, bbox)
         layer = aligned(dyn, region) if dyn is not None else None
         if layer is None:
             return region.log_odds
-        merged: np.ndarray = np.maximum(region.log_odds, layer)
+        merged: np.ndarray = np.where(layer > 0.0, np.maximum(region.log_odds, layer), region.log_odds)
         return merged
 
     @staticmethod

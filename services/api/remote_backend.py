@@ -8,6 +8,7 @@ in-process backend raises, so the routes answer the same problems.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from typing import Any
@@ -119,6 +120,13 @@ class RemoteBackend:
     def read_region_at(self, map_id: str, resolution_m: float, bbox_m: Bbox | None) -> Region:
         return self._region(map_id, *self._map(map_id, "render_at", f"resolution_m={resolution_m!r}",
                                                 _bbox_param(bbox_m)))
+
+    def graph(self, map_id: str, smoothing: float) -> dict[str, Any]:
+        return self._map(map_id, "graph", f"smoothing={smoothing!r}")[0]
+
+    def graph_route(self, map_id: str, request: dict[str, Any]) -> dict[str, Any]:
+        return get_one(self._session, self._keys.map_query(map_id, "graph_route"), json.dumps(request).encode(),
+                       timeout_s=self._timeout, what=f"the mapper of map {map_id!r}")[0]
 
     # ------------------------------------------------------------------ robots
 

@@ -27,6 +27,7 @@ from services.mapper.assembly import (
     sigma_eff_m,
 )
 from services.mapper.dynamic import DynamicLayer
+from services.mapper.features import GraphCache, Trajectories
 from services.mapper.local_grid import LocalGrid
 from services.mapper.local_grid import union as union_box
 from services.mapper.tiles import TileMap
@@ -80,6 +81,8 @@ class MapState:
         self.changes: deque[tuple[int, tuple[tuple[int, int], ...]]] = deque(maxlen=CHANGE_LOG)
         self._pending_changes: set[tuple[int, int]] = set()
         self.changes_floor = 0  # every change after this version is in the log
+        self.trajectories = Trajectories()
+        self.graph_cache = GraphCache()
         self.publish()
 
     def local_for(self, robot_id: str) -> LocalGrid:

@@ -10,6 +10,7 @@ api's reads (summaries, regions, tiles, changes, local grids, poses) and the adm
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -244,6 +245,20 @@ class MapperNode:
                 msg = "weight must be a number"
                 raise BadRequestError(msg) from None
             return [(key, frame({"version": mapper.set_contribution_weight(map_id, robot_id, weight)}))]
+        if op == "graph":
+            try:
+                smoothing = float(param(query, "smoothing") or "0")
+            except ValueError:
+                smoothing = float("nan")
+            return [(key, frame(mapper.graph(map_id, smoothing)))]
+        if op == "graph_route":
+            try:
+                request = json.loads(query.payload.to_bytes() if query.payload is not None else b"{}")
+                start, goal, smoothing = request["start"], request["goal"], float(request.get("smoothing", 0))
+            except (ValueError, KeyError, TypeError):
+                msg = "graph_route wants a JSON body with start, goal and smoothing"
+                raise BadRequestError(msg) from None
+            return [(key, frame(mapper.graph_route(map_id, start, goal, smoothing)))]
         if op == "render_at":
             try:
                 res = float(param(query, "resolution_m") or "nan")

@@ -15,7 +15,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -29,6 +29,7 @@ from services.mapper.assembly import (
     resolution_factor,
 )
 from services.mapper.dynamic import integrate_scan_layers
+from services.mapper.features import resolve_states
 from services.mapper.fusion import FusionMode, SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
@@ -39,6 +40,7 @@ from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings, sensor_world_poses
 from services.mapper.update_uncertain import integrate_readings_uncertain
 from services.observation import Observation
+from services.planning.topology import TopologyGraph
 
 log = logging.getLogger("sonarmap.mapper")
 
@@ -338,6 +340,7 @@ class MapperService:
         grid = state.local_for(obs.robot_id)
         scan = obs.scan
         pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
+        state.trajectories.note(obs.robot_id, pose)
         ranges = np.array([np.nan if r is None else r for r in scan.ranges_m])
         # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
         residual = None if uncertain else cov
@@ -506,10 +509,51 @@ class MapperService:
             records = [c for c in state.changes if c[0] > version]
             return records, version >= state.changes_floor
 
+    # ------------------------------------------------------------------ state graph (ALGORITHMS.md 9)
+
+    def _graph(self, map_id: str) -> tuple[TopologyGraph, int]:
+        state = self.get_map(map_id)
+        version = state.summary().version
+        data, ox, oy, _ = state.read_region(None, 4096 * 4096)
+        return state.graph_cache.graph(version, state.trajectories, (data, ox, oy, state.tiles.resolution_m)), version
+
+    def graph(self, map_id: str, smoothing: float = 0.0) -> dict[str, Any]:
+        """The map's state graph as JSON (nodes, edges with counts and probabilities, per-robot counts)."""
+        graph, version = self._graph(map_id)
+        out = graph.to_dict(_smoothing(smoothing))
+        out.pop("schema", None)
+        return {"map_id": map_id, "version": version, **out}
+
+    def graph_route(self, map_id: str, start: dict[str, Any], goal: dict[str, Any],
+                    smoothing: float = 0.0) -> dict[str, Any]:
+        """The most probable action sequence from a start state (or place) to a goal state set or region."""
+        graph, version = self._graph(map_id)
+        smoothing = _smoothing(smoothing)
+        first = resolve_states(graph, start, "start")[0]
+        goals = resolve_states(graph, goal, "goal")
+        steps = graph.route(first, goals, smoothing)
+        probs = graph.probabilities(smoothing)
+        nodes = {n["id"]: n for n in graph.to_dict(smoothing)["nodes"]}
+        out, here, total = [], first, 1.0
+        for action, nxt in steps:
+            p = probs[(here, action)][nxt]
+            total *= p
+            out.append({"action_deg": action, "state": nxt, "position": nodes[nxt]["position"], "probability": p})
+            here = nxt
+        return {"map_id": map_id, "version": version, "start": first, "goals": goals, "steps": out,
+                "probability": total}
+
     def render_at(self, map_id: str, resolution_m: float) -> TileMap:
         state = self.get_map(map_id)
         with state.lock:
             return state.render_at(resolution_m)
+
+
+def _smoothing(value: float) -> float:
+    if not (math.isfinite(value) and 0.0 <= value <= 100.0):
+        msg = f"smoothing must be within [0, 100], got {value!r}"
+        raise BadRequestError(msg)
+    return float(value)
 
 
 __all__ = ["TILE_CELLS", "MapState", "MapperService", "MapperSettings"]

@@ -94,6 +94,15 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
         assert ox < pose[0] < ox + 10.0 and oy < pose[1] < oy + 10.0
         assert srv.get_bytes("/v1/robots/nobody/local-grid")[0] == 404
 
+        # The state graph from the robots' trajectories, and a route query over HTTP.
+        graph = srv.get_json("/v1/maps/default/graph?smoothing=0.5")
+        assert graph["nodes"] and graph["edges"] and set(graph["robots"]) == {"sim1", "sim2"}
+        edge = graph["edges"][0]
+        status, route = post(srv, "/v1/maps/default/graph/route",
+                             {"start": {"state": edge["source"]}, "goal": {"state": edge["target"]}})
+        assert status == 200 and route["steps"][-1]["state"] == edge["target"], route
+        assert post(srv, "/v1/maps/default/graph/route", {"start": {"state": "x"}, "goal": {"x_m": 1.0}})[0] == 422
+
         # Another resolution, rebuilt from the contributions.
         status, headers, _ = srv.get_bytes("/v1/maps/default/grid?format=npy&resolution_m=0.1")
         assert status == 200 and float(headers["x-resolution-m"]) == 0.1
@@ -121,6 +130,16 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
 
 def delete(srv: ServeProcess, path: str) -> tuple[int, Any]:
     req = urllib.request.Request(srv.base_url + path, method="DELETE")
+    try:
+        with urllib.request.urlopen(req, timeout=30) as resp:
+            return resp.status, json.loads(resp.read())
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
+
+
+def post(srv: ServeProcess, path: str, body: object) -> tuple[int, Any]:
+    req = urllib.request.Request(srv.base_url + path, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Content-Type": "application/json"})
     try:
         with urllib.request.urlopen(req, timeout=30) as resp:
             return resp.status, json.loads(resp.read())

@@ -1,0 +1,96 @@
+"""Derived features of one map kept by the mapper: the robots' trajectories and the state graph.
+
+Trajectories are the robots' poses as the mapper integrated them (one sample per 5 cm or 5 deg,
+bounded per robot). The state graph of ALGORITHMS.md 9 is built from them on request: each
+trajectory is discretised into classified nodes and turning actions on the current map, the counts
+are pooled over the fleet, and the result is cached by map version.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from services.errors import BadRequestError
+from services.planning.topology import TopologyGraph, discretise_trajectory, grid_classifier
+
+# Samples kept per robot: 50,000 x 5 cm = 2.5 km of path.
+MAX_SAMPLES = 50_000
+MIN_STEP_M = 0.05
+MIN_TURN_RAD = math.radians(5.0)
+
+
+class Trajectories:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._poses: dict[str, deque[tuple[float, float, float]]] = {}
+
+    def note(self, robot_id: str, pose: np.ndarray) -> None:
+        x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+        with self._lock:
+            track = self._poses.get(robot_id)
+            if track is None:
+                track = self._poses[robot_id] = deque(maxlen=MAX_SAMPLES)
+            if track:
+                lx, ly, lt = track[-1]
+                if math.hypot(x - lx, y - ly) < MIN_STEP_M and abs(math.remainder(th - lt, math.tau)) < MIN_TURN_RAD:
+                    return
+            track.append((x, y, th))
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        with self._lock:
+            return {r: np.array(t, dtype=np.float64) for r, t in sorted(self._poses.items()) if len(t) >= 2}
+
+
+class GraphCache:
+    """The state graph of a map, rebuilt when the map's version changed since the last build."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._built: tuple[int, TopologyGraph] | None = None
+
+    def graph(self, version: int, trajectories: Trajectories, region: tuple[np.ndarray, float, float, float]
+              ) -> TopologyGraph:
+        with self._lock:
+            if self._built is not None and self._built[0] == version:
+                return self._built[1]
+        log_odds, ox, oy, res = region
+        graph = TopologyGraph()
+        if log_odds.size:
+            classify = grid_classifier(log_odds, ox, oy, res)
+            for robot_id, poses in trajectories.snapshot().items():
+                graph.add(robot_id, discretise_trajectory(poses, classify))
+        with self._lock:
+            self._built = (version, graph)
+        return graph
+
+
+def resolve_states(graph: TopologyGraph, spec: dict[str, Any], what: str) -> list[str]:
+    """States named by a route request: ``{"state": id}``, ``{"states": [ids]}`` or a region
+    ``{"x_m", "y_m", "radius_m"}`` (every node whose mean position lies inside; for a start, the
+    nearest node to the point)."""
+    nodes = {n["id"]: n for n in graph.to_dict()["nodes"]}
+    if "state" in spec or "states" in spec:
+        ids = [spec["state"]] if "state" in spec else list(spec["states"])
+        unknown = [s for s in ids if s not in nodes]
+        if unknown:
+            msg = f"{what}: unknown state(s) {unknown[:5]}"
+            raise BadRequestError(msg)
+        return [str(s) for s in ids]
+    x, y = float(spec["x_m"]), float(spec["y_m"])
+    placed = [(math.hypot(n["position"][0] - x, n["position"][1] - y), s) for s, n in nodes.items() if n["position"]]
+    if not placed:
+        msg = "the map's state graph has no nodes yet (no robot has driven far enough)"
+        raise BadRequestError(msg)
+    radius = spec.get("radius_m")
+    if radius is None:
+        return [min(placed)[1]]
+    inside = sorted(s for d, s in placed if d <= float(radius))
+    if not inside:
+        msg = f"{what}: no graph node within {float(radius):.2f} m of ({x:.2f}, {y:.2f})"
+        raise BadRequestError(msg)
+    return inside
