@@ -108,6 +108,14 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--seed", type=int, default=1, help="seed (robots, odometry error and sonar noise)")
     p.add_argument("--robot-prefix", default="sim", help="robot ids are PREFIX1, PREFIX2, ...")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    p.add_argument("--navigate-to", metavar="X,Y", default=None,
+                   help="navigation while mapping: robots start with an empty map at the --start poses and drive to "
+                   "X,Y (map metres) with the server's /plan and /steer; --duration bounds the run (default 240 "
+                   "simulated s); exit status 0 only if every robot reaches the goal without touching a wall")
+    p.add_argument("--start", action="append", default=[], metavar="X,Y,YAW_DEG",
+                   help="with --navigate-to: a start pose, repeatable (default the Kang & Jin starts, moved to the "
+                   "nearest free poses of the office world: 4.5,0.85,120 and 6.0,1.0,150)")
+    p.add_argument("--api-url", default="http://127.0.0.1:8080", help="with --navigate-to: the server's HTTP API")
     p.set_defaults(func=cmd_sim)
 
 
@@ -241,6 +249,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from clients.fleet import Fleet, FleetSettings
 
     setup_logging(False)
+    if args.navigate_to is not None:
+        return _cmd_navigate(args)
     fleet = Fleet(FleetSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), robots=args.robots,
                                 world=args.world, map_id=args.map_id, rate_hz=args.rate_hz, speed_m_s=args.speed,
                                 seed=args.seed, duration_s=args.duration, preset=args.preset,
@@ -252,6 +262,30 @@ def cmd_sim(args: argparse.Namespace) -> int:
     refused = sum(len(c.rejects) for c in fleet.clients)
     print(f"sonarmap sim: sent {fleet.sent} scans, {unacked} unacked, {refused} refused", flush=True)
     return 0
+
+
+def _cmd_navigate(args: argparse.Namespace) -> int:
+    import math
+
+    from clients.sim.navigate import DEFAULT_STARTS, NavSettings, parse_floats, run_navigation
+
+    try:
+        goal = parse_floats(args.navigate_to, 2, "--navigate-to")
+        starts = tuple((x, y, math.radians(yaw)) for x, y, yaw in (parse_floats(s, 3, "--start") for s in args.start))
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+    settings = NavSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), api_url=args.api_url,
+                           goal_xy_m=(goal[0], goal[1]), starts=starts or DEFAULT_STARTS, world=args.world,
+                           map_id=args.map_id, rate_hz=args.rate_hz, max_speed_m_s=args.speed,
+                           speedup=args.speedup, duration_s=args.duration or 240.0, seed=args.seed,
+                           preset=args.preset, key_prefix=args.key_prefix, robot_prefix=args.robot_prefix)
+    try:
+        results = run_navigation(settings)
+    except ValueError as error:  # a start pose too close to a wall of the world
+        raise SystemExit(str(error)) from None
+    for result in results:
+        print(f"sonarmap sim: {result.summary()}", flush=True)
+    return 0 if all(r.reached and not r.collided for r in results) else 1
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
