@@ -72,6 +72,9 @@ class EmbeddedBackend:
     def graph_route(self, map_id: str, request: dict[str, Any]) -> dict[str, Any]:
         return self._mapper.graph_route(map_id, request["start"], request["goal"], float(request.get("smoothing", 0)))
 
+    def mapper_stats(self) -> dict[str, Any]:
+        return self._mapper.stats()
+
     def list_robots(self) -> list[RobotState]:
         out = []
         for robot_id in self._ingest.robot_ids():

@@ -19,6 +19,7 @@ from services.api import (
 from services.api.backend import MapBackend
 from services.api.cache import RenderCache
 from services.api.errors import BodyLimitMiddleware, install_error_handlers
+from services.api.metrics import HttpMetricsMiddleware, make_registry
 
 _EXPOSED_HEADERS = ("ETag", "X-Origin-X-M", "X-Origin-Y-M", "X-Resolution-M", "X-Map-Version")
 
@@ -46,7 +47,10 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.state.backend = backend
     app.state.render_cache = RenderCache(settings.render_cache_entries, settings.render_cache_bytes)
     install_error_handlers(app)
+    registry, http_latency = make_registry(backend)
+    app.state.metrics_registry = registry
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(HttpMetricsMiddleware, histogram=http_latency)
     if settings.cors_origins:
         # Added last so it is outermost: error responses (413 included) carry CORS headers too.
         app.add_middleware(

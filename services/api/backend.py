@@ -139,6 +139,10 @@ class MapBackend(Protocol):
         NotFoundError, BadRequestError (unknown states), planning.errors.NoPathError (unreachable)."""
         ...
 
+    def mapper_stats(self) -> dict[str, Any]:
+        """Counters of the mapper(s) for /metrics (MapperService.stats, summed over mappers)."""
+        ...
+
     def list_robots(self) -> list[RobotState]: ...
 
     def robot_state(self, robot_id: str) -> RobotState:

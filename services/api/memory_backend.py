@@ -232,6 +232,10 @@ class MemoryBackend:
         msg = "this backend keeps no trajectories, so its state graph is empty"
         raise BadRequestError(msg)
 
+    def mapper_stats(self) -> dict[str, Any]:
+        self._check_available()
+        return {}
+
     def _stored_checked(self, map_id: str) -> _StoredMap:
         self._check_available()
         with self._lock:

@@ -164,6 +164,22 @@ class RemoteBackend:
             "ellipse_90": Ellipse(confidence=0.9, semi_major_m=major, semi_minor_m=minor, angle_rad=angle),
         })
 
+    def mapper_stats(self) -> dict[str, Any]:
+        """Every mapper's counters, summed (histogram buckets bucket by bucket)."""
+        total: dict[str, Any] = {}
+        for _, ok, _ in get_all(self._session, self._keys.mapper_query("*", "health"), timeout_s=self._timeout):
+            if ok is None:
+                continue
+            stats = unframe(ok)[0].get("stats", {})
+            for key, value in stats.items():
+                if key == "scan_seconds_buckets":
+                    old = total.get(key)
+                    total[key] = value if old is None else [
+                        [e, a + b] for (e, a), (_, b) in zip(old, value, strict=True)]
+                elif isinstance(value, int | float):
+                    total[key] = total.get(key, 0) + value
+        return total
+
     # ------------------------------------------------------------------ health
 
     def health(self) -> Health:

@@ -75,6 +75,7 @@ class MapState:
         self.scans_integrated = 0
         self.readings_integrated = 0
         self.fusions_uncertain = 0  # fusions made over the 10.4 bound under the "insert" policy
+        self.tiles_changed = 0  # tile changes made by fusions (one per tile per scan)
         # Map version at which each tile was last changed; region versions derive from it.
         self.tile_versions: dict[tuple[int, int], int] = {}
         # (version, changed tiles) of recent changes, for followers of the map (updates stream).
@@ -118,6 +119,7 @@ class MapState:
         changed = fuse_box(self.tiles, self.contributions[grid.robot_id], grid, box, self.k,
                            self.weights.get(grid.robot_id, 1.0))
         grid.stats.fusions += 1
+        self.tiles_changed += len(changed)
         for key in changed:
             self.tile_versions[key] = self.version
         self._pending_changes.update(changed)

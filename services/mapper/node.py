@@ -299,4 +299,6 @@ class MapperNode:
             "node_id": self.node_id, "owned": list(self.owned), "maps": self.mapper.map_ids(),
             "expected": dict(self._expected), "lag": self.mapper.lag, "last_jseq": self.mapper.last_jseq,
             "applied": self.mapper.applied, "caught_up": self.caught_up.is_set(),
+            "stats": {k: (v if k != "scan_seconds_buckets" else [[1e308 if e == float("inf") else e, n] for e, n in v])
+                      for k, v in self.mapper.stats().items()},
         }))]

@@ -12,6 +12,7 @@ import logging
 import math
 import queue
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -43,6 +44,9 @@ from services.observation import Observation
 from services.planning.topology import TopologyGraph
 
 log = logging.getLogger("sonarmap.mapper")
+
+# Upper edges (seconds) of the per-scan mapper time histogram exported at /metrics (last: +inf).
+SCAN_SECONDS_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.1, math.inf)
 
 
 SensorModelName = Literal["halting", "simplified", "uncertainty", "case4"]
@@ -163,6 +167,11 @@ class MapperService:
         self._idle = threading.Condition()
         self.readings_skipped = 0
         self.readings_too_uncertain = 0
+        # Timing of the per-scan work (for /metrics): total and assembly seconds, and a histogram.
+        self.scan_seconds_total = 0.0
+        self.assembly_seconds_total = 0.0
+        self.scan_seconds_buckets = [0] * len(SCAN_SECONDS_BUCKETS)
+        self.scans_timed = 0
         self._poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._poses_lock = threading.Lock()
 
@@ -323,7 +332,9 @@ class MapperService:
         with state.lock:
             for obs in group:
                 state.version += 1
+                t0 = time.perf_counter()
                 self._apply_one(state, obs)
+                self._time_scan(time.perf_counter() - t0)
             state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
             state.robots.update(obs.robot_id for obs in group)
@@ -377,14 +388,41 @@ class MapperService:
             integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
         self._fuse(state, grid, pose, residual)
 
-    @staticmethod
-    def _fuse(state: MapState, grid: LocalGrid, pose: np.ndarray, residual: np.ndarray | None) -> None:
+    def _fuse(self, state: MapState, grid: LocalGrid, pose: np.ndarray, residual: np.ndarray | None) -> None:
         # The update wrappers report the footprint they wrote; only that box is diffed and fused.
+        t0 = time.perf_counter()
         box = grid.tiles.take_dirty()
         if box is not None:
             grid.note_changed(box)
         state.fuse(grid, pose, residual)
         grid.scroll()
+        self.assembly_seconds_total += time.perf_counter() - t0
+
+    def _time_scan(self, seconds: float) -> None:
+        self.scan_seconds_total += seconds
+        self.scans_timed += 1
+        for k, edge in enumerate(SCAN_SECONDS_BUCKETS):
+            if seconds <= edge:
+                self.scan_seconds_buckets[k] += 1
+                break
+
+    def stats(self) -> dict[str, Any]:
+        """Counters for /metrics: per-scan time (histogram), assembly time, tiles changed, skips."""
+        with self._maps_lock:
+            maps = list(self._maps.values())
+        return {
+            "scans_timed": self.scans_timed,
+            "scan_seconds_total": self.scan_seconds_total,
+            "assembly_seconds_total": self.assembly_seconds_total,
+            "scan_seconds_buckets": list(zip(SCAN_SECONDS_BUCKETS, self.scan_seconds_buckets, strict=True)),
+            "tiles_changed_total": sum(m.tiles_changed for m in maps),
+            "readings_integrated_total": sum(m.readings_integrated for m in maps),
+            "readings_skipped_total": self.readings_skipped,
+            "readings_too_uncertain_total": self.readings_too_uncertain,
+            "held_fusions_total": sum(g.stats.held_fusions for m in maps for g in list(m.locals.values())),
+            "lag": self.lag,
+            "applied": self.applied,
+        }
 
     @staticmethod
     def _scan_is_fresh(table: _SensorTable, pose: np.ndarray, min_move: float, min_turn: float) -> bool:

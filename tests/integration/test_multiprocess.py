@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from tests.integration.procs import ROOT, RoleProcess, Topology, serving, wait_until
 
@@ -67,6 +68,12 @@ def test_topology_matches_embedded_and_survives_replica_and_mapper_loss(tmp_path
         assert all(r["counts"]["accepted"] == SCANS_PER_ROBOT and r["pose_covariance"] for r in robots.values())
         status, headers, _ = api2.get_bytes("/v1/robots/a1/local-grid?format=npy")
         assert status == 200 and headers["x-map-id"] == "a"
+        # /metrics through zenoh: the ingest's counters and both mappers' histograms, summed.
+        status, _, body = api2.get_bytes("/metrics")
+        samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+                   for f in text_string_to_metric_families(body.decode()) for s in f.samples}
+        assert samples[("sonarmap_scans_accepted_total", (("robot", "b2"),))] == SCANS_PER_ROBOT
+        assert samples[("sonarmap_mapper_scan_seconds_count", ())] == 5 * SCANS_PER_ROBOT
 
         # One replica dies (SIGKILL): the other keeps answering.
         assert api1.proc is not None
