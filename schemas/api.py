@@ -346,3 +346,25 @@ class RouteResult(ApiModel):
     goals: list[str]
     steps: list[RouteStep]
     probability: float = Field(description="product of the steps' transition probabilities")
+
+
+# ------------------------------------------------------------------ wall lines (ALGORITHMS.md 7)
+
+
+class WallSegmentOut(ApiModel):
+    x1_m: float
+    y1_m: float
+    x2_m: float
+    y2_m: float
+    rho_m: float = Field(description="distance of the line from the map origin (>= 0)")
+    theta_rad: float = Field(description="direction of the line's normal, in [0, 2 pi)")
+    cov_rho_theta: list[list[float]] = Field(description="2 x 2 covariance of (rho_m, theta_rad)")
+    support: int = Field(description="sonar returns fitted")
+    robot_ids: list[str]
+    length_m: float
+
+
+class WallLines(ApiModel):
+    map_id: str
+    version: int
+    segments: list[WallSegmentOut]

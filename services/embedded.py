@@ -72,6 +72,10 @@ class EmbeddedBackend:
     def graph_route(self, map_id: str, request: dict[str, Any]) -> dict[str, Any]:
         return self._mapper.graph_route(map_id, request["start"], request["goal"], float(request.get("smoothing", 0)))
 
+    def lines(self, map_id: str) -> tuple[list[dict[str, Any]], int]:
+        segments, version = self._mapper.lines(map_id)
+        return [s.to_dict() for s in segments], version
+
     def mapper_stats(self) -> dict[str, Any]:
         return self._mapper.stats()
 

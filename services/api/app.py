@@ -10,6 +10,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from services.api import (
     routes_graph,
     routes_health,
+    routes_lines,
     routes_maps,
     routes_planning,
     routes_quality,
@@ -64,6 +65,7 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.include_router(routes_maps.router)
     app.include_router(routes_tiles.router)
     app.include_router(routes_graph.router)
+    app.include_router(routes_lines.router)
     app.include_router(routes_robots.router)
     app.include_router(routes_quality.router)
     app.include_router(routes_planning.router)

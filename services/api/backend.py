@@ -139,6 +139,10 @@ class MapBackend(Protocol):
         NotFoundError, BadRequestError (unknown states), planning.errors.NoPathError (unreachable)."""
         ...
 
+    def lines(self, map_id: str) -> tuple[list[dict[str, Any]], int]:
+        """(wall segments as WallSegment.to_dict, map version). Raises NotFoundError."""
+        ...
+
     def mapper_stats(self) -> dict[str, Any]:
         """Counters of the mapper(s) for /metrics (MapperService.stats, summed over mappers)."""
         ...

@@ -232,6 +232,10 @@ class MemoryBackend:
         msg = "this backend keeps no trajectories, so its state graph is empty"
         raise BadRequestError(msg)
 
+    def lines(self, map_id: str) -> tuple[list[dict[str, Any]], int]:
+        stored = self._stored_checked(map_id)
+        return [], stored.version
+
     def mapper_stats(self) -> dict[str, Any]:
         self._check_available()
         return {}

@@ -164,6 +164,10 @@ class RemoteBackend:
             "ellipse_90": Ellipse(confidence=0.9, semi_major_m=major, semi_minor_m=minor, angle_rad=angle),
         })
 
+    def lines(self, map_id: str) -> tuple[list[dict[str, Any]], int]:
+        header = self._map(map_id, "lines")[0]
+        return list(header["segments"]), int(header["version"])
+
     def mapper_stats(self) -> dict[str, Any]:
         """Every mapper's counters, summed (histogram buckets bucket by bucket)."""
         total: dict[str, Any] = {}

@@ -1,4 +1,4 @@
-"""Derived features of one map kept by the mapper: the robots' trajectories and the state graph.
+"""Derived features of one map kept by the mapper: trajectories and the state graph, wall lines.
 
 Trajectories are the robots' poses as the mapper integrated them (one sample per 5 cm or 5 deg,
 bounded per robot). The state graph of ALGORITHMS.md 9 is built from them on request: each
@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from services.errors import BadRequestError
+from services.features.lines import LineExtractor, WallSegment
 from services.planning.topology import TopologyGraph, discretise_trajectory, grid_classifier
 
 # Samples kept per robot: 50,000 x 5 cm = 2.5 km of path.
@@ -94,3 +95,43 @@ def resolve_states(graph: TopologyGraph, spec: dict[str, Any], what: str) -> lis
         msg = f"{what}: no graph node within {float(radius):.2f} m of ({x:.2f}, {y:.2f})"
         raise BadRequestError(msg)
     return inside
+
+
+# Returns buffered before the mapper thread hands them to the extractor itself.
+MAX_BUFFERED_RETURNS = 200_000
+
+
+class WallLines:
+    """The map's Hough line extractor (ALGORITHMS.md 7), fed from the mapper thread without blocking it.
+
+    The mapper appends each scan's sonar echoes to a buffer (a short lock); readers drain the buffer
+    into the extractor and extract under the extractor's own lock, so a slow extraction never stalls
+    the mapping. If nobody reads for long, the mapper drains the buffer itself (bounded memory).
+    """
+
+    def __init__(self) -> None:
+        self._buffer_lock = threading.Lock()
+        self._buffer: list[tuple[np.ndarray, np.ndarray, np.ndarray, str]] = []
+        self._buffered = 0
+        self._lock = threading.Lock()
+        self._extractor = LineExtractor()
+
+    def add(self, robot_id: str, sensor_poses: np.ndarray, ranges_m: np.ndarray, beam_rad: np.ndarray) -> None:
+        with self._buffer_lock:
+            self._buffer.append((sensor_poses, ranges_m, beam_rad, robot_id))
+            self._buffered += len(ranges_m)
+            full = self._buffered > MAX_BUFFERED_RETURNS
+        if full:
+            with self._lock:
+                self._drain()
+
+    def _drain(self) -> None:
+        with self._buffer_lock:
+            chunks, self._buffer, self._buffered = self._buffer, [], 0
+        for poses, ranges, beams, robot_id in chunks:
+            self._extractor.add_returns(poses, ranges, beams, robot_id)
+
+    def segments(self) -> list[WallSegment]:
+        with self._lock:
+            self._drain()
+            return self._extractor.segments()

@@ -27,7 +27,7 @@ from services.mapper.assembly import (
     sigma_eff_m,
 )
 from services.mapper.dynamic import DynamicLayer
-from services.mapper.features import GraphCache, Trajectories
+from services.mapper.features import GraphCache, Trajectories, WallLines
 from services.mapper.local_grid import LocalGrid
 from services.mapper.local_grid import union as union_box
 from services.mapper.tiles import TileMap
@@ -84,6 +84,7 @@ class MapState:
         self.changes_floor = 0  # every change after this version is in the log
         self.trajectories = Trajectories()
         self.graph_cache = GraphCache()
+        self.lines = WallLines()
         self.publish()
 
     def local_for(self, robot_id: str) -> LocalGrid:

@@ -245,6 +245,9 @@ class MapperNode:
                 msg = "weight must be a number"
                 raise BadRequestError(msg) from None
             return [(key, frame({"version": mapper.set_contribution_weight(map_id, robot_id, weight)}))]
+        if op == "lines":
+            segments, version = mapper.lines(map_id)
+            return [(key, frame({"segments": [s.to_dict() for s in segments], "version": version}))]
         if op == "graph":
             try:
                 smoothing = float(param(query, "smoothing") or "0")

@@ -23,6 +23,7 @@ import numpy as np
 from schemas.grid import TILE_CELLS
 from schemas.wire import RobotConfig
 from services.errors import BadRequestError, NotFoundError
+from services.features.lines import WallSegment
 from services.mapper.assembly import (
     AnchorPolicy,
     blurred_for_navigation,
@@ -377,6 +378,10 @@ class MapperService:
                 use[:] = False
             else:
                 covs = sensor_covariances(pose, cov, poses[use])
+        sonar_echo = table.is_sonar & echo
+        if sonar_echo.any():
+            # Every sonar echo, rate limit or not: the line fit wants all returns (ALGORITHMS.md 7).
+            state.lines.add(obs.robot_id, poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
         self.readings_skipped += int(len(ranges) - use.sum() - ir.sum())
         table.last_pose[use | ir] = poses[use | ir]
         if use.any():
@@ -580,6 +585,12 @@ class MapperService:
             here = nxt
         return {"map_id": map_id, "version": version, "start": first, "goals": goals, "steps": out,
                 "probability": total}
+
+    def lines(self, map_id: str) -> tuple[list[WallSegment], int]:
+        """The map's wall segments (Hough transform over its sonar returns) and the map version."""
+        state = self.get_map(map_id)
+        version = state.summary().version
+        return state.lines.segments(), version
 
     def render_at(self, map_id: str, resolution_m: float) -> TileMap:
         state = self.get_map(map_id)

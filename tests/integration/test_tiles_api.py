@@ -103,6 +103,15 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
         assert status == 200 and route["steps"][-1]["state"] == edge["target"], route
         assert post(srv, "/v1/maps/default/graph/route", {"start": {"state": "x"}, "goal": {"x_m": 1.0}})[0] == 422
 
+        # Wall lines from the fleet's sonar returns: most of their length lies on the world's walls.
+        lines = srv.get_json("/v1/maps/default/lines")["segments"]
+        assert len(lines) >= 5 and all(set(seg["robot_ids"]) <= {"sim1", "sim2"} for seg in lines)
+        assert on_walls_fraction(lines) >= 0.8
+        geo = srv.get_json("/v1/maps/default/lines?format=geojson")
+        assert geo["type"] == "FeatureCollection" and len(geo["features"]) == len(lines)
+        status, headers, _ = srv.get_bytes("/v1/maps/default/lines?format=png")
+        assert status == 200 and headers["content-type"] == "image/png"
+
         # Another resolution, rebuilt from the contributions.
         status, headers, _ = srv.get_bytes("/v1/maps/default/grid?format=npy&resolution_m=0.1")
         assert status == 200 and float(headers["x-resolution-m"]) == 0.1
@@ -145,3 +154,26 @@ def post(srv: ServeProcess, path: str, body: object) -> tuple[int, Any]:
             return resp.status, json.loads(resp.read())
     except urllib.error.HTTPError as err:
         return err.code, json.loads(err.read())
+
+
+def on_walls_fraction(segments: list[dict[str, Any]]) -> float:
+    """Share of segment length within 10 cm and 3 degrees of one of the office world's surfaces."""
+    from clients.sim.worlds import get_world
+
+    walls = get_world("office").segments
+    total = good = 0.0
+    for seg in segments:
+        p1, p2 = np.array([seg["x1_m"], seg["y1_m"]]), np.array([seg["x2_m"], seg["y2_m"]])
+        length = float(np.hypot(*(p2 - p1)))
+        total += length
+        d = (p2 - p1) / max(length, 1e-9)
+        for wx1, wy1, wx2, wy2 in walls:
+            a, b = np.array([wx1, wy1]), np.array([wx2, wy2])
+            wd = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
+            if abs(d[0] * wd[1] - d[1] * wd[0]) > np.sin(np.radians(3.0)):
+                continue
+            normal = np.array([-wd[1], wd[0]])
+            if max(abs(float((p1 - a) @ normal)), abs(float((p2 - a) @ normal))) <= 0.10:
+                good += length
+                break
+    return good / max(total, 1e-9)
