@@ -182,9 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_mapper(sub)
     add_api(sub)
     add_router(sub)
+    from services.status import add_status
     from services.topology import add_topology
 
     add_topology(sub)
+    add_status(sub)
     return parser
 
 
@@ -202,10 +204,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     setup_logging(settings.log_json)
     server = EmbeddedServer(settings)
 
+    from services.progress import Progress
+
+    bar = Progress("journal replay (entries)")
+
     def progress(done: int, total: int) -> None:
-        log.info("journal replay: %d / %d entries", done, total)
+        bar.update(done, total)
 
     server.start_services(progress)
+    if bar.done:
+        bar.close()
     http = server.make_http()
     fleet = None
 

@@ -73,7 +73,7 @@ class IngestService:
                 if len(chunk) >= 1024:
                     self._sink(chunk)
                     chunk = []
-                if progress is not None and done % 10_000 == 0:
+                if progress is not None and done % 1_000 == 0:
                     progress(done, total)
         if chunk:
             self._sink(chunk)

@@ -26,6 +26,7 @@ from services.embedded import region_at
 from services.errors import BadRequestError, NotFoundError, UnavailableError
 from services.mapper.service import MapperService, MapperSettings
 from services.observation import Observation
+from services.progress import Progress
 from services.transport import (
     Handler,
     QueryServer,
@@ -161,6 +162,7 @@ class MapperNode:
         """Fetch and apply released observations expected .. until - 1 from the ingest, in pages."""
         t0 = time.monotonic()
         start = self._expected.get(map_id, 0)
+        bar = Progress(f"map {map_id}: catching up from the journal") if until - start >= 5000 else None
         while self._expected.get(map_id, 0) < until and not self._stop.is_set():
             expected = self._expected.get(map_id, 0)
             selector = f"{self._keys.released(map_id)}?from={expected};limit={min(CATCHUP_PAGE, until - expected)}"
@@ -178,6 +180,10 @@ class MapperNode:
             fresh = batch.observations[expected - batch.first_rseq :]
             self.mapper.submit(fresh)
             self._expected[map_id] = batch.first_rseq + len(batch.observations)
+            if bar is not None:
+                bar.update(self._expected[map_id] - start, until - start)
+        if bar is not None:
+            bar.close()
         done = self._expected.get(map_id, 0) - start
         if done > 1000:
             log.info("map %s: caught up %d observations from the journal in %.1f s", map_id, done,

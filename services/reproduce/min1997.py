@@ -50,6 +50,7 @@ from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings, sensor_world_poses
 from services.mapper.update_uncertain import integrate_readings_uncertain
+from services.progress import Progress as ProgressBar
 from services.quality import WeightedMatch, blank_weighted_match, weighted_match
 
 Geometry = Literal["G1", "G2"]
@@ -577,14 +578,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     geometries = list(GEOMETRIES) if args.geometry == "both" else [args.geometry]
 
+    bar = ProgressBar("reproduce min1997 (cases x seeds)")
+
     def progress(done: int, total: int, r: CaseResult) -> None:
-        print(
-            f"[{done}/{total}] {r.geometry} case {r.case} seed {r.seed}: WM {r.wm:.1f} ({r.elapsed_s:.2f} s)",
-            file=sys.stderr,
-            flush=True,
-        )
+        bar.label = f"reproduce min1997: {r.geometry} case {r.case} seed {r.seed} WM {r.wm:.1f}"
+        bar.update(done, total)
 
     summary = reproduce(args.seeds, geometries, args.ordering, progress)
+    bar.close()
     paths = write_plots(summary, args.out)
     if args.json:
         print(json.dumps(summary.to_json(), indent=2, allow_nan=False))

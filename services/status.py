@@ -1,0 +1,89 @@
+"""``sonarmap status``: a live summary of a running server, read from its HTTP API.
+
+Health (journal position, mapper lag), every map (version, tiles, robots, scans) and every robot
+(scans accepted, rate since the last refresh, refusals, last seen, pose spread). On a terminal the
+screen is redrawn in place; elsewhere each refresh is printed as a block (``--once`` prints one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import urllib.error
+import urllib.request
+from typing import Any
+
+
+def add_status(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("status", help="print a live summary of a running server (health, maps, robots)")
+    p.add_argument("--url", default="http://127.0.0.1:8080", help="the server's HTTP API (default 127.0.0.1:8080)")
+    p.add_argument("--every", type=float, default=2.0, help="seconds between refreshes (default 2)")
+    p.add_argument("--once", action="store_true", help="print one summary and exit")
+    p.set_defaults(func=cmd_status)
+
+
+def _get(url: str) -> Any:
+    with urllib.request.urlopen(url, timeout=10) as resp:
+        return json.loads(resp.read())
+
+
+def summary(url: str, previous: dict[str, tuple[float, int]] | None = None) -> tuple[str, dict[str, tuple[float, int]]]:
+    now = time.monotonic()
+    health = _get(f"{url}/healthz")
+    maps = _get(f"{url}/v1/maps")["maps"]
+    robots = _get(f"{url}/v1/robots")["robots"]
+    lines = [
+        f"sonarmap at {url}: {health['status']}, zenoh {health['zenoh']}, up {health['uptime_s']:.0f} s",
+        f"journal {health['journal_jseq']}, mapper at {health['mapper_jseq']}, lag {health['mapper_lag']}, "
+        f"{health['maps']} map(s), {health['robots']} robot(s)",
+        "",
+        f"{'map':<16} {'version':>8} {'tiles':>6} {'scans':>8} {'cell m':>7}  robots",
+    ]
+    for m in maps:
+        lines.append(f"{m['map_id']:<16} {m['version']:>8} {m['tiles']:>6} {m['scans_integrated']:>8} "
+                     f"{m['resolution_m']:>7.3f}  {', '.join(m['robots'])}")
+    lines += ["", f"{'robot':<12} {'map':<12} {'accepted':>9} {'scans/s':>8} {'refused':>8} {'dups':>6} "
+                  f"{'seen s ago':>10} {'90% m':>6}"]
+    seen_now: dict[str, tuple[float, int]] = {}
+    wall = time.time()
+    for r in robots:
+        accepted = int(r["counts"]["accepted"])
+        seen_now[r["robot_id"]] = (now, accepted)
+        rate = ""
+        if previous and r["robot_id"] in previous:
+            t0, n0 = previous[r["robot_id"]]
+            rate = f"{(accepted - n0) / max(now - t0, 1e-9):.1f}"
+        ago = f"{wall - r['last_seen_unix_s']:.0f}" if r.get("last_seen_unix_s") else "-"
+        ellipse = r.get("ellipse_90")
+        spread = f"{ellipse['semi_major_m']:.2f}" if ellipse else "-"
+        refused = sum(r["counts"]["refused"].values())
+        lines.append(f"{r['robot_id']:<12} {r['map_id'] or '-':<12} {accepted:>9} {rate:>8} {refused:>8} "
+                     f"{r['counts']['duplicates']:>6} {ago:>10} {spread:>6}")
+    return "\n".join(lines), seen_now
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    url = args.url.rstrip("/")
+    tty = sys.stdout.isatty()
+    previous = None
+    try:
+        while True:
+            try:
+                text, previous = summary(url, previous)
+            except (urllib.error.URLError, OSError) as exc:
+                text = f"sonarmap at {url}: unreachable ({exc})"
+                if args.once:
+                    print(text, file=sys.stderr)
+                    return 1
+            if tty and not args.once:
+                sys.stdout.write("\x1b[H\x1b[2J")
+            print(text, flush=True)
+            if args.once:
+                return 0
+            if not tty:
+                print(flush=True)
+            time.sleep(args.every)
+    except KeyboardInterrupt:
+        return 0
