@@ -83,9 +83,11 @@ class _Reply(NamedTuple):
 
 
 class PlannerClient:
-    def __init__(self, base_url: str, timeout_s: float = 10.0) -> None:
+    def __init__(self, base_url: str, timeout_s: float = 10.0, api_key: str | None = None) -> None:
         self.base_url = base_url.rstrip("/")
         self.timeout_s = timeout_s
+        # An API key with the scopes the calls need (read; plan for plan and steer).
+        self._auth = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self._lock = threading.Lock()
         self._npy_cache: dict[tuple[str, Bbox | None], tuple[str, GridArray]] = {}
         self._costmap_cache: dict[tuple[str, Bbox | None, float, str, float], tuple[str, CostmapArray]] = {}
@@ -232,7 +234,7 @@ class PlannerClient:
         return f"/v1/maps/{_segment(map_id)}/costmap" + query
 
     def _post(self, path: str, body: bytes) -> _Reply:
-        headers = {"Content-Type": "application/json"}
+        headers = {"Content-Type": "application/json", **self._auth}
         request = urllib.request.Request(self.base_url + path, data=body, headers=headers, method="POST")
         return self._send(request)
 
@@ -241,7 +243,7 @@ class PlannerClient:
         return f"/v1/maps/{_segment(map_id)}/grid" + _query(format=fmt, bbox=bbox)
 
     def _get(self, path: str, headers: dict[str, str] | None = None) -> _Reply:
-        request = urllib.request.Request(self.base_url + path, headers=headers or {}, method="GET")
+        request = urllib.request.Request(self.base_url + path, headers={**self._auth, **(headers or {})}, method="GET")
         return self._send(request)
 
     def _send(self, request: urllib.request.Request) -> _Reply:

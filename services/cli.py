@@ -45,6 +45,7 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
     p.add_argument("--status-every", type=float, default=10.0, help="seconds between status lines")
     p.add_argument("--log-json", action="store_true", help="log one JSON object per line")
+    add_auth_flags(p)
     p.set_defaults(func=cmd_serve)
 
 
@@ -75,6 +76,15 @@ def add_mapping_flags(p: argparse.ArgumentParser) -> None:
                    help="evidence whose anchor pose is more uncertain than half a cell (ALGORITHMS.md 10.4): "
                    "hold it in the local grid until the pose is certain again, or insert it anyway "
                    "(default hold; maps with the uncertainty model account for the pose error per reading)")
+
+
+def add_auth_flags(p: argparse.ArgumentParser) -> None:
+    """HTTP authentication flags, shared by ``serve`` and ``api``."""
+    p.add_argument("--api-keys", type=Path, default=None, metavar="FILE",
+                   help="API key store (hashed keys with scopes read, plan, admin; default DATA_DIR/api-keys.json, "
+                   "created with one admin key printed once). Manage it with 'sonarmap keys'")
+    p.add_argument("--open-read", action="store_true",
+                   help="let requests without a key read (GET); plans and writes still need a key")
 
 
 def mapper_settings(args: argparse.Namespace) -> MapperSettings:
@@ -116,6 +126,7 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="with --navigate-to: a start pose, repeatable (default the Kang & Jin starts, moved to the "
                    "nearest free poses of the office world: 4.5,0.85,120 and 6.0,1.0,150)")
     p.add_argument("--api-url", default="http://127.0.0.1:8080", help="with --navigate-to: the server's HTTP API")
+    p.add_argument("--api-key", default=None, help="with --navigate-to: an API key with the read and plan scopes")
     p.set_defaults(func=cmd_sim)
 
 
@@ -182,11 +193,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_mapper(sub)
     add_api(sub)
     add_router(sub)
+    from services.keys_cli import add_keys
     from services.status import add_status
     from services.topology import add_topology
 
     add_topology(sub)
     add_status(sub)
+    add_keys(sub)
     return parser
 
 
@@ -200,6 +213,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
         mapper=mapper_settings(args), simulate=args.simulate, world=args.world,
         sim_rate_hz=args.sim_rate, sim_seed=args.seed, status_every_s=args.status_every, log_json=args.log_json,
+        api_keys_path=args.api_keys, open_read=args.open_read,
     )
     setup_logging(settings.log_json)
     server = EmbeddedServer(settings)
@@ -283,6 +297,7 @@ def _cmd_navigate(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise SystemExit(str(error)) from None
     settings = NavSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), api_url=args.api_url,
+                           api_key=args.api_key,
                            goal_xy_m=(goal[0], goal[1]), starts=starts or DEFAULT_STARTS, world=args.world,
                            map_id=args.map_id, rate_hz=args.rate_hz, max_speed_m_s=args.speed,
                            speedup=args.speedup, duration_s=args.duration or 240.0, seed=args.seed,

@@ -162,10 +162,14 @@ def cmd_mapper(args: argparse.Namespace) -> int:
 
 
 def add_api(sub: SubParsers[argparse.ArgumentParser]) -> None:
+    from services.cli import add_auth_flags
+
     p = sub.add_parser("api", help="run a stateless api replica (reads mappers and the ingest over zenoh)")
     _zenoh_flags(p, listen_default=[], connect_default=[DEFAULT_SERVER_LISTEN])
     p.add_argument("--http-host", default="127.0.0.1", help="HTTP bind address (default loopback only)")
     p.add_argument("--http-port", type=int, default=8080, help="HTTP port; 0 picks a free one (default 8080)")
+    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"), help="where the API key store lives")
+    add_auth_flags(p)
     p.set_defaults(func=cmd_api)
 
 
@@ -173,12 +177,17 @@ def cmd_api(args: argparse.Namespace) -> int:
     import uvicorn
 
     from services.api.app import ApiSettings, create_app
+    from services.api.auth import AuthSettings, ensure_store
     from services.api.remote_backend import RemoteBackend
 
     setup_logging(args.log_json)
     session = open_session(args)
     backend = RemoteBackend(session, KeySpace(args.key_prefix))
-    app = create_app(ApiSettings(), backend)
+    keys_path = args.api_keys if args.api_keys is not None else args.data_dir / "api-keys.json"
+    store, secret = ensure_store(keys_path)
+    if secret is not None:
+        print(f"sonarmap api: created {keys_path} with an admin API key (shown once): {secret}", flush=True)
+    app = create_app(ApiSettings(auth=AuthSettings(store, open_read=args.open_read)), backend)
     config = uvicorn.Config(app, host=args.http_host, port=args.http_port, log_config=None, access_log=False)
     server = uvicorn.Server(config)
 

@@ -13,6 +13,7 @@ import zenoh
 from schemas.keys import KeySpace
 from schemas.zenoh_conf import zenoh_config_json5
 from services.api.app import ApiSettings, create_app
+from services.api.auth import AuthSettings, ensure_store
 from services.embedded import EmbeddedBackend
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
@@ -55,7 +56,12 @@ class EmbeddedServer:
     def make_http(self) -> uvicorn.Server:
         assert self.ingest is not None
         backend = EmbeddedBackend(self.mapper, self.ingest)
-        app = create_app(ApiSettings(), backend)
+        store, secret = ensure_store(self.settings.keys_path)
+        if secret is not None:
+            # Shown once: only its hash is stored.
+            print(f"sonarmap: created {self.settings.keys_path} with an admin API key (shown once): {secret}",
+                  flush=True)
+        app = create_app(ApiSettings(auth=AuthSettings(store, open_read=self.settings.open_read)), backend)
         config = uvicorn.Config(app, host=self.settings.http_host, port=self.settings.http_port,
                                 log_config=None, access_log=False, lifespan="on")
         self.http = uvicorn.Server(config)

@@ -25,6 +25,14 @@ class ServerSettings:
     sim_seed: int = 1
     status_every_s: float = 10.0
     log_json: bool = False
+    # API keys (services/api/auth.py): default <data-dir>/api-keys.json, created with an admin key.
+    api_keys_path: Path | None = None
+    # Requests without a key may read (GET); writes and plans still need a key with the scope.
+    open_read: bool = False
+
+    @property
+    def keys_path(self) -> Path:
+        return self.api_keys_path if self.api_keys_path is not None else self.data_dir / "api-keys.json"
 
     @property
     def journal_path(self) -> Path:

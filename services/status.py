@@ -21,11 +21,15 @@ def add_status(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--url", default="http://127.0.0.1:8080", help="the server's HTTP API (default 127.0.0.1:8080)")
     p.add_argument("--every", type=float, default=2.0, help="seconds between refreshes (default 2)")
     p.add_argument("--once", action="store_true", help="print one summary and exit")
+    p.add_argument("--api-key", default=None, help="an API key with the read scope (unless the server is open-read)")
     p.set_defaults(func=cmd_status)
 
 
+_HEADERS: dict[str, str] = {}
+
+
 def _get(url: str) -> Any:
-    with urllib.request.urlopen(url, timeout=10) as resp:
+    with urllib.request.urlopen(urllib.request.Request(url, headers=_HEADERS), timeout=10) as resp:
         return json.loads(resp.read())
 
 
@@ -66,6 +70,8 @@ def summary(url: str, previous: dict[str, tuple[float, int]] | None = None) -> t
 
 def cmd_status(args: argparse.Namespace) -> int:
     url = args.url.rstrip("/")
+    if args.api_key:
+        _HEADERS["Authorization"] = f"Bearer {args.api_key}"
     tty = sys.stdout.isatty()
     previous = None
     try:

@@ -80,12 +80,14 @@ def add_topology(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--mapper-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every mapper, repeatable (e.g. --mapper-arg=--model=uncertainty)")
     p.add_argument("--log-json", action="store_true", help="children log one JSON object per line")
+    p.add_argument("--open-read", action="store_true", help="api replicas let requests without a key read")
     p.set_defaults(func=cmd_topology)
 
 
 def children(args: argparse.Namespace) -> list[Child]:
     connect = ["--zenoh-connect", args.router]
     extra = ["--log-json"] if args.log_json else []
+    open_read = ["--open-read"] if args.open_read else []
     out = [
         Child("router", ["router", "--listen", args.router, *extra], "sonarmap router: ready"),
         Child("ingest", ["ingest", *connect, "--data-dir", str(args.data_dir), *extra], "sonarmap ingest: ready"),
@@ -99,12 +101,21 @@ def children(args: argparse.Namespace) -> list[Child]:
                                 str(args.data_dir), *args.mapper_arg, *extra], "sonarmap mapper: ready"))
     for k in range(args.apis):
         port = 0 if args.http_port == 0 else args.http_port + k
-        out.append(Child(f"api{k + 1}", ["api", *connect, "--http-port", str(port), *extra], "listening on http"))
+        argv = ["api", *connect, "--http-port", str(port), "--api-keys", str(args.data_dir / "api-keys.json"),
+                *open_read, *extra]
+        out.append(Child(f"api{k + 1}", argv, "listening on http"))
     return out
 
 
 def cmd_topology(args: argparse.Namespace) -> int:
+    from services.api.auth import ensure_store
+
     setup_logging(False)
+    # One key store for every api replica, created before they start (printed once).
+    keys_path = args.data_dir / "api-keys.json"
+    _, secret = ensure_store(keys_path)
+    if secret is not None:
+        print(f"sonarmap topology: created {keys_path} with an admin API key (shown once): {secret}", flush=True)
     procs = children(args)
     stop = threading.Event()
 

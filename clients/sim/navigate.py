@@ -62,6 +62,7 @@ _FALLBACK_RADII = (0.18, 0.12)
 class NavSettings:
     connect: tuple[str, ...]
     api_url: str
+    api_key: str | None = None
     goal_xy_m: tuple[float, float] = DEFAULT_GOAL
     starts: tuple[tuple[float, float, float], ...] = DEFAULT_STARTS
     world: str = "office"
@@ -258,7 +259,7 @@ def parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
 def run_navigation(settings: NavSettings) -> list[NavResult]:
     """Drive every start to the goal (module docstring); results per robot, in the order of the starts."""
     world = get_world(settings.world)
-    planner = PlannerClient(settings.api_url, timeout_s=settings.http_timeout_s)
+    planner = PlannerClient(settings.api_url, timeout_s=settings.http_timeout_s, api_key=settings.api_key)
     navigators = [Navigator(f"{settings.robot_prefix}{k + 1}", world, start, settings, settings.seed * 1000 + k)
                   for k, start in enumerate(settings.starts)]
     conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(settings.connect)))

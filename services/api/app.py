@@ -8,6 +8,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from services.api import (
+    routes_events,
     routes_graph,
     routes_health,
     routes_lines,
@@ -16,7 +17,9 @@ from services.api import (
     routes_quality,
     routes_robots,
     routes_tiles,
+    routes_viewer,
 )
+from services.api.auth import AuthMiddleware, AuthSettings
 from services.api.backend import MapBackend
 from services.api.cache import RenderCache
 from services.api.errors import BodyLimitMiddleware, install_error_handlers
@@ -40,6 +43,9 @@ class ApiSettings:
     render_cache_entries: int = 256
     render_cache_bytes: int = 256 << 20
     cors_origins: tuple[str, ...] = ()
+    # API keys and scopes (services/api/auth.py); None: no authentication (library use and unit tests
+    # only: the command line always configures it).
+    auth: AuthSettings | None = None
 
 
 def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
@@ -51,6 +57,8 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     registry, http_latency = make_registry(backend)
     app.state.metrics_registry = registry
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # Outside the body limit (an unauthorised body is never read), inside the metrics (401s are timed).
+    app.add_middleware(AuthMiddleware, settings=settings.auth)
     app.add_middleware(HttpMetricsMiddleware, histogram=http_latency)
     if settings.cors_origins:
         # Added last so it is outermost: error responses (413 included) carry CORS headers too.
@@ -58,7 +66,7 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
             CORSMiddleware,
             allow_origins=list(settings.cors_origins),
             allow_methods=["GET"],  # browsers read; writes stay same-origin
-            allow_headers=["If-None-Match"],
+            allow_headers=["If-None-Match", "Authorization", "Last-Event-ID"],
             expose_headers=list(_EXPOSED_HEADERS),
         )
     app.include_router(routes_health.router)
@@ -69,4 +77,6 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.include_router(routes_robots.router)
     app.include_router(routes_quality.router)
     app.include_router(routes_planning.router)
+    app.include_router(routes_events.router)
+    app.include_router(routes_viewer.router)
     return app

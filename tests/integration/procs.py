@@ -36,6 +36,12 @@ class ServeProcess:
         self.proc: subprocess.Popen[str] | None = None
         self.base_url = ""
         self.lines: list[str] = []
+        self.admin_key = read_admin_key(data_dir)
+
+    @property
+    def auth(self) -> dict[str, str]:
+        """The Authorization header of the admin key (every scope), for raw requests."""
+        return {"Authorization": f"Bearer {self.admin_key}"} if self.admin_key else {}
 
     @property
     def zenoh_endpoint(self) -> str:
@@ -52,6 +58,9 @@ class ServeProcess:
             assert self.proc is not None and self.proc.stdout is not None
             for line in self.proc.stdout:
                 self.lines.append(line.rstrip())
+                if "admin API key (shown once): " in line:
+                    self.admin_key = line.rsplit(": ", 1)[1].strip()
+                    remember_admin_key(self.data_dir, self.admin_key)
                 if "API listening on" in line:
                     self.base_url = line.split("API listening on ")[1].split()[0]
                     found.set()
@@ -93,15 +102,27 @@ class ServeProcess:
             self.proc.stdout.close()
 
     def get_json(self, path: str) -> Any:
-        with urllib.request.urlopen(self.base_url + path, timeout=10) as resp:
+        req = urllib.request.Request(self.base_url + path, headers=self.auth)
+        with urllib.request.urlopen(req, timeout=10) as resp:
             return json.loads(resp.read())
 
-    def get_bytes(self, path: str) -> tuple[int, dict[str, str], bytes]:
+    def get_bytes(self, path: str, headers: dict[str, str] | None = None) -> tuple[int, dict[str, str], bytes]:
+        req = urllib.request.Request(self.base_url + path, headers={**self.auth, **(headers or {})})
         try:
-            with urllib.request.urlopen(self.base_url + path, timeout=30) as resp:
+            with urllib.request.urlopen(req, timeout=30) as resp:
                 return resp.status, {k.lower(): v for k, v in resp.headers.items()}, resp.read()
         except urllib.error.HTTPError as err:
             return err.code, {k.lower(): v for k, v in err.headers.items()}, err.read()
+
+
+def remember_admin_key(data_dir: Path, key: str) -> None:
+    """Tests keep the admin secret next to the store (a server prints it only when it creates the store)."""
+    (data_dir / "admin-key.txt").write_text(key)
+
+
+def read_admin_key(data_dir: Path) -> str | None:
+    path = data_dir / "admin-key.txt"
+    return path.read_text().strip() if path.exists() else None
 
 
 @contextlib.contextmanager
@@ -137,6 +158,7 @@ class RoleProcess:
         self.proc: subprocess.Popen[str] | None = None
         self.lines: list[str] = []
         self.base_url = ""
+        self.admin_key: str | None = None
 
     def start(self, timeout_s: float = 180.0) -> RoleProcess:
         cmd = [sys.executable, "-m", "services.cli", self.role, *self.args]
@@ -148,6 +170,8 @@ class RoleProcess:
             assert self.proc is not None and self.proc.stdout is not None
             for line in self.proc.stdout:
                 self.lines.append(line.rstrip())
+                if "admin API key (shown once): " in line:
+                    self.admin_key = line.rsplit(": ", 1)[1].strip()
                 if "listening on http" in line:
                     self.base_url = line.split("listening on ")[1].split()[0]
                     ready.set()
@@ -189,13 +213,18 @@ class RoleProcess:
         if self.proc.stdout is not None:
             self.proc.stdout.close()
 
+    def _auth(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.admin_key}"} if self.admin_key else {}
+
     def get_json(self, path: str) -> Any:
-        with urllib.request.urlopen(self.base_url + path, timeout=30) as resp:
+        with urllib.request.urlopen(urllib.request.Request(self.base_url + path, headers=self._auth()),
+                                    timeout=30) as resp:
             return json.loads(resp.read())
 
     def get_bytes(self, path: str) -> tuple[int, dict[str, str], bytes]:
         try:
-            with urllib.request.urlopen(self.base_url + path, timeout=30) as resp:
+            with urllib.request.urlopen(urllib.request.Request(self.base_url + path, headers=self._auth()),
+                                        timeout=30) as resp:
                 return resp.status, {k.lower(): v for k, v in resp.headers.items()}, resp.read()
         except urllib.error.HTTPError as err:
             return err.code, {k.lower(): v for k, v in err.headers.items()}, err.read()
@@ -213,7 +242,8 @@ class Topology:
         self.router = RoleProcess("router", ["--listen", self.endpoint])
         self.ingest = RoleProcess("ingest", ["--zenoh-connect", self.endpoint, "--data-dir", str(data_dir)])
         self.mappers = {name: self._mapper(name) for name in mappers}
-        self.apis = [RoleProcess("api", ["--zenoh-connect", self.endpoint, "--http-port", "0"]) for _ in range(apis)]
+        self.apis = [RoleProcess("api", ["--zenoh-connect", self.endpoint, "--http-port", "0", "--api-keys",
+                                         str(data_dir / "api-keys.json")]) for _ in range(apis)]
 
     def _mapper(self, name: str) -> RoleProcess:
         return RoleProcess("mapper", ["--zenoh-connect", self.endpoint, "--maps", self.mapper_maps[name],
@@ -228,12 +258,20 @@ class Topology:
         self.mappers[name] = self._mapper(name).start()
 
     def __enter__(self) -> Topology:
+        from services.api.auth import ensure_store
+
+        _, secret = ensure_store(self.data_dir / "api-keys.json")
+        if secret is not None:
+            remember_admin_key(self.data_dir, secret)
+        else:
+            secret = read_admin_key(self.data_dir)
         self.router.start()
         self.ingest.start()
         for m in self.mappers.values():
             m.start()
         for a in self.apis:
             a.start()
+            a.admin_key = secret
         return self
 
     def __exit__(self, *exc: object) -> None:

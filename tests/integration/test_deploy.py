@@ -60,12 +60,14 @@ def test_one_host_topology_in_one_command(tmp_path: Path) -> None:
     try:
         assert ready.wait(180), "".join(lines[-30:])
         urls = [line.split("listening on ")[1].strip() for line in lines if "listening on http" in line]
+        key = next(line.rsplit(": ", 1)[1].strip() for line in lines if "admin API key (shown once)" in line)
         assert len(urls) == 2
         result = run_sim(endpoint, "--robots", "2", "--duration", "5", "--speedup", "5")
         assert result.returncode == 0 and " 0 unacked" in result.stdout, result.stdout + result.stderr
 
         def mapped(url: str) -> bool:
-            with urllib.request.urlopen(url + "/v1/maps", timeout=10) as resp:
+            req = urllib.request.Request(url + "/v1/maps", headers={"Authorization": f"Bearer {key}"})
+            with urllib.request.urlopen(req, timeout=10) as resp:
                 maps = json.loads(resp.read())["maps"]
             return bool(maps) and maps[0]["scans_integrated"] == 100
 

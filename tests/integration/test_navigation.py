@@ -76,7 +76,7 @@ def test_plans_on_a_fleet_map_are_collision_free_on_the_ground_truth(server: Ser
                      "--speedup", "6", "--seed", "3")
     assert result.returncode == 0, result.stderr[-2000:]
     assert wait_until(lambda: server.get_json("/healthz")["mapper_lag"] == 0, 60)
-    planner = PlannerClient(server.base_url, timeout_s=60.0)
+    planner = PlannerClient(server.base_url, timeout_s=60.0, api_key=server.admin_key)
     costmap = planner.costmap("default", robot_radius_m=ROBOT_RADIUS_M, unknown="forbid")
     assert planner.costmap("default", robot_radius_m=ROBOT_RADIUS_M, unknown="forbid") is costmap  # 304: kept
     origin = (costmap.origin_x_m, costmap.origin_y_m)
@@ -119,7 +119,8 @@ def test_plans_on_a_fleet_map_are_collision_free_on_the_ground_truth(server: Ser
 def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: GroundTruth) -> None:
     status, _, _ = server.get_bytes("/v1/maps/nav")
     assert status == 404  # the robots start with no map at all
-    settings = NavSettings(connect=(server.zenoh_endpoint,), api_url=server.base_url, map_id="nav",
+    settings = NavSettings(connect=(server.zenoh_endpoint,), api_url=server.base_url, api_key=server.admin_key,
+                           map_id="nav",
                            speedup=SPEEDUP, duration_s=150.0, body_radius_m=BODY_RADIUS_M, unknown="penalise")
     results = run_navigation(settings)
     assert len(results) == len(DEFAULT_STARTS)
@@ -140,8 +141,8 @@ def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: 
 
 
 def test_sim_navigate_command(server: ServeProcess) -> None:
-    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", server.zenoh_endpoint, "--api-url",
-           server.base_url, "--navigate-to", ",".join(str(v) for v in DEFAULT_GOAL), "--map-id", "nav-cli",
+    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", server.zenoh_endpoint, "--api-key",
+           str(server.admin_key), "--api-url", server.base_url, "--navigate-to", ",".join(str(v) for v in DEFAULT_GOAL), "--map-id", "nav-cli",
            "--robot-prefix", "cli", "--speedup", str(SPEEDUP), "--duration", "150"]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     lines = [line for line in out.stdout.splitlines() if line.startswith("sonarmap sim: cli")]

@@ -18,7 +18,8 @@ def test_status_prints_health_maps_and_robots(tmp_path: Path) -> None:
         result = run_sim(srv.zenoh_endpoint, "--robots", "2", "--duration", "5", "--speedup", "5")
         assert result.returncode == 0, result.stderr[-2000:]
         assert wait_until(lambda: srv.get_json("/healthz")["mapper_lag"] == 0, 60)
-        out = subprocess.run([sys.executable, "-m", "services.cli", "status", "--once", "--url", srv.base_url],
+        out = subprocess.run([sys.executable, "-m", "services.cli", "status", "--once", "--url", srv.base_url,
+                              "--api-key", str(srv.admin_key)],
                              cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stderr
     text = out.stdout

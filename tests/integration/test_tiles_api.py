@@ -43,7 +43,7 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
     with serving(tmp_path / "data") as srv:
         live: list[dict[str, Any]] = []
         follower = threading.Thread(target=lambda: live.extend(read_events(
-            srv.base_url + "/v1/maps/default/updates?max_s=25&max_events=40")), daemon=True)
+            srv.base_url + "/v1/maps/default/updates?max_s=25&max_events=40", srv.auth)), daemon=True)
         # The map does not exist before the first scan: 404, then follow it once it does.
         assert srv.get_bytes("/v1/maps/default/updates")[0] == 404
         sim = threading.Thread(target=lambda: run_sim(srv.zenoh_endpoint, "--robots", "2", "--duration", "30",
@@ -63,7 +63,7 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
         # A reconnect with Last-Event-ID replays exactly what followed that event (nothing lost).
         mid = live[len(live) // 2]["id"]
         resumed = read_events(srv.base_url + "/v1/maps/default/updates?max_s=2",
-                              headers={"Last-Event-ID": str(mid)})
+                              headers={"Last-Event-ID": str(mid), **srv.auth})
         resumed_ids = [e["id"] for e in resumed]
         assert resumed_ids[: len([i for i in ids if i > mid])] == [i for i in ids if i > mid]
         assert all(i > mid for i in resumed_ids)
@@ -76,7 +76,7 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
         tile = np.load(io.BytesIO(body))
         assert tile.shape == (256, 256) and ((tile > 0.65).any() and (tile < 0.2).any())
         req = urllib.request.Request(f"{srv.base_url}/v1/maps/default/tiles/{tx}/{ty}?format=npy",
-                                     headers={"If-None-Match": headers["etag"]})
+                                     headers={"If-None-Match": headers["etag"], **srv.auth})
         try:
             urllib.request.urlopen(req, timeout=10)
             not_modified = False
@@ -138,7 +138,7 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
 
 
 def delete(srv: ServeProcess, path: str) -> tuple[int, Any]:
-    req = urllib.request.Request(srv.base_url + path, method="DELETE")
+    req = urllib.request.Request(srv.base_url + path, method="DELETE", headers=srv.auth)
     try:
         with urllib.request.urlopen(req, timeout=30) as resp:
             return resp.status, json.loads(resp.read())
@@ -148,7 +148,7 @@ def delete(srv: ServeProcess, path: str) -> tuple[int, Any]:
 
 def post(srv: ServeProcess, path: str, body: object) -> tuple[int, Any]:
     req = urllib.request.Request(srv.base_url + path, data=json.dumps(body).encode(), method="POST",
-                                 headers={"Content-Type": "application/json"})
+                                 headers={"Content-Type": "application/json", **srv.auth})
     try:
         with urllib.request.urlopen(req, timeout=30) as resp:
             return resp.status, json.loads(resp.read())
