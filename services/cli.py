@@ -46,6 +46,11 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--status-every", type=float, default=10.0, help="seconds between status lines")
     p.add_argument("--log-json", action="store_true", help="log one JSON object per line")
     add_auth_flags(p)
+    p.add_argument("--snapshot-every", type=float, default=60.0, metavar="S",
+                   help="snapshot the maps every S seconds once the journal grew by --snapshot-rows (0: only at "
+                   "shutdown; default 60); a restart loads the newest and replays the journal after it")
+    p.add_argument("--snapshot-rows", type=int, default=1000, help="journal rows between snapshots (default 1000)")
+    p.add_argument("--no-snapshot-on-shutdown", action="store_true", help="do not snapshot when stopping")
     p.set_defaults(func=cmd_serve)
 
 
@@ -200,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_topology(sub)
     add_status(sub)
     add_keys(sub)
+    from services.zenoh_security import add_secure_config
+
+    add_secure_config(sub)
     return parser
 
 
@@ -213,7 +221,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
         mapper=mapper_settings(args), simulate=args.simulate, world=args.world,
         sim_rate_hz=args.sim_rate, sim_seed=args.seed, status_every_s=args.status_every, log_json=args.log_json,
-        api_keys_path=args.api_keys, open_read=args.open_read,
+        api_keys_path=args.api_keys, open_read=args.open_read, snapshot_every_s=args.snapshot_every,
+        snapshot_min_rows=args.snapshot_rows, snapshot_on_shutdown=not args.no_snapshot_on_shutdown,
     )
     setup_logging(settings.log_json)
     server = EmbeddedServer(settings)

@@ -19,6 +19,7 @@ from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.mapper.service import MapperService
 from services.settings import ServerSettings
+from services.snapshot import SnapshotStore, Snapshotter, restore
 
 log = logging.getLogger("sonarmap.server")
 
@@ -36,20 +37,37 @@ class EmbeddedServer:
         self.http: uvicorn.Server | None = None
         self.http_port: int | None = None
         self._status_stop = threading.Event()
+        self.snapshots: Snapshotter | None = None
+        self.restart_s = 0.0
 
     def start_services(self, progress: Callable[[int, int], None] | None = None) -> None:
         conf = zenoh.Config.from_json5(
             zenoh_config_json5("peer", list(self.settings.zenoh_listen), list(self.settings.zenoh_connect))
         )
         self.session = zenoh.open(conf)
-        self.mapper.start()
         self.ingest = IngestService(self.session, self.keys, self.journal, self.mapper.submit)
         t0 = time.monotonic()
-        replayed = self.ingest.replay(progress)
+        # The newest snapshot first, then only the journal rows after it.
+        store = SnapshotStore(self.settings.snapshot_dir)
+        base = restore(self.ingest, self.mapper, store)
+        if base:
+            log.info("loaded the snapshot at journal position %d in %.1f s", base, time.monotonic() - t0)
+        elif self.journal.compacted_to:
+            msg = (f"the journal was compacted up to {self.journal.compacted_to} but no snapshot is readable in "
+                   f"{self.settings.snapshot_dir}: refusing to start with a partial history")
+            raise RuntimeError(msg)
+        self.mapper.start()
+        replayed = self.ingest.replay(progress, after_jseq=base)
         self.mapper.wait_idle(timeout_s=3600.0)
-        if replayed:
-            log.info("replayed %d journal entries in %.1f s", replayed, time.monotonic() - t0)
+        self.restart_s = time.monotonic() - t0
+        if replayed or base:
+            log.info("replayed %d journal entries after position %d; ready in %.1f s", replayed, base, self.restart_s)
+        self.snapshots = Snapshotter(self.ingest, self.mapper, self.journal, store,
+                                     every_s=self.settings.snapshot_every_s, min_rows=self.settings.snapshot_min_rows,
+                                     last_jseq=base)
         self.ingest.start()
+        if self.settings.snapshot_every_s > 0:
+            self.snapshots.start()
         log.info("zenoh listening on %s (key prefix %s)", ", ".join(self.settings.zenoh_listen) or "-",
                  self.keys.root)
 
@@ -99,6 +117,14 @@ class EmbeddedServer:
         if self.ingest is not None:
             self.ingest.stop()
         self.mapper.wait_idle(timeout_s=30.0)
+        if self.snapshots is not None:
+            self.snapshots.stop()
+            if self.settings.snapshot_on_shutdown:
+                try:
+                    # On shutdown too, so the next start replays little.
+                    self.snapshots.maybe_take(force=True)
+                except Exception:
+                    log.exception("snapshot at shutdown failed (the journal keeps everything)")
         self.mapper.stop()
         self.journal.close()
         if self.session is not None:

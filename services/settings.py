@@ -29,10 +29,19 @@ class ServerSettings:
     api_keys_path: Path | None = None
     # Requests without a key may read (GET); writes and plans still need a key with the scope.
     open_read: bool = False
+    # Snapshots (services/snapshot.py): every this many seconds once the journal grew by min_rows, and
+    # at shutdown; 0 turns the schedule off.
+    snapshot_every_s: float = 60.0
+    snapshot_min_rows: int = 1000
+    snapshot_on_shutdown: bool = True
 
     @property
     def keys_path(self) -> Path:
         return self.api_keys_path if self.api_keys_path is not None else self.data_dir / "api-keys.json"
+
+    @property
+    def snapshot_dir(self) -> Path:
+        return self.data_dir / "snapshots"
 
     @property
     def journal_path(self) -> Path:

@@ -25,6 +25,7 @@ CREATE TABLE IF NOT EXISTS journal (
     seq      INTEGER,
     payload  BLOB    NOT NULL
 );
+CREATE TABLE IF NOT EXISTS journal_meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
 -- At most one settled entry per (robot, epoch, seq): duplicates are impossible even across restarts.
 CREATE UNIQUE INDEX IF NOT EXISTS journal_robot_epoch_seq
     ON journal (robot_id, epoch, seq) WHERE kind != 'config';
@@ -64,7 +65,36 @@ class Journal:
         self._db.executescript(_SCHEMA)
         self._lock = threading.Lock()
         row = self._db.execute("SELECT COALESCE(MAX(jseq), 0) FROM journal").fetchone()
-        self._last_jseq: int = int(row[0])
+        # Rows up to a snapshot may have been compacted away; positions never go back.
+        self._compacted_to = self._meta("compacted_to")
+        self._last_jseq: int = max(int(row[0]), self._compacted_to)
+
+    def _meta(self, key: str) -> int:
+        row = self._db.execute("SELECT value FROM journal_meta WHERE key = ?", (key,)).fetchone()
+        return int(row[0]) if row else 0
+
+    @property
+    def compacted_to(self) -> int:
+        """Rows at or below this position were dropped behind a snapshot (0: none)."""
+        with self._lock:
+            return self._compacted_to
+
+    def compact(self, upto_jseq: int) -> int:
+        """Drop rows with jseq <= upto_jseq (a snapshot includes them); returns the rows dropped."""
+        with self._lock:
+            if upto_jseq <= self._compacted_to:
+                return 0
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                n = self._db.execute("DELETE FROM journal WHERE jseq <= ?", (upto_jseq,)).rowcount
+                self._db.execute("INSERT OR REPLACE INTO journal_meta (key, value) VALUES ('compacted_to', ?)",
+                                 (upto_jseq,))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._compacted_to = upto_jseq
+            return int(n)
 
     @property
     def last_jseq(self) -> int:

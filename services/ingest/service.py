@@ -9,6 +9,7 @@ the released observations to the mapper sink, in journal order.
 from __future__ import annotations
 
 import logging
+import pickle
 import queue
 import threading
 import time
@@ -58,16 +59,20 @@ class IngestService:
         # Set when a journal write failed: nothing more is acked until an operator restarts.
         self.failed = False
         self._present: set[str] = set()
+        # Held for each batch (journal commit, acks, release): a snapshot holds it to find no batch
+        # half done.
+        self.batch_lock = threading.Lock()
 
     # ------------------------------------------------------------------ lifecycle
 
-    def replay(self, progress: Callable[[int, int], None] | None = None) -> int:
-        """Rebuild ingest state from the journal and feed the released scans to the sink, in order."""
-        total = self._journal.last_jseq
+    def replay(self, progress: Callable[[int, int], None] | None = None, after_jseq: int = 0) -> int:
+        """Rebuild ingest state from the journal (rows after ``after_jseq``, on top of a restored
+        snapshot) and feed the released scans to the sink, in order."""
+        total = self._journal.last_jseq - after_jseq
         done = 0
         chunk: list[Observation] = []
         with self._lock:
-            for entry in self._journal.entries():
+            for entry in self._journal.entries(after_jseq):
                 chunk.extend(self._state.replay(entry))
                 done += 1
                 if len(chunk) >= 1024:
@@ -148,6 +153,10 @@ class IngestService:
                 self._stop.set()
 
     def _process(self, batch: list[tuple[str, str, bytes]]) -> None:
+        with self.batch_lock:
+            self._process_batch(batch)
+
+    def _process_batch(self, batch: list[tuple[str, str, bytes]]) -> None:
         now = time.time()
         with self._lock:
             outcomes = [self._state.handle(robot_id, kind, payload, now) for robot_id, kind, payload in batch]
@@ -181,6 +190,17 @@ class IngestService:
         level = logging.DEBUG if reject.reason == RejectReason.UNKNOWN_ROBOT else logging.WARNING
         log.log(level, "refused %s seq=%s from %s: %s", reject.reason.value, reject.seq, outcome.robot_id,
                 reject.detail, extra={"robot_id": outcome.robot_id, "seq": reject.seq})
+
+    # ------------------------------------------------------------------ snapshots
+
+    def snapshot_bytes(self) -> bytes:
+        """The validation state (watermarks, configs, counts), pickled; hold batch_lock."""
+        with self._lock:
+            return pickle.dumps(self._state, protocol=5)
+
+    def restore_bytes(self, data: bytes) -> None:
+        with self._lock:
+            self._state = pickle.loads(data)  # our own snapshot file, never input from the network
 
     # ------------------------------------------------------------------ views for the api
 

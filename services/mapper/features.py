@@ -25,7 +25,21 @@ MIN_STEP_M = 0.05
 MIN_TURN_RAD = math.radians(5.0)
 
 
-class Trajectories:
+class _Picklable:
+    """Locks are dropped from a pickle and recreated on load (snapshots)."""
+
+    _LOCKS: tuple[str, ...] = ("_lock",)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._LOCKS}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        for name in self._LOCKS:
+            setattr(self, name, threading.Lock())
+
+
+class Trajectories(_Picklable):
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._poses: dict[str, deque[tuple[float, float, float]]] = {}
@@ -47,7 +61,7 @@ class Trajectories:
             return {r: np.array(t, dtype=np.float64) for r, t in sorted(self._poses.items()) if len(t) >= 2}
 
 
-class GraphCache:
+class GraphCache(_Picklable):
     """The state graph of a map, rebuilt when the map's version changed since the last build."""
 
     def __init__(self) -> None:
@@ -101,13 +115,15 @@ def resolve_states(graph: TopologyGraph, spec: dict[str, Any], what: str) -> lis
 MAX_BUFFERED_RETURNS = 200_000
 
 
-class WallLines:
+class WallLines(_Picklable):
     """The map's Hough line extractor (ALGORITHMS.md 7), fed from the mapper thread without blocking it.
 
     The mapper appends each scan's sonar echoes to a buffer (a short lock); readers drain the buffer
     into the extractor and extract under the extractor's own lock, so a slow extraction never stalls
     the mapping. If nobody reads for long, the mapper drains the buffer itself (bounded memory).
     """
+
+    _LOCKS = ("_lock", "_buffer_lock")
 
     def __init__(self) -> None:
         self._buffer_lock = threading.Lock()

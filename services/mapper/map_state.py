@@ -87,6 +87,19 @@ class MapState:
         self.lines = WallLines()
         self.publish()
 
+    # Snapshots pickle a map whole (services/snapshot.py); the lock is recreated, the readers'
+    # snapshot republished.
+    def __getstate__(self) -> dict[str, object]:
+        state = dict(self.__dict__)
+        del state["lock"]
+        state.pop("_published", None)
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self.lock = threading.Lock()
+        self.publish()
+
     def local_for(self, robot_id: str) -> LocalGrid:
         grid = self.locals.get(robot_id)
         if grid is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import pickle
 import queue
 import threading
 import time
@@ -479,6 +480,38 @@ class MapperService:
             res = state.tiles.resolution_m
             data = state.dynamic.read_cells(ix0, iy0, width, height, state.last_stamp_ns)
             return data, ix0 * res, iy0 * res, state.version
+
+    # ------------------------------------------------------------------ snapshots (services/snapshot.py)
+
+    _SNAPSHOT_FIELDS = ("last_jseq", "readings_skipped", "readings_too_uncertain", "scan_seconds_total",
+                        "assembly_seconds_total", "scan_seconds_buckets", "scans_timed")
+
+    def snapshot_bytes(self) -> bytes:
+        """Everything later updates depend on, pickled (call when idle: no batch in flight)."""
+        with self._maps_lock:
+            maps = dict(self._maps)
+        held = [m.lock for m in maps.values()]
+        for lock in held:
+            lock.acquire()
+        try:
+            with self._poses_lock:
+                state = {"maps": maps, "tables": self._tables, "poses": dict(self._poses),
+                         **{k: getattr(self, k) for k in self._SNAPSHOT_FIELDS}}
+                return pickle.dumps(state, protocol=5)
+        finally:
+            for lock in held:
+                lock.release()
+
+    def restore_bytes(self, data: bytes) -> None:
+        """Load a snapshot's state (before any observation is applied; the file is our own)."""
+        state = pickle.loads(data)  # our own snapshot file, never input from the network
+        with self._maps_lock:
+            self._maps = dict(state["maps"])
+        self._tables = dict(state["tables"])
+        with self._poses_lock:
+            self._poses = dict(state["poses"])
+        for k in self._SNAPSHOT_FIELDS:
+            setattr(self, k, state[k])
 
     # ------------------------------------------------------------------ local grids, tiles, contributions
 
