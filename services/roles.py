@@ -80,7 +80,8 @@ def cmd_router(args: argparse.Namespace) -> int:
         conf = zenoh.Config.from_json5(zenoh_config_json5("router", args.listen or [DEFAULT_SERVER_LISTEN],
                                                           args.connect))
     session = zenoh.open(conf)
-    where = str(args.zenoh_config) if args.zenoh_config is not None else ", ".join(args.listen or [DEFAULT_SERVER_LISTEN])
+    listening = ", ".join(args.listen or [DEFAULT_SERVER_LISTEN])
+    where = str(args.zenoh_config) if args.zenoh_config is not None else listening
     log.info("zenoh router up (%s)", where)
     print("sonarmap router: ready", flush=True)
     try:
