@@ -15,9 +15,11 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
+from clients.outbox import DiskOutbox
 from schemas.codec import decode, encode
 from schemas.errors import WireError
 from schemas.keys import KeySpace
@@ -48,19 +50,32 @@ class RobotClient:
         resend_after_s: float = 2.0,
         on_reject: Callable[[Reject], None] | None = None,
         connect_timeout_s: float = 2.0,
+        outbox_path: Path | None = None,
     ) -> None:
         self.config = config
         self.robot_id = config.robot_id
         self.epoch = time.time_ns() // 1_000_000 if epoch is None else epoch
+        # With a disk outbox, a rebooted robot resumes its epoch and sequence and resends what is unacked.
+        self._disk = DiskOutbox(outbox_path) if outbox_path is not None else None
+        resumed: dict[int, bytes] = {}
+        resumed_seq = 0
+        if self._disk is not None:
+            stored_epoch, resumed_seq, resumed = self._disk.load()
+            if stored_epoch is not None:
+                self.epoch = stored_epoch
+            self._disk.start(self.epoch, resumed_seq)
+        self._disk_acked = -1
+        self._disk_dropped: list[int] = []
         self._keys = keys or KeySpace()
         self._session = session
         self._capacity = outbox_capacity
         self._resend_after_s = resend_after_s
         self._on_reject = on_reject
-        self._outbox: OrderedDict[int, _Pending] = OrderedDict()
+        self._outbox: OrderedDict[int, _Pending] = OrderedDict(
+            (seq, _Pending(payload, 0.0)) for seq, payload in sorted(resumed.items()))  # 0.0: resend at once
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
-        self._next_seq = 0
+        self._next_seq = resumed_seq
         self.acked_seq = -1
         self.rejects: list[Reject] = []
         self.resent = 0
@@ -112,6 +127,8 @@ class RobotClient:
                 ranges_m=list(ranges_m), pose_covariance=list(pose_covariance) if pose_covariance else None,
             )
             payload = encode(scan)
+            if self._disk is not None:
+                self._disk.put(seq, payload)  # on disk before it is on the wire
             self._outbox[seq] = _Pending(payload, time.monotonic())
         self._scan_pub.put(payload)
         return seq
@@ -149,6 +166,9 @@ class RobotClient:
         self._token.undeclare()  # type: ignore[no-untyped-call]
         self._scan_pub.undeclare()  # type: ignore[no-untyped-call]
         self._config_pub.undeclare()  # type: ignore[no-untyped-call]
+        if self._disk is not None:
+            self._settle_disk()
+            self._disk.close()
 
     # ------------------------------------------------------------------ zenoh callbacks (no zenoh calls)
 
@@ -185,6 +205,7 @@ class RobotClient:
                 self.rejects.append(reject)
                 if reject.seq is not None:
                     self._outbox.pop(reject.seq, None)
+                    self._disk_dropped.append(reject.seq)
                 self._changed.notify_all()
             log.warning("robot %s: server refused seq %s: %s (%s)", self.robot_id, reject.seq,
                         reject.reason.value, reject.detail)
@@ -193,10 +214,22 @@ class RobotClient:
 
     # ------------------------------------------------------------------ resend pump
 
+    def _settle_disk(self) -> None:
+        """Apply acks and refusals to the disk outbox (here, not in zenoh's callback thread)."""
+        assert self._disk is not None
+        with self._lock:
+            acked, dropped = self.acked_seq, self._disk_dropped
+            self._disk_dropped = []
+        if acked > self._disk_acked or dropped:
+            self._disk.settle(acked, dropped)
+            self._disk_acked = acked
+
     def _run_pump(self) -> None:
         ticks = 0
         while not self._stop.wait(0.1):
             ticks += 1
+            if self._disk is not None:
+                self._settle_disk()
             if not self._acked_once.is_set() and ticks % 10 == 0:
                 self.publish_config()
             if self._config_wanted.is_set():
