@@ -1,5 +1,5 @@
 """Readings per second of the IR and fused kernels against the conventional sonar kernel, and the quality
-table of the fusion scenario (tests/integration/test_fusion_quality.py).
+tables of the fusion scenarios (tests/integration/test_fusion_quality.py, fusion_experiment.py).
 
 Kernels: 5 cm cells, random poses in a 20 x 20 m area with random headings, one core, medians of several
 runs after a warm-up compile. The sonar halting kernel (services.mapper.update.integrate_readings) runs at
@@ -7,9 +7,16 @@ typical ranges (0.5-4 m) and at IR ranges (0.15-0.8 m); the IR ray model at 0.1-
 fused and cleared-axis kernels at 0.15-0.8 m with the sigma of inverse-variance fusion. Each kernel is run
 as one call for the whole batch and in calls of 8 readings (one scan's IR pairs).
 
-Quality: one simulated run of the fusion office (2 laps, people walking), mapped sonar only and fused.
+Quality, sonar only vs fused from the same scans, 5 and 10 cm cells, per seed and the median over seeds:
 
-    .venv/bin/python bench/bench_fusion.py [--runs 5] [--readings 20000] [--no-quality]
+- the corridor patrol (clients/sim/fusion_corridor.py: doorways passed, never entered; people stepping out
+  of the offices), every sensor at every scan (10 Hz, as the test), every reading integrated;
+- the same with the P3-DX's own timing (sonars one per ring per 40 ms, IR every 40 ms): every reading,
+  and only those the rate limit of ALGORITHMS.md 2.6 counts (one per sensor per cell of travel);
+- the office (fusion_world.py: drives through every doorway, dark and glass walls), seed 0, 5 cm.
+
+    .venv/bin/python bench/bench_fusion.py [--runs 5] [--readings 20000] [--seeds 0,1,2] [--no-kernels]
+                                           [--no-quality]
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +43,9 @@ from services.mapper.kernels_ir import IRModelParams, integrate_cleared, integra
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings
+
+if TYPE_CHECKING:
+    from clients.sim.fusion_corridor import SensorTiming
 
 RES = 0.05
 SONAR_BEAM, IR_BEAM = math.radians(30.0), math.radians(4.0)
@@ -102,16 +113,43 @@ def bench_kernels(runs: int, n: int) -> None:
             print(f"{name:<17} {lo:.2f}-{hi:.2f}  {label:<9} {n / dt:11,.0f} {res[0][1] / n:14.1f}")
 
 
-def bench_quality() -> None:
-    from tests.integration.test_fusion_quality import format_table, quality_table, simulate_run
+def _corridor_tables(seeds: list[int], timing: SensorTiming, rate_limit: bool, per_seed: bool) -> None:
+    from clients.sim.fusion_corridor import simulate_corridor
+    from tests.integration.fusion_experiment import format_table, median_table, quality_table
 
+    runs = {seed: simulate_corridor(seed, laps=2.0, timing=timing) for seed in seeds}
+    for res in (0.05, 0.1):
+        tables = []
+        for seed, run in runs.items():
+            t0 = time.perf_counter()
+            _, masks, table = quality_table(run, res, rate_limit=rate_limit)
+            tables.append(table)
+            if per_seed:
+                print(f"\n{timing} timing, seed {seed}, {res * 100:.0f} cm: {len(run.arrays.stamp_ns)} scans, "
+                      f"{int(masks.doorway.sum())} doorway cells, {int(masks.wall_band.sum())} wall-band cells; "
+                      f"mapped {len(table)} ways in {time.perf_counter() - t0:.1f} s")  # fmt: skip
+                print(format_table(table))
+        limit = ", rate limit of 2.6" if rate_limit else ", every reading"
+        print(f"\n== median over seeds {seeds}: corridor, {timing} timing{limit}, {res * 100:.0f} cm")
+        print(format_table(median_table(tables)))
+
+
+def bench_quality(seeds: list[int]) -> None:
+    from clients.sim.fusion_world import simulate_run
+    from tests.integration.fusion_experiment import format_table, quality_table
+
+    print("\nquality: corridor patrol past doorways (fusion_corridor), 2 laps, people stepping out of offices")
+    _corridor_tables(seeds, "all", rate_limit=False, per_seed=True)
+    print("\nquality: the same corridor with the P3-DX's timing (sonars in turn, IR every scan at 25 Hz)")
+    _corridor_tables(seeds, "p3dx", rate_limit=False, per_seed=False)
+    _corridor_tables(seeds, "p3dx", rate_limit=True, per_seed=False)
     t0 = time.perf_counter()
     run = simulate_run(0, laps=2.0)
     t_sim = time.perf_counter() - t0
-    _, masks, table = quality_table(run)
+    _, masks, table = quality_table(run, 0.05)
     n = len(run.arrays.stamp_ns)
     print(f"\nquality: fusion office, seed 0, 2 laps, {n} scans x 24 sensors, people walking; "
-          f"simulated in {t_sim:.1f} s, mapped 6 ways in {time.perf_counter() - t0 - t_sim:.1f} s; "
+          f"simulated in {t_sim:.1f} s, mapped {len(table)} ways in {time.perf_counter() - t0 - t_sim:.1f} s; "
           f"{int(masks.doorway.sum())} doorway cells, {int(masks.wall_band.sum())} wall-band cells")  # fmt: skip
     print(format_table(table))
 
@@ -120,13 +158,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--readings", type=int, default=20000)
+    ap.add_argument("--seeds", default="0,1,2", help="seeds of the corridor runs (comma-separated)")
+    ap.add_argument("--no-kernels", action="store_true")
     ap.add_argument("--no-quality", action="store_true")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-    bench_kernels(args.runs, args.readings)
+    if not args.no_kernels:
+        bench_kernels(args.runs, args.readings)
     if not args.no_quality:
-        bench_quality()
+        bench_quality([int(v) for v in args.seeds.split(",")])
 
 
 if __name__ == "__main__":

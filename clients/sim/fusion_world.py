@@ -177,6 +177,11 @@ class FusionRobot(SimRobot):
     clients.sim.ir (blind to dark and glass). People are ghosts to the motion (no collisions). The IR
     noise has its own stream (the third child of the robot's SeedSequence), so the motion and sonar
     streams are those of a plain SimRobot with the same seed.
+
+    ``sonar_cycle=k``: the sonars fire in turn, in banks of k in config order (the P3-DX's two rings of 8
+    each fire one transducer per 40 ms, so ``rate_hz=25, sonar_cycle=8``): sonar j fires on scans whose
+    seq = j (mod k), the others report no echo, which the halting model skips. The IR rangers read every
+    scan. Every sonar is still cast and drawn for, so the streams do not depend on the cycle.
     """
 
     def __init__(
@@ -189,8 +194,12 @@ class FusionRobot(SimRobot):
         crowd: Crowd | None = None,
         ir_model: IRModel | None = None,
         sonar_model: SonarModel | None = None,
+        sonar_cycle: int | None = None,
         **kw: Any,
     ) -> None:
+        if sonar_cycle is not None and sonar_cycle < 1:
+            msg = f"sonar_cycle must be >= 1, got {sonar_cycle}"
+            raise ValueError(msg)
         specs = p3dx16_ir8() if sensors is None else sensors
         super().__init__(robot_id, world.world, route, specs, sonar_model=sonar_model, **kw)
         self.fusion_world = world
@@ -208,6 +217,7 @@ class FusionRobot(SimRobot):
         self._visible = visible_mask(self.world.materials, blind)
         self._person_visible = PERSON_MATERIAL not in blind
         self._ir_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(self.seed).spawn(3)[2]))
+        self.sonar_cycle = sonar_cycle
 
     def surfaces_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Segments ``(m, 4)`` of the world and the people present at ``t_s``, and their IR visibility."""
@@ -226,6 +236,9 @@ class FusionRobot(SimRobot):
                 poses, seg, self._sonar_width, self._sonar_rmin, self._sonar_rmax,
                 model=self.ring.model, rng=self._sonar_rng,
             )  # fmt: skip
+            if self.sonar_cycle is not None:
+                idle = np.arange(len(self.sonar_idx)) % self.sonar_cycle != self._seq % self.sonar_cycle
+                ranges[self.sonar_idx[idle]] = np.nan
         if self.ir_ring is not None:
             ranges[self.ir_idx] = self.ir_ring.ranges(true, seg, vis, self._ir_rng)
         self.last_scan_true_pose = true
@@ -242,16 +255,22 @@ class FusionRun:
     arrays: ScanArrays
 
 
-def simulate_run(
-    seed: int = 0, laps: float = 2.0, rate_hz: float = 10.0, crowd: Crowd | None = None
-) -> FusionRun:
+def simulate_run(seed: int = 0, laps: float = 2.0, rate_hz: float = 10.0, crowd: Crowd | None = None) -> FusionRun:
     """The fusion scenario: route 0 of ``fusion_office`` for ``laps`` laps with perfect motion (the test
     is of the sensor models, not of pose error), people of ``default_crowd(seed)``; every firing until
     the robot stops."""
-    fw = fusion_office()
     people = default_crowd(seed) if crowd is None else crowd
-    robot = FusionRobot("fusion-00", fw, 0, crowd=people, seed=seed, rate_hz=rate_hz, laps=laps,
-                        motion_error=MotionError.none(), error_on="odom")  # fmt: skip
+    return simulate(fusion_office(), people, seed, laps=laps, rate_hz=rate_hz)
+
+
+def simulate(
+    fw: FusionWorld, crowd: Crowd, seed: int, *, laps: float, rate_hz: float = 10.0, route: int = 0,
+    sonar_cycle: int | None = None,
+) -> FusionRun:  # fmt: skip
+    """Route ``route`` of ``fw`` for ``laps`` laps with perfect motion and ``crowd`` walking: every firing
+    of a FusionRobot (``sonar_cycle`` as there) until the robot stops."""
+    robot = FusionRobot("fusion-00", fw, route, crowd=crowd, seed=seed, rate_hz=rate_hz, laps=laps,
+                        motion_error=MotionError.none(), error_on="odom", sonar_cycle=sonar_cycle)  # fmt: skip
     stamps, odom, true, ranges = [], [], [], []
     while not robot.stopped:
         robot._to_next_firing()
@@ -262,7 +281,7 @@ def simulate_run(
         ranges.append(r)
     arrays = ScanArrays(np.asarray(stamps, dtype=np.int64), np.asarray(odom), np.asarray(true),
                         np.asarray(ranges))  # fmt: skip
-    return FusionRun(fw, robot, people, arrays)
+    return FusionRun(fw, robot, crowd, arrays)
 
 
 # --- scoring ---------------------------------------------------------------------------------------
@@ -305,8 +324,8 @@ def scoring_masks(fw: FusionWorld, truth: GroundTruth, band_m: float = 0.2) -> F
     blind_wall = np.zeros(g.shape, dtype=bool)
     occ = np.flatnonzero(g == OCCUPIED)
     if blind.any() and occ.size:
-        d = point_segment_distance(gx.flat[occ], gy.flat[occ], fw.world.segments[blind])
-        blind_wall.flat[occ[d <= truth.resolution_m / math.sqrt(2.0)]] = True
+        dist = point_segment_distance(gx.flat[occ], gy.flat[occ], fw.world.segments[blind])
+        blind_wall.flat[occ[dist <= truth.resolution_m / math.sqrt(2.0)]] = True
     return FusionMasks(doorway, wall_band, blind_wall)
 
 
@@ -350,4 +369,3 @@ def score_map(
 def truth_grid(fw: FusionWorld, resolution_m: float = 0.05) -> GroundTruth:
     """Ground truth over the world's bounds, origin (0, 0) (a whole number of cells from the map origin)."""
     return ground_truth(fw.world, resolution_m, origin_xy_m=(0.0, 0.0))
-

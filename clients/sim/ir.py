@@ -75,7 +75,7 @@ def ray_offsets(beam_width_rad: float, n_rays: int) -> np.ndarray:
 
 def beam_ranges(
     sensor_poses: np.ndarray,
-    beam_width_rad: np.ndarray,
+    beam_width_rad: np.ndarray | float,
     segments: np.ndarray,
     visible: np.ndarray,
     model: IRModel,

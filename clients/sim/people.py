@@ -65,7 +65,7 @@ class Person:
         else:
             s = 0.0
         cum = np.concatenate([[0.0], np.cumsum(seg)])
-        i = int(min(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1))
+        i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(seg) - 1)
         f = (s - cum[i]) / seg[i] if seg[i] > 0 else 0.0
         x, y = p[i] + f * (p[i + 1] - p[i])
         return float(x), float(y)

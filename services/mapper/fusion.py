@@ -234,12 +234,19 @@ class SensorLayout:
 
 @dataclass(frozen=True)
 class FusionRules:
-    """Switches of the gated and ci planners (module docstring, cases 3 and 4) and the gate's threshold."""
+    """Switches of the gated and ci planners (module docstring, cases 3 and 4), the gate's threshold, and a
+    factor on the IR noise model sigma_ir (calibration, 8.3; the quality test miscalibrates it on purpose)."""
 
     clear_ir_axis: bool = True
     truncate_ir_no_echo: bool = True
     no_echo_margin_m: float = 0.05
     chi2: float = CHI2_1_99
+    ir_sigma_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (self.ir_sigma_scale > 0.0 and math.isfinite(self.ir_sigma_scale) and self.chi2 > 0.0):
+            msg = f"need a finite ir_sigma_scale > 0 and chi2 > 0, got {self.ir_sigma_scale!r}, {self.chi2!r}"
+            raise BadRequestError(msg)
 
 
 @dataclass(frozen=True)
@@ -314,7 +321,7 @@ def plan_fusion(
                     ir_max[i] = r[s] - 2.5 * s_s - ru.no_echo_margin_m
                     use[i] = ir_max[i] > 0.0
                 continue
-            s_i = float(sigma_ir(r[i]))
+            s_i = ru.ir_sigma_scale * float(sigma_ir(r[i]))
             if gate(r[s], s_s, r[i], s_i, ru.chi2):  # case 2
                 if mode == "gated":
                     x, sig = inverse_variance(r[s], s_s, r[i], s_i)

@@ -210,6 +210,19 @@ def test_plan_gated_cases(pair: SensorLayout) -> None:
     assert list(p.sonar_idx) == [0, 2] and p.ir_idx.size == 0
 
 
+def test_plan_rules_scale_the_ir_noise_and_the_gate(pair: SensorLayout) -> None:
+    # 0.40 vs 0.70 fails the gate; an IR sigma 10x too large (variance 100x) or an infinite threshold
+    # passes it, and the fused range then sits by the sonar's (the miscalibrated IR weighs little).
+    ten = plan_fusion(pair, [0.40, 0.70, 2.0], "gated", FusionRules(ir_sigma_scale=10.0))
+    x, s = inverse_variance(0.40, float(sigma_sonar(0.40)), 0.70, 10.0 * float(sigma_ir(0.70)))
+    assert list(ten.pair_ir) == [1] and ten.xhat_m[0] == pytest.approx(float(x))
+    assert ten.sigma_hat_m[0] == pytest.approx(float(s)) and ten.xhat_m[0] < 0.41
+    assert list(plan_fusion(pair, [0.40, 0.70, 2.0], "gated", FusionRules(chi2=math.inf)).pair_ir) == [1]
+    for bad in ({"ir_sigma_scale": 0.0}, {"ir_sigma_scale": math.nan}, {"chi2": 0.0}):
+        with pytest.raises(BadRequestError):
+            FusionRules(**bad)  # type: ignore[arg-type]
+
+
 def test_plan_ci_keeps_the_more_precise_range(pair: SensorLayout) -> None:
     far = plan_fusion(pair, [0.60, 0.61, 2.0], "ci")  # sonar more precise at 0.6 m
     assert far.xhat_m[0] == 0.60 and far.sigma_hat_m[0] == pytest.approx(float(sigma_sonar(0.6)))

@@ -1,4 +1,5 @@
-"""The IR ranger simulator, moving people and the fusion scenario (clients/sim/ir.py, people.py, fusion_world.py)."""
+"""The IR ranger simulator, moving people and the fusion scenarios (clients/sim/ir.py, people.py, fusion_world.py,
+fusion_corridor.py)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
+from clients.sim.fusion_corridor import CORRIDOR_Y, corridor_crowd, corridor_office, in_corridor
 from clients.sim.fusion_world import (
     IR_ON_SONARS,
     FusionRobot,
@@ -161,3 +163,41 @@ def test_people_change_what_the_robot_sees() -> None:
     t = busy.arrays.stamp_ns * 1e-9
     changed = ~np.isclose(np.nan_to_num(a, nan=-1.0), np.nan_to_num(b, nan=-1.0), atol=0.05)
     assert changed[t < 5.0].any() and not changed[t >= 5.0].any()
+
+
+def test_fusion_robot_sonar_cycle_fires_one_sonar_per_ring_per_scan() -> None:
+    fw = fusion_office()
+    kw = {"seed": 3, "motion_error": False, "error_on": "odom", "rate_hz": 25.0}
+    every = FusionRobot("fusion-00", fw, 0, **kw).scans(24)  # type: ignore[arg-type]
+    cycled = FusionRobot("fusion-00", fw, 0, sonar_cycle=8, **kw).scans(24)  # type: ignore[arg-type]
+    for k, (a, b) in enumerate(zip(every, cycled, strict=True)):
+        fired = [j for j in range(16) if j % 8 == k % 8]
+        assert all(b.ranges_m[j] is None for j in range(16) if j not in fired)
+        assert [b.ranges_m[j] for j in fired] == [a.ranges_m[j] for j in fired]  # same streams
+        assert b.ranges_m[16:] == a.ranges_m[16:] and b.odom == a.odom  # the IR reads every scan
+    with pytest.raises(ValueError, match="sonar_cycle"):
+        FusionRobot("fusion-00", fw, 0, sonar_cycle=0)
+
+
+def test_fusion_corridor_has_doorways_passed_but_never_entered() -> None:
+    fw = corridor_office()
+    widths = [d.rect[2] - d.rect[0] for d in fw.doors]
+    assert len(widths) == 8 and all(0.8 - 1e-9 <= w_ <= 0.9 + 1e-9 for w_ in widths)
+    route = np.asarray(fw.world.routes[0])
+    assert fw.world.route_clearance(tuple(map(tuple, route))) >= 0.5
+    dense = np.concatenate([np.linspace(route[i], route[(i + 1) % len(route)], 400) for i in range(len(route))])
+    assert in_corridor(dense[:, 0], dense[:, 1]).all()
+    for d in fw.doors:  # passed once at 0.6 m and once at 1.2 m of the wall face, never through
+        x0, y0, x1, y1 = d.rect
+        beside = dense[(dense[:, 0] > x0) & (dense[:, 0] < x1)]
+        face = y1 if y1 < CORRIDOR_Y[1] else y0
+        gaps = np.unique(np.round(np.abs(beside[:, 1] - face), 3))
+        assert np.allclose(gaps, [0.6, 1.2], atol=1e-6)
+    truth = truth_grid(fw, 0.05)
+    masks = scoring_masks(fw, truth)
+    assert 300 <= masks.doorway.sum() <= 450 and (truth.grid[masks.doorway] == 0).all()
+    people = corridor_crowd(0).people
+    assert len(people) == 4 and max(p.t_end_s for p in people) < 90.0
+    for p in people:  # each walks from an office through its doorway into the corridor
+        xy = np.asarray(p.path)
+        assert not in_corridor(xy[:1, 0], xy[:1, 1]).any() and in_corridor(xy[1:, 0], xy[1:, 1]).all()
