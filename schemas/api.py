@@ -368,3 +368,74 @@ class WallLines(ApiModel):
     map_id: str
     version: int
     segments: list[WallSegmentOut]
+
+
+# ------------------------------------------------------------------ live viewer (issue #8): GET .../events
+
+
+class TileRef(ApiModel):
+    """A global tile of the map; version: the tile's version (snapshots), None in a change record."""
+
+    tx: int
+    ty: int
+    version: int | None = None
+
+
+class ViewerRobot(ApiModel):
+    """One robot on the map as the viewer draws it; numbers rounded (mm, 4 significant digits)."""
+
+    robot_id: str
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    pose_covariance: list[float] | None = Field(description="row-major 3x3 covariance of (x, y, yaw)")
+    last_seen_unix_s: float | None
+    stale: bool = Field(description="no scan for longer than the stream's stale_after_s")
+
+
+class SnapshotEvent(ApiModel):
+    """``snapshot`` (a new stream) or ``resync`` (the change log no longer reaches back to the client's id):
+    every tile with data and its version at map version ``version``, then the stream goes on from there."""
+
+    map_id: str
+    version: int
+    summary: MapSummary
+    tiles: list[TileRef]
+    reason: str | None = None
+
+
+class TilesEvent(ApiModel):
+    """``tiles``: the tiles changed by the map's change record ``version``."""
+
+    map_id: str
+    version: int
+    tiles: list[TileRef]
+
+
+class PosesEvent(ApiModel):
+    """``poses``: robots on the map whose pose or stale state changed (all of them on a new connection);
+    ``removed``: robots no longer on the map. ``version``: the map version the stream had reached."""
+
+    map_id: str
+    version: int
+    robots: list[ViewerRobot]
+    removed: list[str] = Field(default_factory=list)
+
+
+class PlanIn(PlanRequest):
+    """POST /v1/maps/{map_id}/plans: a plan request (as POST .../plan) that is also published to viewers."""
+
+    label: Annotated[str, Field(max_length=80)] | None = None
+
+
+class PublishedPlan(ApiModel):
+    """``plan`` event and the answer of POST /v1/maps/{map_id}/plans."""
+
+    plan_id: str
+    map_id: str
+    label: str | None
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    robot_radius_m: float
+    created_unix_s: float
+    plan: PlanResponse

@@ -8,6 +8,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from services.api import (
+    routes_events,
     routes_graph,
     routes_health,
     routes_lines,
@@ -16,6 +17,7 @@ from services.api import (
     routes_quality,
     routes_robots,
     routes_tiles,
+    routes_viewer,
 )
 from services.api.auth import AuthMiddleware, AuthSettings
 from services.api.backend import MapBackend
@@ -75,4 +77,6 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.include_router(routes_robots.router)
     app.include_router(routes_quality.router)
     app.include_router(routes_planning.router)
+    app.include_router(routes_events.router)
+    app.include_router(routes_viewer.router)
     return app
