@@ -112,6 +112,10 @@ def test_a_changed_tile_is_swapped_in_place_and_nothing_else_changes(browser: Br
         assert tile_requests[1].headers["if-none-match"] == '"t1-npy"'
         assert not browser.page_errors
         browser.screenshot("tile-swapped")
+        # Zoomed out, the same tiles are scaled down (Leaflet hides a GridLayer below its own minZoom).
+        browser.js(_SET_VIEW, [1.5 * T * RES_M, T * RES_M, -2.5])
+        browser.wait("() => window.sonarmapViewer.tiles.visible().filter((e) => e.data && e.canvas).length === 6",
+                     10.0)
 
 
 def plan_map() -> np.ndarray:

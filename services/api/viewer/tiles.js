@@ -18,12 +18,14 @@ export const NpyTileLayer = L.GridLayer.extend({
   options: {
     minNativeZoom: 0,
     maxNativeZoom: 0,
+    minZoom: -20, // GridLayer hides itself below its minZoom (default 0): show the tiles, scaled, at every zoom
+    maxZoom: 20,
     noWrap: true,
     updateWhenZooming: false,
     keepBuffer: 1,
     className: 'sm-tiles',
     scheme: 'map',
-    minIntervalMs: 500, // the most often one tile is refetched while it keeps changing
+    minIntervalMs: 1000, // the most often one tile is refetched while it keeps changing
   },
 
   initialize(mapId, tileCells, stats, options) {

@@ -81,7 +81,7 @@ async function boot() {
   else map.setView(frame.toLatLng(0, 0), 0, { animate: false });
 
   const tiles = new NpyTileLayer(mapId, summary.tile_cells, stats, {
-    scheme: $('scheme').value, minIntervalMs: Number(params.get('tile_interval_ms') || 500),
+    scheme: $('scheme').value, minIntervalMs: Number(params.get('tile_interval_ms') || 1000),
   }).addTo(map);
   const planOptions = () => ({ robot_radius_m: Number($('radius').value) || 0.25, unknown: $('unknown').value });
   const costmap = new RasterOverlay(map, {
