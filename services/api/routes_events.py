@@ -215,13 +215,6 @@ class _EventStream:
         event = PosesEvent(map_id=self.p.map_id, version=self.cursor.version, robots=changed, removed=removed)
         return self._emit("poses", event, self.cursor.next())
 
-    def _plans(self, plans: list[PublishedPlan]) -> list[bytes]:
-        out = []
-        for plan in plans:
-            assert self.cursor is not None
-            out.append(self._emit("plan", plan, self.cursor.next()))
-        return out
-
     def _done(self, deadline: float) -> bool:
         return (self.p.max_events is not None and self.sent >= self.p.max_events) or time.monotonic() >= deadline
 
@@ -248,10 +241,10 @@ class _EventStream:
                 if chunk_or_none is not None:
                     yield chunk_or_none
             plan_seq, new_plans = self.board.after(self.p.map_id, plan_seq)
-            for chunk in self._plans([*pending, *new_plans]):
-                yield chunk
-                if self._done(deadline):
+            for plan in [*pending, *new_plans]:
+                if self._done(deadline) or self.cursor is None:
                     return
+                yield self._emit("plan", plan, self.cursor.next())
             pending = []
             if self.sent > before:
                 last_beat = time.monotonic()
