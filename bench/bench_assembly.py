@@ -1,9 +1,11 @@
 """Assembly cost per scan as a share of the update cost (ALGORITHMS.md 10; issue: local/global maps).
 
 Feeds recorded scans (8 robots in the office world, P3-DX rings, localised poses, interleaved) to
-one MapperService per setting and times, per scan, the jitted sensor-model update into the robot's
-local grid and the assembly of its increment into the global map (diff, contribution, global sum,
-versions, scrolling), each as the median of several runs on one core.
+one MapperService per setting and times the jitted sensor-model update into the robots' local grids
+and the assembly of their increments into the global map (fixed-point diff, contribution, global
+sum, versions, scrolling), per scan, each as the median of several runs on one core. The mapper
+integrates and fuses a robot's consecutive scans of a batch together (the sums are exact, so this
+equals fusing after every scan).
 
     .venv/bin/python bench/bench_assembly.py [--scans 4000] [--runs 5]
 """
@@ -59,10 +61,9 @@ def main() -> None:
             super()._integrate_scan(*a, **kw)
             self.update_s += time.perf_counter() - t
 
-        @staticmethod
-        def _fuse(*a: Any, **kw: Any) -> None:
+        def _fuse(self, *a: Any, **kw: Any) -> None:
             t = time.perf_counter()
-            MapperService._fuse(*a, **kw)
+            super()._fuse(*a, **kw)
             Timed.fuse_s += time.perf_counter() - t
 
     print(f"{len(obs)} scans, {robots} robots, office world, median of {args.runs} runs, one core")

@@ -135,6 +135,6 @@ def region_at(mapper: MapperService, map_id: str, resolution_m: float,
     if w * h > MAX_REGION_CELLS:
         msg = f"region of {w} x {h} cells exceeds the limit of {MAX_REGION_CELLS} cells"
         raise RegionTooLargeError(msg)
-    data = clamp_read(tiles.read_cells(ix0, iy0, w, h))
+    data = clamp_read(tiles.read_logodds(ix0, iy0, w, h))
     return Region(map_id, data, ix0 * resolution_m, iy0 * resolution_m, resolution_m,
                   mapper.get_map(map_id).summary().version)

@@ -81,28 +81,50 @@ def add_topology(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
                    help="extra argument for every mapper, repeatable (e.g. --mapper-arg=--model=uncertainty)")
     p.add_argument("--log-json", action="store_true", help="children log one JSON object per line")
     p.add_argument("--open-read", action="store_true", help="api replicas let requests without a key read")
+    p.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                   help="the output of 'sonarmap secure-config': the router and every role use their bundles "
+                   "(mapper NAME takes services/mapper-NAME, else services/mapper; api k: api<k>, else api)")
     p.set_defaults(func=cmd_topology)
 
 
+def _secure(args: argparse.Namespace, *names: str) -> list[str]:
+    """--zenoh-config of the first bundle of ``sonarmap secure-config`` that exists for these names."""
+    for name in names:
+        path = args.secure / "services" / name / "zenoh.json5"
+        if path.exists():
+            return ["--zenoh-config", str(path)]
+    msg = f"no service bundle for {' or '.join(names)} under {args.secure}/services (sonarmap secure-config)"
+    raise SystemExit(msg)
+
+
 def children(args: argparse.Namespace) -> list[Child]:
-    connect = ["--zenoh-connect", args.router]
     extra = ["--log-json"] if args.log_json else []
     open_read = ["--open-read"] if args.open_read else []
+    if args.secure is not None:
+        router = ["router", "--zenoh-config", str(args.secure / "router" / "router.json5"), *extra]
+    else:
+        router = ["router", "--listen", args.router, *extra]
+
+    def connect(*names: str) -> list[str]:
+        return _secure(args, *names) if args.secure is not None else ["--zenoh-connect", args.router]
+
     out = [
-        Child("router", ["router", "--listen", args.router, *extra], "sonarmap router: ready"),
-        Child("ingest", ["ingest", *connect, "--data-dir", str(args.data_dir), *extra], "sonarmap ingest: ready"),
+        Child("router", router, "sonarmap router: ready"),
+        Child("ingest", ["ingest", *connect("ingest"), "--data-dir", str(args.data_dir), *extra],
+              "sonarmap ingest: ready"),
     ]
     for spec in args.mapper or ["m1=*"]:
         name, _, maps = spec.partition("=")
         if not name or not maps:
             msg = f"--mapper wants NAME=MAPS, got {spec!r}"
             raise SystemExit(msg)
-        out.append(Child(name, ["mapper", *connect, "--maps", maps, "--node-id", name, "--data-dir",
-                                str(args.data_dir), *args.mapper_arg, *extra], "sonarmap mapper: ready"))
+        out.append(Child(name, ["mapper", *connect(f"mapper-{name}", name, "mapper"), "--maps", maps, "--node-id",
+                                name, "--data-dir", str(args.data_dir), *args.mapper_arg, *extra],
+                         "sonarmap mapper: ready"))
     for k in range(args.apis):
         port = 0 if args.http_port == 0 else args.http_port + k
-        argv = ["api", *connect, "--http-port", str(port), "--api-keys", str(args.data_dir / "api-keys.json"),
-                *open_read, *extra]
+        argv = ["api", *connect(f"api{k + 1}", "api"), "--http-port", str(port), "--api-keys",
+                str(args.data_dir / "api-keys.json"), *open_read, *extra]
         out.append(Child(f"api{k + 1}", argv, "listening on http"))
     return out
 

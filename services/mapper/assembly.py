@@ -56,13 +56,15 @@ def farthest_m(box: Box, pose: np.ndarray, res_m: float) -> float:
 
 
 def reduce_cells(fine: np.ndarray, k: int) -> np.ndarray:
-    """(h/k, w/k) coarse evidence of 10.5: max positive fine evidence if any is positive, else the mean."""
+    """(h/k, w/k) coarse evidence of 10.5: max positive fine evidence if any is positive, else the mean
+    (rounded to an integer for fixed-point input, so the result stays exact and deterministic)."""
     if k == 1:
         return fine
     h, w = fine.shape
     blocks = fine.reshape(h // k, k, w // k, k).astype(np.float64)
     mx = blocks.max(axis=(1, 3))
-    out: np.ndarray = np.where(mx > 0.0, mx, blocks.mean(axis=(1, 3))).astype(np.float32)
+    coarse = np.where(mx > 0.0, mx, blocks.mean(axis=(1, 3)))
+    out: np.ndarray = np.rint(coarse).astype(np.int64) if fine.dtype == np.int64 else coarse.astype(np.float32)
     return out
 
 
@@ -102,7 +104,7 @@ def rebuild(
     resolution_m: float, tile_cells: int, contributions: dict[str, TileMap], weights: dict[str, float], k: int
 ) -> TileMap:
     """The global map as the weighted sum of the robots' contributions (sorted by robot id: deterministic)."""
-    out = TileMap(resolution_m, tile_cells)
+    out = TileMap(resolution_m, tile_cells, dtype=np.int64)
     touched = None
     for robot_id in sorted(contributions):
         weight = weights.get(robot_id, 1.0)
@@ -132,7 +134,7 @@ def rebuild(
                 own_x = (gx * k >= tx * ct) & (gx * k < (tx + 1) * ct)
                 own_y = (gy * k >= ty * ct) & (gy * k < (ty + 1) * ct)
                 mask[np.ix_(own_y, own_x)] = True
-                out.add_cells(cx0, cy0, np.where(mask, coarse, 0.0).astype(np.float32), weight=weight)
+                out.add_cells(cx0, cy0, np.where(mask, coarse, 0).astype(np.int64), weight=weight)
     # Bounds as a live map's: the robots' footprints, not whole tiles.
     out.set_touched(touched)
     return out

@@ -111,43 +111,38 @@ def resolve_states(graph: TopologyGraph, spec: dict[str, Any], what: str) -> lis
     return inside
 
 
-# Returns buffered before the mapper thread hands them to the extractor itself.
-MAX_BUFFERED_RETURNS = 200_000
+# Scans of one robot whose returns are handed to the extractor in one call (a call costs about as much
+# as 40 returns, so per-scan calls would cost ten times more); a robot's lines lag it by at most this.
+DRAIN_EVERY_SCANS = 64
 
 
 class WallLines(_Picklable):
-    """The map's Hough line extractor (ALGORITHMS.md 7), fed from the mapper thread without blocking it.
+    """The map's Hough line extractor (ALGORITHMS.md 7), fed from the mapper thread in batches.
 
-    The mapper appends each scan's sonar echoes to a buffer (a short lock); readers drain the buffer
-    into the extractor and extract under the extractor's own lock, so a slow extraction never stalls
-    the mapping. If nobody reads for long, the mapper drains the buffer itself (bounded memory).
+    The mapper appends each scan's sonar echoes to its robot's buffer; every DRAIN_EVERY_SCANS scans of
+    a robot, that buffer goes to the extractor in one call. The batch points depend only on each
+    robot's own stream, so the same input gives the same lines. Readers extract under the extractor's
+    lock (incremental: a cell is re-fitted once its returns grew by a quarter) and never touch the
+    buffers.
     """
 
-    _LOCKS = ("_lock", "_buffer_lock")
+    _LOCKS = ("_lock",)
 
     def __init__(self) -> None:
-        self._buffer_lock = threading.Lock()
-        self._buffer: list[tuple[np.ndarray, np.ndarray, np.ndarray, str]] = []
-        self._buffered = 0
         self._lock = threading.Lock()
+        self._buffers: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
         self._extractor = LineExtractor()
 
     def add(self, robot_id: str, sensor_poses: np.ndarray, ranges_m: np.ndarray, beam_rad: np.ndarray) -> None:
-        with self._buffer_lock:
-            self._buffer.append((sensor_poses, ranges_m, beam_rad, robot_id))
-            self._buffered += len(ranges_m)
-            full = self._buffered > MAX_BUFFERED_RETURNS
-        if full:
+        """Mapper thread only."""
+        parts = self._buffers.setdefault(robot_id, [])
+        parts.append((sensor_poses, ranges_m, beam_rad))
+        if len(parts) >= DRAIN_EVERY_SCANS:
+            self._buffers[robot_id] = []
+            poses, ranges, beams = (np.concatenate([p[k] for p in parts]) for k in range(3))
             with self._lock:
-                self._drain()
-
-    def _drain(self) -> None:
-        with self._buffer_lock:
-            chunks, self._buffer, self._buffered = self._buffer, [], 0
-        for poses, ranges, beams, robot_id in chunks:
-            self._extractor.add_returns(poses, ranges, beams, robot_id)
+                self._extractor.add_returns(poses, ranges, beams, robot_id)
 
     def segments(self) -> list[WallSegment]:
         with self._lock:
-            self._drain()
             return self._extractor.segments()

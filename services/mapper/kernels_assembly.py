@@ -89,3 +89,60 @@ def _add_block(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tc: int, i
                     v = block[iy - iy0, ix - ix0]
                     if v != 0.0:
                         pool[s, ry, ix - tx * tc] += v if weight == 1.0 else wt * v
+
+
+@_kernel
+def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.ndarray, dst_lut: np.ndarray,
+                      tx0: int, ty0: int, tc: int, ix0: int, iy0: int, scale: float, out: np.ndarray) -> int:
+    """As _take_increment, in fixed point: out = q(src) - q(dst), q(x) = rint(x * scale) (int64).
+
+    Quantising the cumulative values, not the differences, makes the increments telescope: their sum
+    over any sequence of fusions is q(now) - q(start) exactly, so the global map does not depend on
+    when (or in which order across robots) the increments were fused.
+    """
+    h, w = out.shape
+    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
+    nnz = 0
+    for ty in range(iy0 // tc, iy1 // tc + 1):
+        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
+        for tx in range(ix0 // tc, ix1 // tc + 1):
+            s = src_lut[ty - ty0, tx - tx0]
+            if s < 0:
+                continue
+            d = dst_lut[ty - ty0, tx - tx0]
+            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            for iy in range(cy0, cy1 + 1):
+                ry = iy - ty * tc
+                oj = iy - iy0
+                for ix in range(cx0, cx1 + 1):
+                    rx = ix - tx * tc
+                    v = src_pool[s, ry, rx]
+                    old = dst_pool[d, ry, rx]
+                    if v != old:
+                        inc = np.int64(np.rint(np.float64(v) * scale)) - np.int64(np.rint(np.float64(old) * scale))
+                        dst_pool[d, ry, rx] = v
+                        if inc != 0:
+                            out[oj, ix - ix0] = inc
+                            nnz += 1
+    return nnz
+
+
+@_kernel
+def _add_block_int(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tc: int, ix0: int, iy0: int,
+                   block: np.ndarray, weight: float) -> None:
+    """int64 cells += block, or += rint(weight * block) for a down-weighted robot (exact either way)."""
+    h, w = block.shape
+    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
+    for ty in range(iy0 // tc, iy1 // tc + 1):
+        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
+        for tx in range(ix0 // tc, ix1 // tc + 1):
+            s = lut[ty - ty0, tx - tx0]
+            if s < 0:
+                continue
+            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            for iy in range(cy0, cy1 + 1):
+                ry = iy - ty * tc
+                for ix in range(cx0, cx1 + 1):
+                    v = block[iy - iy0, ix - ix0]
+                    if v != 0:
+                        pool[s, ry, ix - tx * tc] += v if weight == 1.0 else np.int64(np.rint(weight * v))

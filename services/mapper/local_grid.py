@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.mapper import kernels_assembly
-from services.mapper.tiles import TileMap
+from services.mapper.tiles import FIXED_SCALE, TileMap
 
 # Local tiles are small so the window (200 cells) spans few of them and freeing is fine-grained.
 LOCAL_TILE_CELLS = 64
@@ -78,16 +78,16 @@ class LocalGrid:
         self.centre_cell = (math.floor(pose[0] / res), math.floor(pose[1] / res))
 
     def take_increment(self, box: Box) -> tuple[int, int, np.ndarray | None]:
-        """(ix0, iy0, cumulative - fused) over the box (None: no change), and the snapshot moves to the
-        cumulative."""
+        """(ix0, iy0, q(cumulative) - q(fused)) over the box as int64 fixed point (None: no change), and
+        the snapshot moves to the cumulative (tiles.FIXED_SCALE)."""
         ix0, iy0, ix1, iy1 = box
-        inc = np.zeros((iy1 - iy0 + 1, ix1 - ix0 + 1), np.float32)
+        inc = np.zeros((iy1 - iy0 + 1, ix1 - ix0 + 1), np.int64)
         src_pool, src_lut, tx0, ty0 = self.tiles.window(ix0, iy0, ix1, iy1, allocate=False)
         # The snapshot needs a tile wherever the grid has one (and only there).
         self.fused.ensure_tiles([(tx0 + c, ty0 + r) for r, c in zip(*np.nonzero(src_lut >= 0), strict=True)])
         dst_pool, dst_lut, _, _ = self.fused.window(ix0, iy0, ix1, iy1, allocate=False)
-        nnz = kernels_assembly._take_increment(src_pool, src_lut, dst_pool, dst_lut, tx0, ty0,
-                                               self.tiles.tile_cells, ix0, iy0, inc)
+        nnz = kernels_assembly._take_increment_q(src_pool, src_lut, dst_pool, dst_lut, tx0, ty0,
+                                                 self.tiles.tile_cells, ix0, iy0, FIXED_SCALE, inc)
         return ix0, iy0, (inc if nnz else None)
 
     def window_box(self) -> Box:
@@ -101,15 +101,22 @@ class LocalGrid:
         res = self.resolution_m
         return self.tiles.read_cells(ix0, iy0, self.size_cells, self.size_cells), ix0 * res, iy0 * res
 
-    def scroll(self) -> None:
-        """Free tiles wholly outside the window whose evidence is fused (held ones stay, bounded).
-
-        Looked at only when the robot has moved a quarter tile since the last look (cheap otherwise)."""
-        tc = self.tiles.tile_cells
+    def needs_scroll(self, pose: np.ndarray) -> bool:
+        """True once the robot has moved a quarter tile since the window was last looked at (the
+        decision depends on the robot's own poses only, so scrolling happens at the same scans
+        however the observations were batched)."""
+        res, tc = self.resolution_m, self.tiles.tile_cells
+        cell = (math.floor(pose[0] / res), math.floor(pose[1] / res))
         last = self._scrolled_at
-        if last is not None and max(abs(last[0] - self.centre_cell[0]), abs(last[1] - self.centre_cell[1])) < tc // 4:
-            return
-        self._scrolled_at = self.centre_cell
+        return last is None or max(abs(last[0] - cell[0]), abs(last[1] - cell[1])) >= tc // 4
+
+    def scroll(self, pose: np.ndarray) -> None:
+        """Free tiles wholly outside the window around pose whose evidence is fused (held ones stay,
+        bounded). The caller fuses first: everything not held is then in the global map."""
+        tc = self.tiles.tile_cells
+        res = self.resolution_m
+        self._scrolled_at = (math.floor(pose[0] / res), math.floor(pose[1] / res))
+        self.centre_cell = self._scrolled_at
         wx0, wy0, wx1, wy1 = self.window_box()
         outside = [(tx, ty) for tx, ty in self.tiles.tile_keys()
                    if tx * tc > wx1 or (tx + 1) * tc - 1 < wx0 or ty * tc > wy1 or (ty + 1) * tc - 1 < wy0]

@@ -20,7 +20,6 @@ from services.errors import BadRequestError, RegionTooLargeError
 from services.mapper.assembly import (
     AnchorPolicy,
     clamp_read,
-    farthest_m,
     fuse_box,
     rebuild,
     resolution_factor,
@@ -65,7 +64,8 @@ class MapState:
         self.anchor_policy: AnchorPolicy = anchor_policy
         self.dynamic = DynamicLayer(self.local_res_m) if dynamic else None
         self.last_stamp_ns = 0
-        self.tiles = TileMap(resolution_m)
+        # Fixed point (tiles.FIXED_SCALE): exact sums, independent of fusion order and grouping.
+        self.tiles = TileMap(resolution_m, dtype=np.int64)
         self.locals: dict[str, LocalGrid] = {}
         self.contributions: dict[str, TileMap] = {}
         self.weights: dict[str, float] = dict(weights or {})
@@ -104,28 +104,35 @@ class MapState:
         grid = self.locals.get(robot_id)
         if grid is None:
             grid = self.locals[robot_id] = LocalGrid(robot_id, self.local_res_m, self.local_size_cells)
-            self.contributions[robot_id] = TileMap(self.local_res_m)
+            self.contributions[robot_id] = TileMap(self.local_res_m, dtype=np.int64)
         return grid
 
-    def fuse(self, grid: LocalGrid, pose: np.ndarray, residual_cov: np.ndarray | None) -> None:
-        """Fuse a local grid's increments at its new anchor (10.3, 10.4); caller holds the lock.
+    def anchor_is_certain(self, residual_cov: np.ndarray | None) -> bool:
+        """10.4: the anchor's effective spread at the window's half-width is under half a cell.
 
         ``residual_cov`` is the anchor's pose error the local evidence does not already account for
-        (None: none, the uncertainty-aware models spread each reading over the pose error).
+        (None: none, the uncertainty-aware models spread each reading over the pose error). Evaluated
+        at the half-width (10.4's cheaper form) so the decision depends on the scan alone, not on
+        which scans were integrated together.
         """
+        if residual_cov is None:
+            return True
+        half_m = 0.5 * self.local_size_cells * self.local_res_m
+        return sigma_eff_m(residual_cov, half_m) <= 0.5 * self.local_res_m
+
+    def fuse(self, grid: LocalGrid, pose: np.ndarray, residual_cov: np.ndarray | None) -> None:
+        """Fuse a local grid's increments at its new anchor (10.3, 10.4); caller holds the lock."""
         box = grid.dirty
         grid.set_anchor(pose, residual_cov if residual_cov is not None else np.zeros((3, 3)))
         if box is None:
             return
-        if residual_cov is not None:
-            spread = sigma_eff_m(residual_cov, farthest_m(box, pose, self.local_res_m))
-            if spread > 0.5 * self.local_res_m:
-                if self.anchor_policy == "hold":
-                    grid.held = union_box(grid.held, box)
-                    grid.dirty = None
-                    grid.stats.held_fusions += 1
-                    return
-                self.fusions_uncertain += 1
+        if not self.anchor_is_certain(residual_cov):
+            if self.anchor_policy == "hold":
+                grid.held = union_box(grid.held, box)
+                grid.dirty = None
+                grid.stats.held_fusions += 1
+                return
+            self.fusions_uncertain += 1
         box = union_box(box, grid.held)
         grid.held = None
         grid.dirty = None
@@ -242,7 +249,7 @@ class MapState:
             if region is None:
                 return np.zeros((0, 0), np.float32), 0.0, 0.0, 0
             ix0, iy0, width, height = region
-            data = clamp_read(self.tiles.read_cells(ix0, iy0, width, height))
+            data = clamp_read(self.tiles.read_logodds(ix0, iy0, width, height))
             version = self._version_of((ix0, iy0, ix0 + width - 1, iy0 + height - 1), self.tile_versions)
             return data, ix0 * res, iy0 * res, version
 

@@ -125,6 +125,25 @@ def sensor_covariances(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np
 
 
 @dataclass
+class _Group:
+    """A robot's scans of one batch not yet integrated: sonar reading arrays, and the anchor to fuse at.
+
+    Consecutive scans of a robot are integrated with one kernel call and fused once (the fixed-point
+    increments telescope, so this gives the same map as one fusion per scan); a scan whose anchor is
+    too uncertain, or that takes the per-scan fusion path, flushes the group first.
+    """
+
+    parts: list[tuple[Any, ...]] = field(default_factory=list)
+    anchor: np.ndarray | None = None
+    residual: np.ndarray | None = None
+    pending: bool = False
+    certain: bool = True
+
+    def add(self, part: tuple[Any, ...]) -> None:
+        self.parts.append(part)
+
+
+@dataclass
 class _SensorTable:
     """Per-config arrays: mounts (m, 3) [x_m, y_m, yaw_rad], beam width, range limits, sonar mask."""
 
@@ -332,18 +351,24 @@ class MapperService:
         the per-scan fusion path (ALGORITHMS.md 8.4).
         """
         with state.lock:
+            groups: dict[str, _Group] = {}
             for obs in group:
                 state.version += 1
                 t0 = time.perf_counter()
-                self._apply_one(state, obs)
+                self._apply_one(state, obs, groups)
                 self._time_scan(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            for robot_id, g in groups.items():  # first-seen order; the sums are order-free anyway
+                self._flush_group(state, state.locals[robot_id], g)
+            self.scan_seconds_total += time.perf_counter() - t0
             state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
             state.robots.update(obs.robot_id for obs in group)
             state.flush_changes()
             state.publish()
 
-    def _apply_one(self, state: MapState, obs: Observation) -> None:
+    def _apply_one(self, state: MapState, obs: Observation, groups: dict[str, _Group]) -> None:
+        """Track one scan and collect its readings into its robot's group (see _apply_map)."""
         res = state.local_res_m
         min_move = self.settings.min_move_cells * res
         min_turn = math.radians(self.settings.min_turn_deg)
@@ -357,7 +382,16 @@ class MapperService:
         ranges = np.array([np.nan if r is None else r for r in scan.ranges_m])
         # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
         residual = None if uncertain else cov
+        g = groups.get(obs.robot_id)
+        if g is None:
+            g = groups[obs.robot_id] = _Group()
+        if grid.needs_scroll(pose):
+            # Scroll points depend on the robot's poses only: fuse what is pending, then scroll.
+            self._flush_group(state, grid, g)
+            grid.scroll(pose)
         if not uncertain and (table.has_ir or state.dynamic is not None):
+            # The per-scan fusion path: everything before it first, then this scan alone.
+            self._flush_group(state, grid, g)
             if self._scan_is_fresh(table, pose, min_move, min_turn):
                 self._integrate_scan(state, grid, table.layout, pose, ranges, scan.stamp_ns)
             else:
@@ -385,14 +419,39 @@ class MapperService:
             state.lines.add(obs.robot_id, poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
         self.readings_skipped += int(len(ranges) - use.sum() - ir.sum())
         table.last_pose[use | ir] = poses[use | ir]
+        certain = state.anchor_is_certain(residual) or state.anchor_policy == "insert"
+        if not certain and g.pending and g.certain:
+            # Per-scan semantics: the certain scans before this one are fused before its evidence,
+            # which is then held (10.4); a run of uncertain scans is integrated together and held.
+            self._flush_group(state, grid, g)
         if use.any():
-            self._integrate_sonar(state, grid, poses[use], np.where(echo[use], ranges[use], 0.0), echo[use],
-                                  table.beam_rad[use], table.rmin[use], table.rmax[use], covs)
+            g.add((poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
+                   table.rmin[use], table.rmax[use], covs))
         if ir.any():
-            # On an uncertainty-aware map IR readings enter independently, with the IR ray model.
+            # On an uncertainty-aware map IR readings enter independently, with the IR ray model, in
+            # the robot's order: its sonar readings so far go first.
+            self._integrate_group(state, grid, g)
             state.readings_integrated += int(ir.sum())
             integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
-        self._fuse(state, grid, pose, residual)
+        g.anchor, g.residual, g.pending, g.certain = pose, residual, True, certain
+
+    def _integrate_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
+        """The group's sonar readings into the robot's local grid, in one kernel call (same result as
+        one call per scan: the kernels apply readings in order)."""
+        if not g.parts:
+            return
+        cat = [np.concatenate([p[k] for p in g.parts]) for k in range(6)]
+        covs = np.concatenate([p[6] for p in g.parts]) if g.parts[0][6] is not None else None
+        g.parts = []
+        self._integrate_sonar(state, grid, cat[0], cat[1], cat[2].astype(bool), cat[3], cat[4], cat[5], covs)
+
+    def _flush_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
+        """Integrate the group and fuse it at its last scan's anchor."""
+        self._integrate_group(state, grid, g)
+        if g.pending:
+            assert g.anchor is not None
+            self._fuse(state, grid, g.anchor, g.residual)
+            g.pending = False
 
     def _fuse(self, state: MapState, grid: LocalGrid, pose: np.ndarray, residual: np.ndarray | None) -> None:
         # The update wrappers report the footprint they wrote; only that box is diffed and fused.
@@ -401,7 +460,6 @@ class MapperService:
         if box is not None:
             grid.note_changed(box)
         state.fuse(grid, pose, residual)
-        grid.scroll()
         self.assembly_seconds_total += time.perf_counter() - t0
 
     def _time_scan(self, seconds: float) -> None:
@@ -573,9 +631,9 @@ class MapperService:
         """(tile (T, T) float32 clamped copy or None if never written, tile version)."""
         state = self.get_map(map_id)
         with state.lock:
-            tile = state.tiles.get_tile(tx, ty)
+            tile = state.tiles.tile_logodds(tx, ty)
             version = state.tile_versions.get((tx, ty), 0)
-            return (None if tile is None else clamp_read(tile.copy())), version
+            return (None if tile is None else clamp_read(tile)), version
 
     def changes_since(self, map_id: str, version: int) -> tuple[list[tuple[int, tuple[tuple[int, int], ...]]], bool]:
         """(change records with version > ``version``, complete): not complete when the log no longer

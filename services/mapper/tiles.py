@@ -23,8 +23,14 @@ from services.mapper import kernels_assembly
 _INITIAL_CAPACITY = 4
 
 
+# Fixed-point scale of int64 tile maps (the assembled global map and contributions): log-odds units of
+# 2^-16. Sums of integers are exact and associative, so the assembled map does not depend on the
+# order or grouping of the increments (mapper.kernels_assembly._take_increment_q).
+FIXED_SCALE = float(1 << 16)
+
+
 class TileMap:
-    def __init__(self, resolution_m: float, tile_cells: int = TILE_CELLS) -> None:
+    def __init__(self, resolution_m: float, tile_cells: int = TILE_CELLS, dtype: type = np.float32) -> None:
         if not (resolution_m > 0.0 and np.isfinite(resolution_m)):
             msg = f"resolution_m must be a positive finite number, got {resolution_m!r}"
             raise BadRequestError(msg)
@@ -33,7 +39,11 @@ class TileMap:
             raise BadRequestError(msg)
         self._res = float(resolution_m)
         self._tc = int(tile_cells)
-        self._pool = np.zeros((_INITIAL_CAPACITY, self._tc, self._tc), dtype=np.float32)
+        if dtype not in (np.float32, np.int64):
+            msg = f"dtype must be float32 or int64, got {dtype}"
+            raise BadRequestError(msg)
+        self.dtype = dtype
+        self._pool = np.zeros((_INITIAL_CAPACITY, self._tc, self._tc), dtype=dtype)
         self._slots: dict[tuple[int, int], int] = {}
         self._touched: tuple[int, int, int, int] | None = None
         self._dirty: tuple[int, int, int, int] | None = None
@@ -64,7 +74,7 @@ class TileMap:
             return slot
         slot = len(self._slots)
         if slot == self._pool.shape[0]:
-            grown = np.zeros((2 * self._pool.shape[0], self._tc, self._tc), dtype=np.float32)
+            grown = np.zeros((2 * self._pool.shape[0], self._tc, self._tc), dtype=self._pool.dtype)
             grown[:slot] = self._pool
             self._pool = grown
         self._slots[key] = slot
@@ -93,8 +103,8 @@ class TileMap:
         return self._pool, lut, tx0, ty0
 
     def read_cells(self, ix0: int, iy0: int, width: int, height: int) -> np.ndarray:
-        """(height, width) float32 copy of cells [ix0, ix0 + width) x [iy0, iy0 + height); 0 where no tile."""
-        out = np.zeros((height, width), dtype=np.float32)
+        """(height, width) copy (the map's dtype) of cells [ix0, ix0 + width) x [iy0, iy0 + height); 0 where no tile."""
+        out = np.zeros((height, width), dtype=self._pool.dtype)
         if width <= 0 or height <= 0:
             return out
         tc = self._tc
@@ -110,6 +120,13 @@ class TileMap:
                     slot, cy0 - ty * tc : cy1 - ty * tc + 1, cx0 - tx * tc : cx1 - tx * tc + 1
                 ]
         return out
+
+    def read_logodds(self, ix0: int, iy0: int, width: int, height: int) -> np.ndarray:
+        """(height, width) float32 log-odds (fixed point converted back for int64 maps)."""
+        cells = self.read_cells(ix0, iy0, width, height)
+        if self._pool.dtype == np.int64:
+            return (cells.astype(np.float64) / FIXED_SCALE).astype(np.float32)
+        return cells
 
     def _blocks(self, ix0: int, iy0: int, width: int, height: int) -> list[tuple[int, int, int, int, int, int]]:
         """(tx, ty, cx0, cy0, cx1, cy1) of every tile meeting the cell box, with the inclusive overlap."""
@@ -135,7 +152,7 @@ class TileMap:
         height, width = block.shape
         if height == 0 or width == 0:
             return []
-        block = np.ascontiguousarray(block, dtype=np.float32)
+        block = np.ascontiguousarray(block, dtype=self._pool.dtype)
         tc = self._tc
         tx0, ty0 = ix0 // tc, iy0 // tc
         if changed is None:
@@ -147,7 +164,10 @@ class TileMap:
         for key in changed:
             self._allocate(key)
         pool, lut, _, _ = self.window(ix0, iy0, ix0 + width - 1, iy0 + height - 1, allocate=False)
-        kernels_assembly._add_block(pool, lut, tx0, ty0, tc, ix0, iy0, block, float(weight))
+        if pool.dtype == np.int64:
+            kernels_assembly._add_block_int(pool, lut, tx0, ty0, tc, ix0, iy0, block, float(weight))
+        else:
+            kernels_assembly._add_block(pool, lut, tx0, ty0, tc, ix0, iy0, block, float(weight))
         self.mark_touched(ix0, iy0, ix0 + width - 1, iy0 + height - 1)
         return sorted(changed)
 
@@ -215,6 +235,15 @@ class TileMap:
             h.update(struct.pack("<qq", tx, ty))
             h.update(np.ascontiguousarray(self._pool[self._slots[(tx, ty)]]).tobytes())
         return h.hexdigest()
+
+    def tile_logodds(self, tx: int, ty: int) -> np.ndarray | None:
+        """(T, T) float32 log-odds copy of a tile (converted for int64 maps); None if never written."""
+        tile = self.get_tile(tx, ty)
+        if tile is None:
+            return None
+        if tile.dtype == np.int64:
+            return (tile.astype(np.float64) / FIXED_SCALE).astype(np.float32)
+        return tile.copy()
 
     def to_arrays(self) -> dict[tuple[int, int], np.ndarray]:
         """Copies of every tile, keyed by (tx, ty)."""

@@ -194,8 +194,9 @@ def test_command_line_json_and_plots(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert isinstance(g1["median_gap_closure"], float) and len(g1["gap_closure"]) == 2
     assert set(g1["counts"]) >= {"case1_gt_case2", "case3_gt_case2", "case3_gt_case4"}
     assert g1["seeds"] == [0, 1] and g1["eps"] == 1e-3 and g1["ordering"] == "hard"
-    # One progress line per case run on stderr.
-    assert len([ln for ln in out.err.splitlines() if ln.startswith("[")]) == 8
+    # Progress on stderr: periodic plain lines (not a terminal), the last one at 8 of 8 case runs.
+    progress = [ln for ln in out.err.splitlines() if ln.startswith("reproduce min1997")]
+    assert progress and "8/8" in progress[-1] and "100.0%" in progress[-1]
     pngs = (("min1997_wm_vs_distance_G1.png", 600, 400), ("min1997_maps_G1.png", 1000, 400))
     for name, min_w, min_h in pngs:
         data = (tmp_path / name).read_bytes()

@@ -10,6 +10,7 @@ from services.errors import BadRequestError
 from services.mapper.assembly import reduce_cells, resolution_factor, sigma_eff_m
 from services.mapper.local_grid import MAX_LOCAL_TILES
 from services.mapper.service import MapperService, MapperSettings
+from services.mapper.tiles import FIXED_SCALE
 from services.observation import Observation
 
 LOCALISED = (0.01, 0.0025)
@@ -38,12 +39,12 @@ def test_each_reading_enters_once_global_is_the_sum_of_contributions() -> None:
     assert set(state.contributions) == {"r1", "r2"}
     box = (-100, -100, 500, 500)
     w, h = box[2] - box[0] + 1, box[3] - box[1] + 1
-    total = sum(c.read_cells(box[0], box[1], w, h).astype(np.float64) for c in state.contributions.values())
+    total = sum(c.read_cells(box[0], box[1], w, h) for c in state.contributions.values())
     stored = state.tiles.read_cells(box[0], box[1], w, h)
-    assert np.abs(total).max() > 5.0  # a real map, not an empty one
-    np.testing.assert_allclose(stored, total, atol=1e-4)
+    assert stored.dtype == np.int64 and np.abs(total).max() > 5 * FIXED_SCALE  # a real map, in fixed point
+    np.testing.assert_array_equal(stored, total)  # integer sums: exact
     # The global map is unclamped in storage (sums past L_MAX) and clamped when read.
-    assert np.abs(stored).max() > 7.0
+    assert np.abs(stored).max() > 7.0 * FIXED_SCALE
     assert np.abs(global_cells(service)).max() <= 7.0
 
 
@@ -58,25 +59,29 @@ def test_removing_a_robot_equals_a_run_without_it() -> None:
     alone.apply(r1)
     removed, expected = global_cells(both), global_cells(alone)
     assert np.abs(before - expected).max() > 1.0  # r2 really contributed
-    np.testing.assert_allclose(removed, expected, atol=1e-4)
+    # Fixed-point sums are exact and order-free: the same map, bit for bit.
+    np.testing.assert_array_equal(removed, expected)
+    assert both.get_map("m").tiles.digest() == alone.get_map("m").tiles.digest()
     assert both.contributions("m") == {"r1": 1.0, "r2": 0.0}
     # Half weight is half of r2's evidence on top of r1's (R3, tempered addition), before the clamp.
     both.set_contribution_weight("m", "r2", 0.5)
     state = both.get_map("m")
     c1, c2 = state.contributions["r1"], state.contributions["r2"]
     cells = state.tiles.read_cells(0, 0, 256, 256)
-    np.testing.assert_allclose(cells, c1.read_cells(0, 0, 256, 256) + 0.5 * c2.read_cells(0, 0, 256, 256),
-                               atol=1e-4)
+    half = np.rint(0.5 * c2.read_cells(0, 0, 256, 256).astype(np.float64)).astype(np.int64)
+    np.testing.assert_array_equal(cells, c1.read_cells(0, 0, 256, 256) + half)
     with pytest.raises(BadRequestError):
         both.set_contribution_weight("m", "r2", 1.5)
 
 
-def test_robots_are_independent_so_arrival_order_only_changes_rounding() -> None:
+def test_robots_are_independent_so_arrival_order_does_not_matter() -> None:
     r1, r2 = observations("r1", 200, 1), observations("r2", 200, 2, route=1)
-    a, b = MapperService(), MapperService()
+    a, b, c = MapperService(), MapperService(), MapperService()
     a.apply(interleave(r1, r2))
     b.apply(r2 + r1)
-    np.testing.assert_allclose(global_cells(a), global_cells(b), atol=1e-4)
+    for k in range(0, 400, 7):  # another batching of the interleaved stream
+        c.apply(interleave(r1, r2)[k : k + 7])
+    assert a.get_map("m").tiles.digest() == b.get_map("m").tiles.digest() == c.get_map("m").tiles.digest()
     assert a.get_map("m").locals["r1"].tiles.digest() == b.get_map("m").locals["r1"].tiles.digest()
 
 
@@ -87,13 +92,13 @@ def test_coarser_global_map_follows_10_5_and_rebuilds_identically() -> None:
     state = coarse.get_map("m")
     assert state.k == 2
     fine = state.contributions["r1"].read_cells(-64, -64, 512, 512)
-    np.testing.assert_allclose(state.tiles.read_cells(-32, -32, 256, 256), reduce_cells(fine, 2), atol=1e-5)
+    np.testing.assert_array_equal(state.tiles.read_cells(-32, -32, 256, 256), reduce_cells(fine, 2))
     # The same map re-rendered from the contribution at 0.1 m, and a fine run re-rendered at 0.1 m.
     again = coarse.render_at("m", 0.1).read_cells(-32, -32, 256, 256)
-    np.testing.assert_allclose(again, state.tiles.read_cells(-32, -32, 256, 256), atol=1e-5)
+    np.testing.assert_array_equal(again, state.tiles.read_cells(-32, -32, 256, 256))
     direct = MapperService()
     direct.apply(obs)
-    np.testing.assert_allclose(direct.render_at("m", 0.1).read_cells(-32, -32, 256, 256), again, atol=1e-5)
+    np.testing.assert_array_equal(direct.render_at("m", 0.1).read_cells(-32, -32, 256, 256), again)
     with pytest.raises(BadRequestError):
         direct.render_at("m", 0.125)
 
