@@ -55,8 +55,12 @@ def decode(payload: bytes, model: type[M], *, max_bytes: int = MAX_PAYLOAD_BYTES
     try:
         data = json.loads(payload, parse_constant=_refuse_constant)
     except WireError as exc:
-        # Parse once more, tolerating the literal, only to tell the robot which scan was refused.
-        loose = json.loads(payload, parse_constant=lambda _name: None)
+        # Parse once more, tolerating the literal, only to tell the robot which scan was refused; the
+        # first parse stopped at the literal, so the rest may still be malformed or too deep.
+        try:
+            loose = json.loads(payload, parse_constant=lambda _name: None)
+        except (ValueError, RecursionError):
+            raise exc from None
         if isinstance(loose, dict):
             exc.epoch, exc.seq = _as_u63(loose.get("epoch")), _as_u63(loose.get("seq"))
         raise

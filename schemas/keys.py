@@ -20,7 +20,8 @@ _ID_RE = re.compile(ID_PATTERN)
 
 def is_valid_id(value: str) -> bool:
     """True for ids usable as one chunk of a key expression (no '/', '*', '$', '?', '#')."""
-    return bool(_ID_RE.match(value))
+    # fullmatch: "$" alone also matches before a final newline, which zenoh keys may carry.
+    return bool(_ID_RE.fullmatch(value))
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from http import HTTPStatus
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -116,6 +117,33 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _validation)
     app.add_exception_handler(StarletteHTTPException, _http_exception)
     app.add_exception_handler(Exception, _internal)
+    _document_problems(app)
+
+
+def _document_problems(app: FastAPI) -> None:
+    """Say in the OpenAPI document what the handlers send: every 4xx and 5xx body is a Problem in
+    application/problem+json (FastAPI documents application/json, and its own HTTPValidationError for
+    the automatic 422, which is never sent), and a JSON body that does not parse is a 400."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        problem = {"$ref": "#/components/schemas/Problem"}
+        schema.setdefault("components", {}).setdefault("schemas", {}).setdefault(
+            "Problem", Problem.model_json_schema(ref_template="#/components/schemas/{model}"))
+        for path_item in schema.get("paths", {}).values():
+            for operation in path_item.values():
+                if "application/json" in operation.get("requestBody", {}).get("content", {}):
+                    operation["responses"].setdefault("400", {"description": "the body is not JSON",
+                                                              "content": {}})
+                for status, response in operation.get("responses", {}).items():
+                    if status[:1] in ("4", "5") and "content" in response:
+                        response["content"] = {PROBLEM_MEDIA_TYPE: {"schema": problem}}
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 class BodyLimitMiddleware:

@@ -64,7 +64,7 @@ from services.mapper.sensor_model import (
     packed_params,
 )
 from services.mapper.tiles import TileMap
-from services.mapper.update import MAX_REACH_CELLS, _echo_u8, _float_array, _groups, _window
+from services.mapper.update import MAX_REACH_CELLS, _echo_u8, _float_array, _groups, _window, check_positions
 
 # Layout of the packed IR parameters (services.mapper.fusion.IRModelParams).
 I_L_OCC = 0
@@ -333,7 +333,7 @@ class IRModelParams:
         return out
 
 
-def _poses(sensor_poses: ArrayLike) -> _F64:
+def _poses(sensor_poses: ArrayLike, resolution_m: float) -> _F64:
     try:
         poses = np.ascontiguousarray(np.asarray(sensor_poses, dtype=np.float64))
     except (TypeError, ValueError) as exc:
@@ -345,6 +345,7 @@ def _poses(sensor_poses: ArrayLike) -> _F64:
     if not np.isfinite(poses).all():
         msg = "sensor_poses must be finite"
         raise BadRequestError(msg)
+    check_positions(poses, resolution_m)
     return poses
 
 
@@ -392,7 +393,7 @@ def integrate_ir(
     if not isinstance(params, IRModelParams):
         msg = f"params must be IRModelParams, got {type(params).__name__}"
         raise BadRequestError(msg)
-    poses = _poses(sensor_poses)
+    poses = _poses(sensor_poses, tilemap.resolution_m)
     n = poses.shape[0]
     echo_u8 = _echo_u8(echo, n)
     ranges = _float_array("ranges_m", ranges_m, n)
@@ -474,7 +475,7 @@ def integrate_fused(
     max_range_m is no echo and is skipped. Raises BadRequestError on bad input, before anything is written.
     """
     _check_params(params)
-    poses = _poses(sensor_poses)
+    poses = _poses(sensor_poses, tilemap.resolution_m)
     n = poses.shape[0]
     return _halting_readings(
         tilemap, poses, _float_array("fused_range_m", fused_range_m, n),
@@ -504,7 +505,7 @@ def integrate_cleared(
     (``params.sigma_r_m``). Raises BadRequestError on bad input, before anything is written.
     """
     _check_params(params)
-    poses = _poses(sensor_poses)
+    poses = _poses(sensor_poses, tilemap.resolution_m)
     n = poses.shape[0]
     rng = _float_array("ranges_m", ranges_m, n)
     clear = _float_array("ir_clear_m", ir_clear_m, n)

@@ -19,6 +19,9 @@ Model = Literal["halting", "simplified"]
 _MODELS = {"halting": kernels.MODEL_HALTING, "simplified": kernels.MODEL_SIMPLIFIED}
 # A reading may reach at most this many cells from its sensor (50 m at 5 mm).
 MAX_REACH_CELLS = 10_000
+# Sensors farther from the origin than this many cells are refused: their cell indices, footprint added,
+# must stay exact in float64 and far inside int64 (2^40 cells is 55,000 km at 5 cm).
+MAX_COORD_CELLS = 2**40
 # Largest slot table of one kernel call; readings spread wider are integrated in consecutive groups.
 _MAX_LUT_ENTRIES = 1 << 16
 _CHECKS = {
@@ -103,7 +106,15 @@ def validated_readings(  # noqa: PLR0917 (the wrappers pass their arguments thro
                                      MAX_REACH_CELLS * tilemap.resolution_m, ranges)  # fmt: skip
     if failed:
         raise BadRequestError(_CHECKS[failed])
+    check_positions(poses, tilemap.resolution_m)
     return Readings(poses, ranges, echo_u8, beam, rmin, rmax)
+
+
+def check_positions(poses: np.ndarray, resolution_m: float) -> None:
+    """Refuse finite sensor poses (n, 3) farther than MAX_COORD_CELLS cells from the origin."""
+    if poses.shape[0] and float(np.abs(poses[:, :2]).max()) > MAX_COORD_CELLS * resolution_m:
+        msg = f"sensor_poses must be within {MAX_COORD_CELLS * resolution_m:.6g} m of the origin"
+        raise BadRequestError(msg)
 
 
 def integrate_readings(  # noqa: PLR0917 (the mapper calls it positionally)

@@ -122,8 +122,10 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
     res = tilemap.resolution_m
     poses, ranges, echo_u8, beam, rmin, rmax = rd.poses, rd.ranges, rd.echo_u8, rd.beam, rd.rmin, rd.rmax
     unc = uncertainty_terms(model, covs, float(kappa))
-    sig_r = np.hypot(params.sigma_r_rel * ranges + params.sigma_r_abs_m, res / np.sqrt(12.0))
-    reach = ranges + params.window_sigmas * np.sqrt(sig_r**2 + unc[:, ku.U_V0] + unc[:, ku.U_LAM])
+    # An echo at or beyond r_max is no echo (its reach is not checked); clipping keeps a huge one finite.
+    near = np.minimum(ranges, rmax)
+    sig_r = np.hypot(params.sigma_r_rel * near + params.sigma_r_abs_m, res / np.sqrt(12.0))
+    reach = near + params.window_sigmas * np.sqrt(sig_r**2 + unc[:, ku.U_V0] + unc[:, ku.U_LAM])
     if (reach[(echo_u8 != 0) & (ranges < rmax)] > MAX_REACH_CELLS * res).any():
         msg = f"sensor_covs too large: an expanded footprint reaches more than {MAX_REACH_CELLS} cells"
         raise BadRequestError(msg)
