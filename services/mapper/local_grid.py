@@ -53,7 +53,7 @@ class LocalGrid:
     tiles: TileMap = field(init=False)
     fused: TileMap = field(init=False)
     dirty: Box | None = None  # cells changed since the last fusion
-    held: Box | None = None  # cells with increments held back by the anchor policy
+    held: list[Box] | None = None  # boxes of cells with increments held back by the anchor policy
     anchor_pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
     anchor_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     centre_cell: tuple[int, int] = (0, 0)

@@ -27,7 +27,7 @@ from services.mapper.assembly import (
 )
 from services.mapper.dynamic import DynamicLayer
 from services.mapper.features import GraphCache, Trajectories, WallLines
-from services.mapper.local_grid import LocalGrid
+from services.mapper.local_grid import Box, LocalGrid
 from services.mapper.local_grid import union as union_box
 from services.mapper.tiles import TileMap
 
@@ -37,6 +37,30 @@ if TYPE_CHECKING:
 
 # Change records kept per map for followers that reconnect (beyond it they resync).
 CHANGE_LOG = 4096
+# Held boxes of a robot kept apart (merged only when a union costs little more than both).
+MAX_HELD_BOXES = 64
+
+
+def _area(b: Box) -> int:
+    return (b[2] - b[0] + 1) * (b[3] - b[1] + 1)
+
+
+def hold_box(held: list[Box] | None, box: Box) -> list[Box]:
+    """Add a box to a robot's held boxes, merging it into one whose union is at most 1.5 times the
+    two areas (deterministic: the first such box); at most MAX_HELD_BOXES (the two last merge)."""
+    out = list(held or [])
+    for k, other in enumerate(out):
+        merged = union_box(other, box)
+        assert merged is not None
+        if _area(merged) <= 1.5 * (_area(other) + _area(box)):
+            out[k] = merged
+            return out
+    out.append(box)
+    if len(out) > MAX_HELD_BOXES:
+        last = union_box(out[-2], out[-1])
+        assert last is not None
+        out[-2:] = [last]
+    return out
 
 
 class MapState:
@@ -128,17 +152,18 @@ class MapState:
             return
         if not self.anchor_is_certain(residual_cov):
             if self.anchor_policy == "hold":
-                grid.held = union_box(grid.held, box)
+                grid.held = hold_box(grid.held, box)
                 grid.dirty = None
                 grid.stats.held_fusions += 1
                 return
             self.fusions_uncertain += 1
-        box = union_box(box, grid.held)
+        boxes = hold_box(grid.held, box)  # held boxes far apart stay apart: no dense box spans a jump
         grid.held = None
         grid.dirty = None
-        assert box is not None
-        changed = fuse_box(self.tiles, self.contributions[grid.robot_id], grid, box, self.k,
-                           self.weights.get(grid.robot_id, 1.0))
+        changed: list[tuple[int, int]] = []
+        for part in boxes:
+            changed += fuse_box(self.tiles, self.contributions[grid.robot_id], grid, part, self.k,
+                                self.weights.get(grid.robot_id, 1.0))
         grid.stats.fusions += 1
         self.tiles_changed += len(changed)
         for key in changed:

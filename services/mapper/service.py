@@ -75,6 +75,7 @@ class MapperSettings:
     # A reading whose sensor position is this uncertain (90% semi-major axis) carries too little
     # information for its cost (the expanded footprint grows with it): skip it.
     max_position_ellipse_m: float = 1.0
+    max_heading_sigma_rad: float = 0.5
     # Sonar + IR fusion of ALGORITHMS.md 8.4 (robots with IR sensors): independent evidence summed in
     # log-odds, or co-located pairs passing the gate fused first ("gated"; "ci": covariance intersection).
     fusion: FusionMode = "independent"
@@ -408,7 +409,9 @@ class MapperService:
         ir = fresh & ~table.is_sonar
         covs = None
         if uncertain and use.any():
-            if ellipse90(cov[:2, :2])[0] > self.settings.max_position_ellipse_m:
+            # Too uncertain in position or heading: the expanded footprint would cover everything.
+            if (ellipse90(cov[:2, :2])[0] > self.settings.max_position_ellipse_m
+                    or not cov[2, 2] <= self.settings.max_heading_sigma_rad ** 2):
                 self.readings_too_uncertain += int(use.sum())
                 use[:] = False
             else:

@@ -2,7 +2,7 @@
 r_min / r_max / none, robots up to 1e6 m out, covariances from 0 to 1e6, extreme stamps, 120 deg and
 1e-6 deg beams, 50 m ranges) keep every map, local grid, contribution and dynamic layer finite, for every
 sensor model, fusion mode and the IR path, whatever the batching. Robots jumping 1e5 m between scans
-have their own tests below (two known bugs, strict xfail)."""
+have their own tests below (two bugs this suite found, fixed in the mapper)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,6 @@ from hypothesis import strategies as st
 
 from schemas.presets import p3dx16
 from schemas.wire import MAX_COORD_M, MountPose, Pose2D, RobotConfig, Scan, SensorSpec
-from services.errors import BadRequestError
 from services.mapper.local_grid import LocalGrid
 from services.mapper.service import MapperService, MapperSettings
 from services.mapper.tiles import TileMap
@@ -164,14 +163,10 @@ def stays_finite(map_id: str, data: st.DataObject) -> None:
         service.get_map(m).tiles.digest() for m in service.map_ids()]
 
 
-@pytest.mark.xfail(strict=True, raises=BadRequestError, reason=(
-    "known bug, not fixed here (services/mapper/service.py is outside this change): the mapper skips a "
-    "too-uncertain reading by the robot's x-y ellipse only, so a valid scan with a huge yaw variance (the "
-    "wire allows 1e6 rad^2) spreads the sensors' positions beyond MAX_REACH_CELLS and "
-    "integrate_readings_uncertain raises BadRequestError out of MapperService.apply; the mapper thread "
-    "logs it and loses the rest of that batch (up to batch_max scans, however a replay batches them)"))
+# Found by this suite: the too-uncertain test looked at the x-y ellipse only, so a valid scan with a huge
+# yaw variance made the uncertain wrapper refuse the batch. Now heading uncertainty skips the readings too.
 @pytest.mark.parametrize("model", ["uncertainty", "case4"])
-def test_known_bug_huge_yaw_variance_on_uncertain_maps(model: str) -> None:
+def test_huge_yaw_variance_on_uncertain_maps_skips_the_readings(model: str) -> None:
     config = CONFIGS["halting"][0]
     scan = Scan(robot_id=config.robot_id, epoch=1, seq=0, stamp_ns=0, odom=Pose2D(x_m=0.0, y_m=0.0, yaw_rad=0.0),
                 ranges_m=[None] * 15 + [0.15], pose_covariance=[0.0] * 8 + [1e6])
@@ -188,13 +183,10 @@ def _jump(config: RobotConfig, covs: tuple[list[float] | None, list[float] | Non
             for seq, (x, cov) in enumerate(zip((0.0, 1e5), covs, strict=True))]
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "known bug, not fixed here (services/mapper/map_state.py is outside this change): evidence held under "
-    "an uncertain anchor (10.4 'hold') is fused later as one dense box with the next certain scan's "
-    "footprint, so a robot that relocalises 1e5 m away makes fuse_box allocate the bounding box "
-    "(2e6 x 2e6 int64 cells: MemoryError; a jump of a few hundred metres: gigabytes)"))
+# Found by this suite: held evidence was fused as one dense box with the next certain scan's footprint,
+# so a robot relocalising far away allocated the bounding box of both. Held boxes now stay apart.
 @pytest.mark.parametrize("batches", [1, 2])
-def test_known_bug_held_evidence_fused_across_a_jump(batches: int) -> None:
+def test_held_evidence_is_fused_in_bounded_boxes_across_a_jump(batches: int) -> None:
     obs = _jump(CONFIGS["halting"][0], ([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0.1], [0.0] * 9))
     service = MapperService(MapperSettings())
     for part in (obs,) if batches == 1 else ([o] for o in obs):
