@@ -232,7 +232,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     bar = Progress("journal replay (entries)")
 
     def progress(done: int, total: int) -> None:
-        bar.update(done, total)
+        if total:
+            bar.update(done, total)
 
     server.start_services(progress)
     if bar.done:
