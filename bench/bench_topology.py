@@ -114,8 +114,11 @@ def children_by_role(pid: int) -> dict[str, int]:
     return out
 
 
+HEADERS: dict[str, str] = {}
+
+
 def get_json(url: str) -> dict[str, object]:
-    with urllib.request.urlopen(url, timeout=10) as resp:
+    with urllib.request.urlopen(urllib.request.Request(url, headers=HEADERS), timeout=10) as resp:
         return dict(json.loads(resp.read()))
 
 
@@ -198,6 +201,8 @@ def main() -> None:
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert topo.stdout is not None
         for line in topo.stdout:
+            if "admin API key (shown once): " in line:
+                HEADERS["Authorization"] = "Bearer " + line.rsplit(": ", 1)[1].strip()
             if "sonarmap topology: ready" in line:
                 break
         threading.Thread(target=lambda: [None for _ in topo.stdout or []], daemon=True).start()
