@@ -70,13 +70,12 @@ class RemoteBackend:
 
     def list_maps(self) -> list[MapSummary]:
         best: dict[str, MapSummary] = {}
-        for _, ok, err in get_all(self._session, self._keys.map_query("*", "summary"), timeout_s=self._timeout):
+        for _, ok, _ in get_all(self._session, self._keys.map_query("*", "summary"), timeout_s=self._timeout):
             if ok is None:
                 continue
             summary = MapSummary.model_validate(unframe(ok)[0])
             if summary.map_id not in best or summary.version > best[summary.map_id].version:
                 best[summary.map_id] = summary
-            del err
         return [best[m] for m in sorted(best)]
 
     def map_summary(self, map_id: str) -> MapSummary:

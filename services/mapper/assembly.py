@@ -3,8 +3,8 @@
 - R1, additive evidence: the global map's cells are the (weighted) sum of the increments of every
   robot's local grids, stored unclamped; the clamp to +-L_MAX applies only when a map is read.
 - 10.4, the anchor's uncertainty: an increment is fused unblurred at the anchor only while the
-  effective pose spread sigma_eff = sqrt(sigma_t^2 + rho^2 sigma_theta^2) at the farthest changed
-  cell is under half a cell. Otherwise the ``hold`` policy keeps it in the local grid until a later
+  effective pose spread sigma_eff = sqrt(sigma_t^2 + rho^2 sigma_theta^2) at the local window's
+  half-width is under half a cell. Otherwise the ``hold`` policy keeps it in the local grid until a later
   anchor is certain enough (a robot whose localiser reports a tighter covariance); ``insert`` fuses it
   anyway (counted). Maps with the uncertainty-aware sensor model (Min et al. 1997) already spread each
   reading over the robot's pose error, so their local evidence carries no residual anchor error.
@@ -45,14 +45,6 @@ def sigma_eff_m(cov: np.ndarray, rho_m: float) -> float:
     a, b, c = float(cov[0, 0]), float(cov[1, 1]), float(cov[0, 1])
     sxy = 0.5 * (a + b) + math.hypot(0.5 * (a - b), c)  # larger eigenvalue of the 2x2 block
     return math.sqrt(max(sxy, 0.0) + rho_m * rho_m * max(float(cov[2, 2]), 0.0))
-
-
-def farthest_m(box: Box, pose: np.ndarray, res_m: float) -> float:
-    """Distance from the anchor to the farthest corner of a cell box."""
-    ix0, iy0, ix1, iy1 = box
-    dx = max(abs(ix0 * res_m - pose[0]), abs((ix1 + 1) * res_m - pose[0]))
-    dy = max(abs(iy0 * res_m - pose[1]), abs((iy1 + 1) * res_m - pose[1]))
-    return math.hypot(dx, dy)
 
 
 def reduce_cells(fine: np.ndarray, k: int) -> np.ndarray:

@@ -16,39 +16,6 @@ _kernel = njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_kernel
-def _take_increment(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.ndarray, dst_lut: np.ndarray,
-                    tx0: int, ty0: int, tc: int, ix0: int, iy0: int, out: np.ndarray) -> int:
-    """out = src - dst over the box, then dst = src there (both maps share tile size and window).
-
-    A missing src tile reads as 0; dst must hold every tile where src does. Tile by tile, so the inner
-    loops run over contiguous rows. Returns the non-zeros of out.
-    """
-    h, w = out.shape
-    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
-    nnz = 0
-    for ty in range(iy0 // tc, iy1 // tc + 1):
-        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
-        for tx in range(ix0 // tc, ix1 // tc + 1):
-            s = src_lut[ty - ty0, tx - tx0]
-            if s < 0:
-                continue  # out stays 0: no evidence there (dst has no tile either)
-            d = dst_lut[ty - ty0, tx - tx0]
-            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
-            for iy in range(cy0, cy1 + 1):
-                ry = iy - ty * tc
-                oj = iy - iy0
-                for ix in range(cx0, cx1 + 1):
-                    rx = ix - tx * tc
-                    v = src_pool[s, ry, rx]
-                    inc = v - dst_pool[d, ry, rx]
-                    if inc != 0.0:
-                        out[oj, ix - ix0] = inc
-                        dst_pool[d, ry, rx] = v
-                        nnz += 1
-    return nnz
-
-
-@_kernel
 def _nonzero_tiles(block: np.ndarray, ix0: int, iy0: int, tc: int, tx0: int, ty0: int, flags: np.ndarray) -> None:
     """flags[ty - ty0, tx - tx0] = 1 for every tile of tile size tc holding a non-zero of block."""
     h, w = block.shape
@@ -70,31 +37,11 @@ def _nonzero_tiles(block: np.ndarray, ix0: int, iy0: int, tc: int, tx0: int, ty0
 
 
 @_kernel
-def _add_block(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tc: int, ix0: int, iy0: int,
-               block: np.ndarray, weight: float) -> None:
-    """cells += weight * block wherever the block is non-zero (their tiles exist in lut)."""
-    h, w = block.shape
-    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
-    wt = np.float32(weight)
-    for ty in range(iy0 // tc, iy1 // tc + 1):
-        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
-        for tx in range(ix0 // tc, ix1 // tc + 1):
-            s = lut[ty - ty0, tx - tx0]
-            if s < 0:
-                continue
-            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
-            for iy in range(cy0, cy1 + 1):
-                ry = iy - ty * tc
-                for ix in range(cx0, cx1 + 1):
-                    v = block[iy - iy0, ix - ix0]
-                    if v != 0.0:
-                        pool[s, ry, ix - tx * tc] += v if weight == 1.0 else wt * v
-
-
-@_kernel
 def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.ndarray, dst_lut: np.ndarray,
                       tx0: int, ty0: int, tc: int, ix0: int, iy0: int, scale: float, out: np.ndarray) -> int:
-    """As _take_increment, in fixed point: out = q(src) - q(dst), q(x) = rint(x * scale) (int64).
+    """out = q(src) - q(dst) over the box, q(x) = rint(x * scale) (int64), then dst = src there (both maps
+    share tile size and window; a missing src tile reads as 0, dst holds every tile src does). Tile by
+    tile, so the inner loops run over contiguous rows. Returns the non-zeros of out.
 
     Quantising the cumulative values, not the differences, makes the increments telescope: their sum
     over any sequence of fusions is q(now) - q(start) exactly, so the global map does not depend on

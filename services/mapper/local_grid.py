@@ -64,10 +64,6 @@ class LocalGrid:
         self.tiles = TileMap(self.resolution_m, LOCAL_TILE_CELLS)
         self.fused = TileMap(self.resolution_m, LOCAL_TILE_CELLS)
 
-    def cell_box_m(self, x0_m: float, y0_m: float, x1_m: float, y1_m: float) -> Box:
-        res = self.resolution_m
-        return math.floor(x0_m / res), math.floor(y0_m / res), math.floor(x1_m / res), math.floor(y1_m / res)
-
     def note_changed(self, box: Box) -> None:
         self.dirty = union(self.dirty, box)
 

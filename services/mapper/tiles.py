@@ -128,31 +128,23 @@ class TileMap:
             return (cells.astype(np.float64) / FIXED_SCALE).astype(np.float32)
         return cells
 
-    def _blocks(self, ix0: int, iy0: int, width: int, height: int) -> list[tuple[int, int, int, int, int, int]]:
-        """(tx, ty, cx0, cy0, cx1, cy1) of every tile meeting the cell box, with the inclusive overlap."""
-        tc = self._tc
-        ix1, iy1 = ix0 + width - 1, iy0 + height - 1
-        out = []
-        for ty in range(iy0 // tc, iy1 // tc + 1):
-            for tx in range(ix0 // tc, ix1 // tc + 1):
-                out.append((tx, ty, max(ix0, tx * tc), max(iy0, ty * tc),
-                            min(ix1, tx * tc + tc - 1), min(iy1, ty * tc + tc - 1)))
-        return out
-
     def add_cells(
         self, ix0: int, iy0: int, block: np.ndarray, *, weight: float = 1.0,
         changed: list[tuple[int, int]] | None = None,
     ) -> list[tuple[int, int]]:
-        """cells += weight * block (float32, unclamped) over [ix0, ix0 + w) x [iy0, iy0 + h).
+        """cells += weight * block (int64 fixed point, exact) over [ix0, ix0 + w) x [iy0, iy0 + h).
 
         Tiles are allocated only where the block has a non-zero value; returns the keys of the tiles
         that changed (the assembly gives exactly those a new version). ``changed``: those keys, when a
         call on a map of the same tile size already found them.
         """
+        if self._pool.dtype != np.int64:
+            msg = "add_cells sums fixed-point (int64) maps; the kernels write float32 maps"
+            raise BadRequestError(msg)
         height, width = block.shape
         if height == 0 or width == 0:
             return []
-        block = np.ascontiguousarray(block, dtype=self._pool.dtype)
+        block = np.ascontiguousarray(block, dtype=np.int64)
         tc = self._tc
         tx0, ty0 = ix0 // tc, iy0 // tc
         if changed is None:
@@ -164,25 +156,9 @@ class TileMap:
         for key in changed:
             self._allocate(key)
         pool, lut, _, _ = self.window(ix0, iy0, ix0 + width - 1, iy0 + height - 1, allocate=False)
-        if pool.dtype == np.int64:
-            kernels_assembly._add_block_int(pool, lut, tx0, ty0, tc, ix0, iy0, block, float(weight))
-        else:
-            kernels_assembly._add_block(pool, lut, tx0, ty0, tc, ix0, iy0, block, float(weight))
+        kernels_assembly._add_block_int(pool, lut, tx0, ty0, tc, ix0, iy0, block, float(weight))
         self.mark_touched(ix0, iy0, ix0 + width - 1, iy0 + height - 1)
         return sorted(changed)
-
-    def write_cells(self, ix0: int, iy0: int, block: np.ndarray) -> None:
-        """cells = block over the box (allocating tiles only where the block is non-zero or a tile exists)."""
-        height, width = block.shape
-        tc = self._tc
-        for tx, ty, cx0, cy0, cx1, cy1 in self._blocks(ix0, iy0, width, height):
-            sub = block[cy0 - iy0 : cy1 - iy0 + 1, cx0 - ix0 : cx1 - ix0 + 1]
-            slot = self._slots.get((tx, ty))
-            if slot is None:
-                if not sub.any():
-                    continue
-                slot = self._allocate((tx, ty))
-            self._pool[slot, cy0 - ty * tc : cy1 - ty * tc + 1, cx0 - tx * tc : cx1 - tx * tc + 1] = sub
 
     def discard(self, key: tuple[int, int]) -> None:
         """Free a tile (the last slot moves into its place, so the pool stays dense)."""
@@ -195,12 +171,6 @@ class TileMap:
             self._pool[slot] = self._pool[last]
             self._slots[moved] = slot
         self._pool[last] = 0.0
-
-    def clear(self) -> None:
-        self._slots.clear()
-        self._pool[:] = 0.0
-        self._touched = None
-        self._dirty = None
 
     def mark_touched(self, ix0: int, iy0: int, ix1: int, iy1: int) -> None:
         """Grow the touched bounds by an inclusive cell box (the update wrappers call this with the

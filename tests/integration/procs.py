@@ -15,7 +15,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -26,59 +26,67 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-class ServeProcess:
-    """``sonarmap serve`` in a subprocess; ``start`` waits for the API line, ``stop`` sends SIGINT."""
+class _SonarmapProcess:
+    """A ``sonarmap`` command in a subprocess: output collected, ``start`` waits for a ready line,
+    ``stop`` signals it, ``kill`` SIGKILLs it (crash tests), and HTTP helpers with the admin key."""
 
-    def __init__(self, data_dir: Path, zenoh_port: int | None = None, extra: list[str] | None = None) -> None:
-        self.data_dir = data_dir
-        self.zenoh_port = zenoh_port or free_port()
-        self.extra = extra or []
+    name = "sonarmap"
+    stop_signal = signal.SIGTERM
+
+    def __init__(self) -> None:
         self.proc: subprocess.Popen[str] | None = None
-        self.base_url = ""
         self.lines: list[str] = []
-        self.admin_key = read_admin_key(data_dir)
+        self.base_url = ""
+        self.admin_key: str | None = None
+
+    def _argv(self) -> list[str]:
+        raise NotImplementedError
+
+    def _ready(self, line: str) -> bool:
+        """Look at one output line; True once the process is ready."""
+        if "admin API key (shown once): " in line:
+            self.admin_key = line.rsplit(": ", 1)[1].strip()
+            self._got_key(self.admin_key)
+        if "listening on http" in line:
+            self.base_url = line.split("listening on ")[1].split(maxsplit=1)[0]
+            return True
+        return False
+
+    def _got_key(self, key: str) -> None:
+        del key
 
     @property
     def auth(self) -> dict[str, str]:
         """The Authorization header of the admin key (every scope), for raw requests."""
         return {"Authorization": f"Bearer {self.admin_key}"} if self.admin_key else {}
 
-    @property
-    def zenoh_endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.zenoh_port}"
-
-    def start(self, timeout_s: float = 180.0) -> ServeProcess:
-        cmd = [sys.executable, "-m", "services.cli", "serve", "--http-port", "0", "--zenoh-listen",
-               self.zenoh_endpoint, "--data-dir", str(self.data_dir), "--status-every", "2", *self.extra]
+    def start(self, timeout_s: float = 180.0) -> Self:
+        cmd = [sys.executable, "-m", "services.cli", *self._argv()]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        found = threading.Event()
+        ready = threading.Event()
 
         def reader() -> None:
             assert self.proc is not None and self.proc.stdout is not None
             for line in self.proc.stdout:
                 self.lines.append(line.rstrip())
-                if "admin API key (shown once): " in line:
-                    self.admin_key = line.rsplit(": ", 1)[1].strip()
-                    remember_admin_key(self.data_dir, self.admin_key)
-                if "API listening on" in line:
-                    self.base_url = line.split("API listening on ")[1].split()[0]
-                    found.set()
+                if self._ready(line):
+                    ready.set()
 
         self._reader = threading.Thread(target=reader, daemon=True)
         self._reader.start()
         deadline = time.monotonic() + timeout_s
-        while not found.wait(0.2):
+        while not ready.wait(0.2):
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 self.kill()
-                raise RuntimeError("sonarmap serve did not start:\n" + "\n".join(self.lines[-40:]))
+                raise RuntimeError(f"{self.name} did not start:\n" + "\n".join(self.lines[-40:]))
         return self
 
     def stop(self, timeout_s: float = 30.0) -> int:
         if self.proc is None:
             return 0
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            self.proc.send_signal(self.stop_signal)
             try:
                 self.proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
@@ -103,7 +111,7 @@ class ServeProcess:
 
     def get_json(self, path: str) -> Any:
         req = urllib.request.Request(self.base_url + path, headers=self.auth)
-        with urllib.request.urlopen(req, timeout=10) as resp:
+        with urllib.request.urlopen(req, timeout=30) as resp:
             return json.loads(resp.read())
 
     def get_bytes(self, path: str, headers: dict[str, str] | None = None) -> tuple[int, dict[str, str], bytes]:
@@ -113,6 +121,31 @@ class ServeProcess:
                 return resp.status, {k.lower(): v for k, v in resp.headers.items()}, resp.read()
         except urllib.error.HTTPError as err:
             return err.code, {k.lower(): v for k, v in err.headers.items()}, err.read()
+
+
+class ServeProcess(_SonarmapProcess):
+    """``sonarmap serve`` on free loopback ports; ``stop`` sends SIGINT."""
+
+    name = "sonarmap serve"
+    stop_signal = signal.SIGINT
+
+    def __init__(self, data_dir: Path, zenoh_port: int | None = None, extra: list[str] | None = None) -> None:
+        super().__init__()
+        self.data_dir = data_dir
+        self.zenoh_port = zenoh_port or free_port()
+        self.extra = extra or []
+        self.admin_key = read_admin_key(data_dir)
+
+    @property
+    def zenoh_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def _argv(self) -> list[str]:
+        return ["serve", "--http-port", "0", "--zenoh-listen", self.zenoh_endpoint, "--data-dir", str(self.data_dir),
+                "--status-every", "2", *self.extra]
+
+    def _got_key(self, key: str) -> None:
+        remember_admin_key(self.data_dir, key)
 
 
 def remember_admin_key(data_dir: Path, key: str) -> None:
@@ -149,85 +182,20 @@ def run_sim(endpoint: str, *args: str, timeout_s: float = 300.0) -> subprocess.C
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False)
 
 
-class RoleProcess:
+class RoleProcess(_SonarmapProcess):
     """``sonarmap ingest|mapper|api|router`` in a subprocess; ``start`` waits for its ready line."""
 
     def __init__(self, role: str, args: list[str]) -> None:
+        super().__init__()
         self.role = role
         self.args = args
-        self.proc: subprocess.Popen[str] | None = None
-        self.lines: list[str] = []
-        self.base_url = ""
-        self.admin_key: str | None = None
+        self.name = f"sonarmap {role}"
 
-    def start(self, timeout_s: float = 180.0) -> RoleProcess:
-        cmd = [sys.executable, "-m", "services.cli", self.role, *self.args]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        ready = threading.Event()
+    def _argv(self) -> list[str]:
+        return [self.role, *self.args]
 
-        def reader() -> None:
-            assert self.proc is not None and self.proc.stdout is not None
-            for line in self.proc.stdout:
-                self.lines.append(line.rstrip())
-                if "admin API key (shown once): " in line:
-                    self.admin_key = line.rsplit(": ", 1)[1].strip()
-                if "listening on http" in line:
-                    self.base_url = line.split("listening on ")[1].split()[0]
-                    ready.set()
-                elif f"sonarmap {self.role}: ready" in line:
-                    ready.set()
-
-        self._reader = threading.Thread(target=reader, daemon=True)
-        self._reader.start()
-        deadline = time.monotonic() + timeout_s
-        while not ready.wait(0.2):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.kill()
-                raise RuntimeError(f"sonarmap {self.role} did not start:\n" + "\n".join(self.lines[-40:]))
-        return self
-
-    def stop(self, timeout_s: float = 30.0) -> int:
-        if self.proc is None:
-            return 0
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        self._close()
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc is not None:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait(10)
-            self._close()
-
-    def _close(self) -> None:
-        assert self.proc is not None
-        self._reader.join(timeout=5)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-
-    def _auth(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self.admin_key}"} if self.admin_key else {}
-
-    def get_json(self, path: str) -> Any:
-        with urllib.request.urlopen(urllib.request.Request(self.base_url + path, headers=self._auth()),
-                                    timeout=30) as resp:
-            return json.loads(resp.read())
-
-    def get_bytes(self, path: str) -> tuple[int, dict[str, str], bytes]:
-        try:
-            with urllib.request.urlopen(urllib.request.Request(self.base_url + path, headers=self._auth()),
-                                        timeout=30) as resp:
-                return resp.status, {k.lower(): v for k, v in resp.headers.items()}, resp.read()
-        except urllib.error.HTTPError as err:
-            return err.code, {k.lower(): v for k, v in err.headers.items()}, err.read()
+    def _ready(self, line: str) -> bool:
+        return super()._ready(line) or f"sonarmap {self.role}: ready" in line
 
 
 class Topology:
