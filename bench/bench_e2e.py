@@ -17,7 +17,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -166,7 +165,6 @@ def main() -> None:
     from services.mapper.sensor_model import SonarModelParams
     from services.mapper.tiles import TileMap
     from services.mapper.update import integrate_readings
-
     from services.mapper.update_uncertain import integrate_readings_uncertain
 
     if args.model in ("uncertainty", "case4"):

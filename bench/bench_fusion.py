@@ -7,7 +7,10 @@ typical ranges (0.5-4 m) and at IR ranges (0.15-0.8 m); the IR ray model at 0.1-
 fused and cleared-axis kernels at 0.15-0.8 m with the sigma of inverse-variance fusion. Each kernel is run
 as one call for the whole batch and in calls of 8 readings (one scan's IR pairs).
 
-Quality, sonar only vs fused from the same scans, 5 and 10 cm cells, per seed and the median over seeds:
+Quality, sonar only vs fused from the same scans, 5 and 10 cm cells, per seed and the median over seeds;
+every fusion on the halting model, and sonar only, independent and gated on the conventional cone model
+(ALGORITHMS.md 2.5) for comparison; the broken fusions last. The simulated sonar hears corners and edges
+(clients/sim/sonar.py), which is how the wide beam narrows doorways:
 
 - the corridor patrol (clients/sim/fusion_corridor.py: doorways passed, never entered; people stepping out
   of the offices), every sensor at every scan (10 Hz, as the test), every reading integrated;

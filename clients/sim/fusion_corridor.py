@@ -22,9 +22,13 @@ People (``corridor_crowd``): four, each stepping out of an office through its do
 and back (standing a few seconds at each end, 1.2 m inside the office or in the corridor) while the first
 lap passes that door; all gone by about 88 s, before the second lap (from about 82 s) passes their doors.
 
-Measured (tests/integration/test_fusion_quality.py, bench/bench_fusion.py): the sonar alone keeps about
-95% (5 cm) and 88% (10 cm) of the doorway cells free here, and fusion adds little to that; it does improve
-the walls.
+The robot's sonar hears the walls' corners and, within 2 m, the jambs', casings' and leaves' edges
+(clients/sim/fusion_world.FUSION_SONAR).
+
+Measured (tests/integration/test_fusion_quality.py, bench/bench_fusion.py; seeds 0-4, 5 cm): the sonar
+alone keeps 0.67-0.68 of the doorway cells free with the conventional cone model and 0.93-0.94 with the
+halting model (a cell lost beside each jamb); IR fused into the halting model opens 6-10 of those 378
+cells more and improves the walls.
 """
 
 from __future__ import annotations

@@ -52,6 +52,10 @@ SOUTH_DOORS: tuple[tuple[float, float], ...] = ((2.0, 0.9), (6.2, 0.8), (10.3, 1
 NORTH_DOORS: tuple[tuple[float, float], ...] = ((2.4, 0.85), (6.0, 0.95), (9.8, 0.8))
 IR_ON_SONARS: tuple[int, ...] = (0, 1, 6, 7, 8, 9, 14, 15)
 IR_BEAM_DEG = 4.0
+# The fusion scenarios' sonar hears the walls' concave corners and, within 2 m, their convex edges (door
+# jambs, casings, leaves): the targets that narrow doorways in real sonar maps (clients/sim/sonar.py).
+# 2 m is an engineering choice: edges are the weakest of the three targets (Leonard & Durrant-Whyte 1992).
+FUSION_SONAR = SonarModel(corner_echo=True, edge_range_m=2.0)
 IR_RANGE_M = (0.10, 0.80)
 
 
@@ -201,7 +205,8 @@ class FusionRobot(SimRobot):
             msg = f"sonar_cycle must be >= 1, got {sonar_cycle}"
             raise ValueError(msg)
         specs = p3dx16_ir8() if sensors is None else sensors
-        super().__init__(robot_id, world.world, route, specs, sonar_model=sonar_model, **kw)
+        model = FUSION_SONAR if sonar_model is None else sonar_model
+        super().__init__(robot_id, world.world, route, specs, sonar_model=model, **kw)
         self.fusion_world = world
         self.crowd = crowd or Crowd()
         kinds = np.array([s.kind for s in self.sensors])
@@ -234,7 +239,7 @@ class FusionRobot(SimRobot):
             poses = sensor_world_poses(true, self._sonar_mounts)
             ranges[self.sonar_idx] = simulate_ranges(
                 poses, seg, self._sonar_width, self._sonar_rmin, self._sonar_rmax,
-                model=self.ring.model, rng=self._sonar_rng,
+                model=self.ring.model, rng=self._sonar_rng, vertices=self.world.vertices,
             )  # fmt: skip
             if self.sonar_cycle is not None:
                 idle = np.arange(len(self.sonar_idx)) % self.sonar_cycle != self._seq % self.sonar_cycle
@@ -265,12 +270,13 @@ def simulate_run(seed: int = 0, laps: float = 2.0, rate_hz: float = 10.0, crowd:
 
 def simulate(
     fw: FusionWorld, crowd: Crowd, seed: int, *, laps: float, rate_hz: float = 10.0, route: int = 0,
-    sonar_cycle: int | None = None,
+    sonar_cycle: int | None = None, sonar_model: SonarModel | None = None,
 ) -> FusionRun:  # fmt: skip
     """Route ``route`` of ``fw`` for ``laps`` laps with perfect motion and ``crowd`` walking: every firing
-    of a FusionRobot (``sonar_cycle`` as there) until the robot stops."""
+    of a FusionRobot (``sonar_cycle``, ``sonar_model`` as there) until the robot stops."""
     robot = FusionRobot("fusion-00", fw, route, crowd=crowd, seed=seed, rate_hz=rate_hz, laps=laps,
-                        motion_error=MotionError.none(), error_on="odom", sonar_cycle=sonar_cycle)  # fmt: skip
+                        motion_error=MotionError.none(), error_on="odom", sonar_cycle=sonar_cycle,
+                        sonar_model=sonar_model)  # fmt: skip
     stamps, odom, true, ranges = [], [], [], []
     while not robot.stopped:
         robot._to_next_firing()

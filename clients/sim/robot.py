@@ -133,7 +133,7 @@ class SimRobot:
             laps=laps,
             error_on=error_on,
         )
-        self.ring = SonarRing(self.world.segments, self.sensors, sonar_model)
+        self.ring = SonarRing(self.world.segments, self.sensors, sonar_model, self.world.vertices)
         self._seq = 0
         self._t_ns = 0  # simulated time since the start
         self.last_scan_true_pose: np.ndarray | None = None

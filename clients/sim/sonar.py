@@ -9,7 +9,20 @@ exact distance to the first surface it meets, or nothing when:
   ``max_incidence_deg``. The sound is reflected away, so that ray hears no echo at all; it does not
   see through to a surface behind.
 
-The beam's range is the minimum over its rays. Then:
+Corners and edges (Kuc & Siegel 1987; Leonard & Durrant-Whyte 1992, "Directed sonar sensing": planes,
+corners and edges are the three kinds of sonar target). Off by default; ``SonarModel.corner_echo`` and
+``edge_range_m`` turn them on:
+
+- a concave corner of the walls (``World.vertices`` kind CORNER) is a retro-reflector: it echoes
+  straight back from any direction inside the beam, up to the sensor's range;
+- a convex edge (kind EDGE: a door jamb, a leaf's free end) diffracts a weak echo back from any
+  direction, heard only up to ``edge_range_m``.
+
+A vertex counts if it lies inside the beam's aperture and in line of sight (no surface nearer along the
+line to it). So a beam wider than a doorway hears the nearer jamb rather than the room beyond, which is
+why sonar maps narrow doorways.
+
+The beam's range is the minimum over its rays and its audible vertices. Then:
 
 - no echo (NaN) if no ray returned;
 - range noise ``N(0, (0.01 r + 0.005)^2)`` is added (one draw per sensor per firing, drawn for every
@@ -68,6 +81,54 @@ def _ray_hit(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray, cos_mi
 
 
 @numba.njit(cache=True, nogil=True)
+def _first_hit(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray) -> float:
+    """Distance along the unit ray to the first surface at any incidence, inf if none."""
+    best = np.inf
+    for k in range(seg.shape[0]):
+        ax = seg[k, 0]
+        ay = seg[k, 1]
+        ex = seg[k, 2] - ax
+        ey = seg[k, 3] - ay
+        denom = dx * ey - dy * ex
+        if denom == 0.0:
+            continue
+        wx = ax - ox
+        wy = ay - oy
+        t = (wx * ey - wy * ex) / denom
+        if t <= _T_MIN or t >= best:
+            continue
+        s = (wx * dy - wy * dx) / denom
+        if 0.0 <= s <= 1.0:
+            best = t
+    return best
+
+
+@numba.njit(cache=True, nogil=True)
+def _vertex_echo(  # noqa: PLR0917
+    ox: float, oy: float, axis: float, half_width: float, verts: np.ndarray, seg: np.ndarray,
+    edge_range: float, corner_range: float,
+) -> float:  # fmt: skip
+    """Distance to the nearest audible vertex (module docstring) of a beam at (ox, oy) along ``axis``."""
+    best = np.inf
+    for k in range(verts.shape[0]):
+        limit = edge_range if verts[k, 2] == 1.0 else corner_range
+        vx = verts[k, 0] - ox
+        vy = verts[k, 1] - oy
+        d = math.sqrt(vx * vx + vy * vy)
+        if d > limit or d >= best or d <= _T_MIN:
+            continue
+        off = math.atan2(vy, vx) - axis
+        off = abs(math.atan2(math.sin(off), math.cos(off)))
+        if off > half_width:
+            continue
+        # In line of sight: nothing before the vertex itself (its own surfaces meet the line at d).
+        if _first_hit(ox, oy, vx / d, vy / d, seg) < d * (1.0 - 1e-7) - 1e-9:
+            continue
+        best = d
+    return best
+
+
+@numba.njit(cache=True, nogil=True)
 def _cast_rays(origins: np.ndarray, angles: np.ndarray, seg: np.ndarray, cos_min: float) -> np.ndarray:
     """``(n, 2)`` origins and ``(n,)`` angles against ``(m, 4)`` segments: ``(n,)`` distances, inf = none."""
     n = angles.shape[0]
@@ -80,10 +141,13 @@ def _cast_rays(origins: np.ndarray, angles: np.ndarray, seg: np.ndarray, cos_min
 
 
 @numba.njit(cache=True, nogil=True)
-def _beam_ranges(
-    poses: np.ndarray, half_width: np.ndarray, n_rays: np.ndarray, seg: np.ndarray, cos_min: float
-) -> np.ndarray:
-    """Minimum ray distance per beam: ``(n, 3)`` sensor poses, ``(n,)`` half widths and ray counts."""
+def _beam_ranges(  # noqa: PLR0917
+    poses: np.ndarray, half_width: np.ndarray, n_rays: np.ndarray, seg: np.ndarray, cos_min: float,
+    verts: np.ndarray, edge_range: float, corner_range: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """Minimum ray distance per beam: ``(n, 3)`` sensor poses, ``(n,)`` half widths and ray counts; with
+    the audible vertices of ``verts`` ``(k, 3)`` (edges to ``edge_range``, corners to ``corner_range[i]``,
+    0 rows or negative ranges for none)."""
     n = poses.shape[0]
     out = np.empty(n, dtype=np.float64)
     for i in range(n):
@@ -94,6 +158,9 @@ def _beam_ranges(
             a = poses[i, 2] + off
             r = _ray_hit(poses[i, 0], poses[i, 1], math.cos(a), math.sin(a), seg, cos_min)
             best = min(best, r)
+        if verts.shape[0] > 0:
+            best = min(best, _vertex_echo(poses[i, 0], poses[i, 1], poses[i, 2], half_width[i], verts, seg,
+                                          edge_range, corner_range[i]))  # fmt: skip
         out[i] = best
     return out
 
@@ -141,6 +208,14 @@ class SonarModel:
     noise_frac: float = 0.01
     noise_floor_m: float = 0.005
     below_min: Literal["clamp", "none"] = "clamp"
+    # Point targets (module docstring): concave corners echo to the sensor's range, convex edges to
+    # edge_range_m. Off by default; the fusion scenarios turn them on (clients/sim/fusion_world.py).
+    corner_echo: bool = False
+    edge_range_m: float | None = None
+
+    @property
+    def hears_vertices(self) -> bool:
+        return self.corner_echo or self.edge_range_m is not None
 
     def n_rays(self, beam_width_deg: float) -> int:
         return max(1, round(beam_width_deg / self.ray_spacing_deg) + 1)
@@ -155,11 +230,14 @@ def simulate_ranges(
     *,
     model: SonarModel | None = None,
     rng: np.random.Generator | None = None,
+    vertices: np.ndarray | None = None,
 ) -> np.ndarray:
     """Ranges of ``n`` sonars at world poses ``(n, 3)`` [x, y, yaw]: ``(n,) float64``, NaN = no echo.
 
     ``beam_width_rad``, ``min_range_m``, ``max_range_m`` broadcast to ``(n,)``. Noise is drawn from
-    ``rng`` if ``model.noise`` and an ``rng`` is given, else the ranges are exact.
+    ``rng`` if ``model.noise`` and an ``rng`` is given, else the ranges are exact. ``vertices``
+    (``World.vertices``) are heard as the model says; without them, or with the model's point targets
+    off, only the surfaces.
     """
     m = model or SonarModel()
     poses = np.ascontiguousarray(sensor_poses, dtype=np.float64).reshape(-1, 3)
@@ -169,8 +247,25 @@ def simulate_ranges(
     r_max = np.broadcast_to(np.asarray(max_range_m, dtype=np.float64), (n,))
     n_rays = np.array([m.n_rays(math.degrees(w)) for w in width], dtype=np.int64)
     half = np.ascontiguousarray(0.5 * width)
-    r = _beam_ranges(poses, half, n_rays, _as_segments(segments), _cos_min(m.max_incidence_deg))
+    verts, edge, corner = _point_targets(m, vertices, r_max)
+    r = _beam_ranges(poses, half, n_rays, _as_segments(segments), _cos_min(m.max_incidence_deg), verts, edge, corner)
     return finish_ranges(r, r_min, r_max, m, rng)
+
+
+_NO_VERTICES = np.empty((0, 3), dtype=np.float64)
+
+
+def _point_targets(
+    model: SonarModel, vertices: np.ndarray | None, r_max: np.ndarray
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """The kernel's vertex arguments: vertices ``(k, 3)``, edge range, per-beam corner ranges."""
+    if vertices is None or not model.hears_vertices:
+        return _NO_VERTICES, -1.0, np.full(len(r_max), -1.0)
+    v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+    edge = -1.0 if model.edge_range_m is None else float(model.edge_range_m)
+    # A corner heard just past max_range is cut off by finish_ranges' noisy-range test anyway.
+    corner = np.ascontiguousarray(r_max * 1.1 if model.corner_echo else np.full(len(r_max), -1.0))
+    return v, edge, corner
 
 
 def finish_ranges(
@@ -210,7 +305,10 @@ def sensor_world_poses(robot_pose: np.ndarray, mounts: np.ndarray) -> np.ndarray
 class SonarRing:
     """The sensors of one robot against one world's surfaces; ``ranges(pose, rng)`` per firing."""
 
-    def __init__(self, segments: np.ndarray, sensors: Sequence[SensorSpec], model: SonarModel | None = None):
+    def __init__(
+        self, segments: np.ndarray, sensors: Sequence[SensorSpec], model: SonarModel | None = None,
+        vertices: np.ndarray | None = None,
+    ):  # fmt: skip
         if not sensors:
             msg = "a sonar ring needs at least one sensor"
             raise ValueError(msg)
@@ -223,6 +321,7 @@ class SonarRing:
         self.min_range_m = np.array([s.min_range_m for s in sensors], dtype=np.float64)
         self.max_range_m = np.array([s.max_range_m for s in sensors], dtype=np.float64)
         self._cos_min = _cos_min(self.model.max_incidence_deg)
+        self._verts, self._edge_range, self._corner_range = _point_targets(self.model, vertices, self.max_range_m)
 
     @property
     def rays_per_firing(self) -> int:
@@ -231,5 +330,6 @@ class SonarRing:
     def ranges(self, robot_pose: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """``(n,) float64`` ranges for a robot at ``robot_pose`` (x, y, yaw); NaN = no echo."""
         poses = sensor_world_poses(robot_pose, self.mounts)
-        r = _beam_ranges(poses, self._half, self._n_rays, self.segments, self._cos_min)
+        r = _beam_ranges(poses, self._half, self._n_rays, self.segments, self._cos_min, self._verts,
+                         self._edge_range, self._corner_range)  # fmt: skip
         return finish_ranges(r, self.min_range_m, self.max_range_m, self.model, rng)

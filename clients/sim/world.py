@@ -20,6 +20,10 @@ Waypoint = tuple[float, float]
 Route = tuple[Waypoint, ...]
 
 DEFAULT_MATERIAL = "wall"
+# Kinds of the world's vertices (``World.vertices``), the point targets of the sonar simulator.
+EDGE = 1  # convex corner of the solid, jutting into the free space (a door jamb, a leaf's free end)
+CORNER = 2  # concave corner of the solid (where two walls of a room meet)
+_COLLINEAR_SIN = 1e-6
 
 
 class WorldError(ValueError):
@@ -39,6 +43,26 @@ def _polygons(geom: BaseGeometry) -> list[Polygon]:
 def _ring_segments(coords: Any) -> np.ndarray:
     xy = np.asarray(coords, dtype=np.float64)[:, :2]
     return np.hstack([xy[:-1], xy[1:]])
+
+
+def _ring_vertices(coords: Any) -> np.ndarray:
+    """``(k, 3)`` [x, y, kind] of a ring oriented with the free space on its left (shapely.orient
+    sign=1: exterior counter-clockwise, holes clockwise); collinear vertices are left out.
+
+    A left turn there is a convex vertex of the free space, so a concave corner of the solid (CORNER);
+    a right turn is a reflex vertex of the free space: the solid juts out (EDGE).
+    """
+    xy = np.asarray(coords, dtype=np.float64)[:-1, :2]  # the closing point repeats the first
+    if len(xy) < 3:
+        return np.empty((0, 3))
+    e_in = xy - np.roll(xy, 1, axis=0)
+    e_out = np.roll(xy, -1, axis=0) - xy
+    cross = e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0]
+    norm = np.hypot(e_in[:, 0], e_in[:, 1]) * np.hypot(e_out[:, 0], e_out[:, 1])
+    turn = np.divide(cross, norm, out=np.zeros_like(cross), where=norm > 0)
+    keep = np.abs(turn) > _COLLINEAR_SIN
+    kind = np.where(turn > 0, CORNER, EDGE)
+    return np.column_stack([xy[keep], kind[keep].astype(np.float64)])
 
 
 class World:
@@ -78,6 +102,14 @@ class World:
         length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
         self._segments = np.ascontiguousarray(seg[length > 1e-12])
         self._segments.setflags(write=False)
+        verts = [
+            _ring_vertices(ring.coords)
+            for poly in _polygons(self.free_space)
+            for oriented in (shapely.orient_polygons(poly, exterior_cw=False),)
+            for ring in (oriented.exterior, *oriented.interiors)
+        ]
+        self._vertices = np.ascontiguousarray(np.vstack(verts) if verts else np.empty((0, 3)))
+        self._vertices.setflags(write=False)
         self.materials = self._tag_materials(material_regions)
         self.materials.setflags(write=False)  # built-in worlds are shared by get_world
         self.routes: tuple[Route, ...] = tuple(tuple((float(x), float(y)) for x, y in r) for r in routes)
@@ -98,6 +130,12 @@ class World:
     def segments(self) -> np.ndarray:
         """Surfaces as a read-only ``(n, 4) float64`` array ``[x1, y1, x2, y2]``."""
         return self._segments
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """The corners of the surfaces as a read-only ``(k, 3) float64`` array ``[x, y, kind]``, kind
+        EDGE (the solid juts into the free space) or CORNER (concave); collinear joins left out."""
+        return self._vertices
 
     def is_free(self, x: Any, y: Any) -> Any:
         """True where (x, y) lies strictly inside the free space; scalars or arrays (broadcast)."""

@@ -19,10 +19,13 @@ Planner modes (``plan_fusion``), per scan:
      cone"): the IR reading independent, and the sonar's halting update with no occupied weight on the
      cells the IR beam saw clear, up to r_ir - 2.5 sigma_ir (``FusionRules.clear_ir_axis``; off: the sonar
      independent);
-  4. the IR has no echo while the sonar sees a surface inside the IR's range: the IR may have failed on
-     a dark or transparent surface (8.4 a), so its free ray stops short of the sonar's band, at
-     r_s - 2.5 sigma_s - ``no_echo_margin_m`` (``FusionRules.truncate_ir_no_echo``; off: to its r_max);
-     the sonar independent;
+  4. the IR has no echo while the sonar sees a surface inside the IR's range: either the IR failed on a
+     dark or transparent surface on its axis (8.4 a), or the sonar's echo came from off the IR's axis (a
+     door jamb inside the wide cone while the IR looks through the doorway). Unless the map already holds
+     the point at r_s on the IR's axis free (log-odds below ``FusionRules.free_logodds``, read before the
+     scan: then the echo was off-axis), the IR's free ray stops short of the sonar's band, at
+     r_s - 2.5 sigma_s - ``no_echo_margin_m`` (``FusionRules.truncate_ir_no_echo``; off: to its r_max;
+     ``trust_free_map`` off: truncated whatever the map says); the sonar independent;
   5. anything else (the gate fails with the IR nearer, one of them has no echo): both independent (an IR
      no-echo is free space to its r_max at half weight).
 
@@ -240,6 +243,8 @@ class FusionRules:
     clear_ir_axis: bool = True
     truncate_ir_no_echo: bool = True
     no_echo_margin_m: float = 0.05
+    trust_free_map: bool = True
+    free_logodds: float = -0.4
     chi2: float = CHI2_1_99
     ir_sigma_scale: float = 1.0
 
@@ -254,7 +259,8 @@ class FusionPlan:
     """Which readings of a scan take which update (indices into the config's sensors).
 
     ``sonar_idx``, ``ir_idx``: independent readings; ``ir_max_m`` (n,): how far each IR's no-echo ray
-    reaches (its max_range_m unless truncated). Fused pairs: ``pair_sonar``, ``pair_ir`` with ``xhat_m``,
+    reaches (its max_range_m unless truncated); ``ir_band_m`` (n,): for a truncated one the sonar range
+    that truncated it (case 4), NaN otherwise. Fused pairs: ``pair_sonar``, ``pair_ir`` with ``xhat_m``,
     ``sigma_hat_m``. Cleared-axis sonar readings: ``cleared_sonar``, the IR of the pair ``cleared_ir`` and
     how far its beam saw clear, ``clear_m``.
     """
@@ -262,6 +268,7 @@ class FusionPlan:
     sonar_idx: NDArray[np.int64]
     ir_idx: NDArray[np.int64]
     ir_max_m: FloatArray
+    ir_band_m: FloatArray
     pair_sonar: NDArray[np.int64]
     pair_ir: NDArray[np.int64]
     xhat_m: FloatArray
@@ -299,6 +306,7 @@ def plan_fusion(
     r = _ranges(ranges, layout.n)
     use = np.ones(layout.n, dtype=bool)
     ir_max = layout.max_range_m.copy()
+    band = np.full(layout.n, np.nan)
     ps: list[int] = []
     pi: list[int] = []
     xh: list[float] = []
@@ -319,6 +327,7 @@ def plan_fusion(
             if not valid[i]:
                 if ru.truncate_ir_no_echo and r[s] < hi[i]:  # case 4
                     ir_max[i] = r[s] - 2.5 * s_s - ru.no_echo_margin_m
+                    band[i] = r[s]
                     use[i] = ir_max[i] > 0.0
                 continue
             s_i = ru.ir_sigma_scale * float(sigma_ir(r[i]))
@@ -344,6 +353,7 @@ def plan_fusion(
         np.flatnonzero(use & (kinds == "sonar")).astype(np.int64),
         np.flatnonzero(use & (kinds == "ir")).astype(np.int64),
         ir_max,
+        band,
         _ints(ps),
         _ints(pi),
         np.array(xh, dtype=np.float64),
@@ -377,12 +387,22 @@ def integrate_scan(
     """
     sp = sonar_params or SonarModelParams()
     ip = ir_params or IRModelParams()
+    ru = rules or FusionRules()
     r = _ranges(ranges, layout.n)
-    plan = plan_fusion(layout, r, mode, rules)
+    plan = plan_fusion(layout, r, mode, ru)
     poses = sensor_world_poses(robot_pose, layout.mounts)
     bw, rmin, rmax = layout.beam_width_rad, layout.min_range_m, layout.max_range_m
     total = 0
     s, i = plan.sonar_idx, plan.ir_idx
+    ir_max = plan.ir_max_m
+    truncated = np.flatnonzero(np.isfinite(plan.ir_band_m))
+    if ru.trust_free_map and truncated.size:  # case 4: read the map before this scan changes it
+        lv = _logodds_on_axis(tilemap, poses[truncated], plan.ir_band_m[truncated])
+        back = truncated[lv < ru.free_logodds]
+        if back.size:
+            ir_max = ir_max.copy()
+            ir_max[back] = rmax[back]
+            i = np.union1d(i, back)
     if s.size:
         total += integrate_readings(tilemap, sonar_model, poses[s], np.nan_to_num(r[s]), np.isfinite(r[s]),
                                     bw[s], rmin[s], rmax[s], sp)  # fmt: skip
@@ -394,5 +414,20 @@ def integrate_scan(
         total += integrate_fused(tilemap, poses[pi], plan.xhat_m, plan.sigma_hat_m, bw[ps], bw[pi], rmin[ps],
                                  rmax[ps], sp)  # fmt: skip
     if i.size:
-        total += integrate_ir(tilemap, poses[i], np.nan_to_num(r[i]), np.isfinite(r[i]), plan.ir_max_m[i], ip)
+        total += integrate_ir(tilemap, poses[i], np.nan_to_num(r[i]), np.isfinite(r[i]), ir_max[i], ip)
     return total
+
+
+def _logodds_on_axis(tilemap: TileMap, poses: FloatArray, dist_m: FloatArray) -> FloatArray:
+    """Per sensor at ``poses`` (k, 3), the highest log-odds along its axis over [d - res/2, d + res] around
+    ``dist_m`` (k,): a surface at d lies in one of those cells even when d falls in the free cell in front."""
+    res = tilemap.resolution_m
+    out = np.full(len(dist_m), -np.inf)
+    for off in (-0.5 * res, 0.0, 0.5 * res, res):
+        d = dist_m + off
+        x = poses[:, 0] + d * np.cos(poses[:, 2])
+        y = poses[:, 1] + d * np.sin(poses[:, 2])
+        for k in range(len(dist_m)):
+            lv = float(tilemap.read_logodds(math.floor(x[k] / res), math.floor(y[k] / res), 1, 1)[0, 0])
+            out[k] = max(out[k], lv)
+    return out

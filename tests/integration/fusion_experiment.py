@@ -25,7 +25,7 @@ from clients.sim.fusion_world import FusionMasks, FusionRun, FusionScores, score
 from clients.sim.groundtruth import GroundTruth
 from services.mapper.fusion import FusionMode, FusionRules, SensorLayout, integrate_scan
 from services.mapper.tiles import TileMap
-from services.mapper.update import sensor_world_poses
+from services.mapper.update import Model, sensor_world_poses
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,7 @@ class Variant:
     mode: FusionMode | None  # None: sonar only
     rules: FusionRules | None = None
     drop_ir: bool = False
+    sonar_model: Model = "halting"
 
 
 VARIANTS: dict[str, Variant] = {
@@ -41,12 +42,17 @@ VARIANTS: dict[str, Variant] = {
     "gated": Variant("gated"),
     "gated, plain 8.3 rules": Variant("gated", FusionRules(clear_ir_axis=False, truncate_ir_no_echo=False)),
     "ci": Variant("ci"),
+    # The conventional cone model of ALGORITHMS.md 2.5 in place of the halting model, for comparison.
+    "conventional: sonar only": Variant(None, sonar_model="simplified"),
+    "conventional: independent": Variant("independent", sonar_model="simplified"),
+    "conventional: gated": Variant("gated", sonar_model="simplified"),
     # Broken fusions the test's margins must reject.
     "broken: IR ignored": Variant("gated", drop_ir=True),
     "broken: IR variance x100": Variant("gated", FusionRules(ir_sigma_scale=10.0)),
     "broken: gate passes all": Variant("gated", FusionRules(chi2=math.inf)),
 }
 FUSED = ("independent", "gated", "ci")
+CONVENTIONAL = tuple(n for n in VARIANTS if n.startswith("conventional"))
 BROKEN = tuple(n for n in VARIANTS if n.startswith("broken"))
 
 
@@ -86,7 +92,8 @@ def build_static(
             key = idx.tobytes()
             if key not in layouts:
                 layouts[key] = SensorLayout.from_sensors([sensors[i] for i in idx])
-            integrate_scan(tm, layouts[key], a.true_pose[k], a.ranges_m[k, idx], mode, rules=v.rules)
+            integrate_scan(tm, layouts[key], a.true_pose[k], a.ranges_m[k, idx], mode, rules=v.rules,
+                           sonar_model=v.sonar_model)  # fmt: skip
         if on_scan is not None:
             on_scan(k, tm)
     return tm

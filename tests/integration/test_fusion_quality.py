@@ -10,23 +10,26 @@ Two scenarios, perfect motion (the subject is the sensor models):
   step out of the offices through the doorways. Every sensor fires at every scan (10 Hz); 5 and 10 cm.
 
 What holds, and is asserted (``bench/bench_fusion.py --no-kernels`` prints the tables per seed and the
-medians over seeds 0-4):
+medians over seeds; the figures below are seeds 0-4 of this test's 2.25-lap corridor run). The simulated
+sonar hears the walls' corners and, within 2 m, their edges (door jambs, casings, leaf ends), as real sonar
+does (clients/sim/sonar.py):
 
-- Fused maps (independent, gated, ci) have better walls than sonar only by margins that a fusion which
-  ignores the IR, trusts an IR variance 100x too large, or gates nothing fails; the last two make the walls
-  worse than sonar alone (wall precision, corridor medians: sonar 0.875 / 0.780 at 5 / 10 cm, gated
-  0.908 / 0.803, IR variance x100 0.835 / 0.744, gate passing all 0.848 / 0.776).
-- Doorways: sonar alone keeps most doorway cells free. In the corridor it narrows each doorway by about
-  one cell beside a jamb: recall 0.947 at 5 cm, 0.878 at 10 cm (medians). Fusion keeps doorways at least
-  as free and adds little: gated +0.011 / +0.000, independent +0.019 / +0.011. Why: the IR sees through a
-  doorway only from within about 0.65 m of the wall (0.8 m range, 0.15 m wall); from there the 30 deg
-  cone fits through a 0.8 m gap for half a metre of travel, and the halting model's empty region clears
-  the gap; the cells the sonar loses sit beside the jambs, where a co-located sonar echo makes the gated
-  planner truncate the IR's no-echo ray (case 4, the dark-wall rule). So issue 7's "the wide beam closes
-  doorways, IR fused opens them" is not shown by this simulation, and the test does not claim it. (With
-  the P3-DX's own timing, sonars in turn and the IR every 40 ms, fusion gains +0.03 / +0.09 on doorways,
-  but +0.03 / +0.01 once the rate limit of ALGORITHMS.md 2.6 drops the repeated IR readings: the gain was
-  the same cells counted again.)
+- The wide beam narrows doorways. With the conventional cone model (ALGORITHMS.md 2.5), the sonar alone
+  keeps only 0.67-0.68 of the corridor's doorway cells free at 5 cm (0.30-0.32 occupied): every echo off
+  a jamb paints the arc across the gap. The halting model (the default) narrows them by about a cell
+  beside each jamb: 0.931-0.937 free.
+- With IR fused on the halting model, the doorways come out freer: at 5 cm independent +9 to +10 doorway
+  cells of 378 (0.958-0.963 free), gated and ci +6 to +9 (0.950-0.960), and the walls better (precision
+  +0.033 to +0.057). Each broken fusion fails: one that ignores the IR gains nothing; an IR variance 100x
+  too large or a gate that passes everything gains 0 to 5 doorway cells and makes the walls worse than
+  sonar alone (-0.024 to -0.051). At 10 cm (90 doorway cells) the doorway gains are 0 to 3 cells, below
+  what the test can tell apart; the walls still separate fused from broken.
+- On the conventional model the IR gives back little (+1 to +3 cells at 5 cm): summed in log-odds, one IR
+  ray across a cell does not outweigh the many arcs painted over it, whereas the halting update assigns an
+  arc's occupancy by the map's current odds, so the IR's free cells pass it on to the jamb.
+- The office (driving through every doorway, dark and glass walls): fused walls beat sonar only by a margin
+  the broken fusions fail; the gated planner keeps dark and glass walls, which the independent sum erodes
+  with IR no-echo rays through them.
 - People leave no trace in the static map once gone (no cell they crossed ends occupied; in the corridor
   and doorways every such cell ends as in the same run without people), and appear in the dynamic layer
   while present, fading after.
@@ -64,11 +67,13 @@ SEED = 0
 LAPS = 2.0
 CORRIDOR_LAPS = 2.25  # about 185 s: the last person leaves by about 85 s, and fades for 3 T_d = 90 s
 # Fused walls beat sonar only by at least this much (seed 0). Over seeds 0-4 the fused maps' margins are
-# corridor +0.020 to +0.053 at 5 cm and +0.020 to +0.038 at 10 cm (office, seed 0: +0.07 to +0.09); the
-# broken fusions' are +0.000 (IR ignored), -0.028 to -0.053 (IR variance x100, gate passing all, 5 cm) and
-# -0.041 to +0.004 (10 cm).
+# corridor +0.032 to +0.057 at 5 cm and +0.048 to +0.097 at 10 cm (office, seed 0: +0.07 to +0.09); the
+# broken fusions' are +0.000 (IR ignored) and -0.051 to -0.000 (IR variance x100, gate passing all).
 OFFICE_WALL_MARGIN = 0.03
-CORRIDOR_WALL_MARGIN = 0.01
+CORRIDOR_WALL_MARGIN = 0.02
+# Doorway cells a fused corridor map at 5 cm gains over sonar only, at least (seeds 0-4: fused +6 to +10,
+# broken +0 to +5 of 378).
+CORRIDOR_DOOR_GAIN_CELLS = 5
 # Doorway cells a fused map may lose against sonar only (a cell or two of noise out of 90-380).
 DOOR_SLACK_CELLS = 1
 
@@ -118,15 +123,33 @@ def test_office_fused_walls_beat_sonar_only_by_a_margin_broken_fusions_fail(offi
 
 
 @pytest.mark.parametrize("res_m", [0.05, 0.1])
-def test_corridor_sonar_narrows_doorways_little_and_fusion_helps_walls(corridor_run: FusionRun, res_m: float) -> None:
-    _, masks, table = quality_table(corridor_run, res_m, ("sonar only", *FUSED, *BROKEN))
+def test_corridor_the_wide_beam_narrows_doorways_and_fused_ir_opens_them(corridor_run: FusionRun, res_m: float) -> None:
+    names = ("sonar only", *FUSED, *BROKEN, "conventional: sonar only", "conventional: gated")
+    _, masks, table = quality_table(corridor_run, res_m, names)
     n_door = int(masks.doorway.sum())
     sonar = table["sonar only"]
     report = format_table(table)
-    # The scenario's sonar-only map does lose doorway cells beside the jambs, most at 10 cm ...
-    assert sonar.doorway_free_recall < (0.98 if res_m < 0.075 else 0.92), report
-    # ... which fusion does not give back (module docstring); it does not lose any either, and the walls gain.
+    # The wide beam narrows doorways: the conventional cone model closes about a third of the doorway
+    # cells, the halting model a cell beside each jamb (most at 10 cm, where a cell is half a casing) ...
+    conventional = table["conventional: sonar only"]
+    assert conventional.doorway_free_recall < 0.75 and conventional.doorway_occupied > 0.2, report
+    assert sonar.doorway_free_recall < (0.95 if res_m < 0.075 else 0.9), report
+    # ... which the IR fused into the halting model opens, and with the conventional one barely.
+    assert table["conventional: gated"].doorway_free_recall < sonar.doorway_free_recall, report
     _check_fused_and_broken(table, n_door, CORRIDOR_WALL_MARGIN)
+    if res_m > 0.075:
+        return  # 90 doorway cells: gains of 0-3 cells, too few to tell fused from broken (module docstring)
+
+    def doors_gain(name: str) -> int:
+        return round((table[name].doorway_free_recall - sonar.doorway_free_recall) * n_door)
+
+    for name in FUSED:
+        assert doors_gain(name) >= CORRIDOR_DOOR_GAIN_CELLS, f"{name}: doorways not opened\n{report}"
+    for name in BROKEN:  # better on both by the margins: no broken fusion is
+        both = doors_gain(name) >= CORRIDOR_DOOR_GAIN_CELLS and (
+            table[name].wall_precision >= sonar.wall_precision + CORRIDOR_WALL_MARGIN)
+        assert not both, f"{name} passes both margins\n{report}"
+        assert doors_gain(name) < CORRIDOR_DOOR_GAIN_CELLS, f"{name} opens the doorways (seed {SEED})\n{report}"
 
 
 # --- people --------------------------------------------------------------------------------------------

@@ -9,12 +9,8 @@ import threading
 import time
 import zipfile
 from collections.abc import AsyncIterator, Iterator
-from contextlib import contextmanager
-from functools import partial
 from pathlib import Path
-from typing import Any
 
-import anyio.from_thread
 import httpx
 import numpy as np
 import pytest

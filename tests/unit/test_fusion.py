@@ -210,6 +210,38 @@ def test_plan_gated_cases(pair: SensorLayout) -> None:
     assert list(p.sonar_idx) == [0, 2] and p.ir_idx.size == 0
 
 
+def _ir_cells(tm: TileMap, x0: float, x1: float) -> np.ndarray:
+    """Log-odds of the cells on the x axis (y in [0, 0.05)) between x0 and x1."""
+    res = tm.resolution_m
+    ix0, ix1 = math.floor(x0 / res), math.floor(x1 / res)
+    return tm.read_logodds(ix0, 0, ix1 - ix0 + 1, 1)[0]
+
+
+def test_case_4_keeps_the_ir_no_echo_ray_where_the_map_holds_the_sonar_band_free(pair: SensorLayout) -> None:
+    # The robot at (0, 0.025) facing +x: the sonar hears something at 0.5 m inside its cone, the IR on the
+    # same axis nothing. On a blank map (the band unknown) the IR's free ray stops short of 0.5 m; on a
+    # map whose cells at 0.5-0.65 m along the axis are free (the echo came from off the axis: a jamb), it
+    # reaches its 0.8 m; where they are occupied (an IR-blind wall), it stops short again.
+    pose = np.array([0.0, 0.025, 0.0])
+    ranges = [0.50, None, np.nan]
+    sensor_x = 0.1  # the pair's mount
+
+    def after(prior: float | None, rules: FusionRules | None = None) -> np.ndarray:
+        tm = TileMap(0.05)
+        if prior is not None:
+            ix0, ix1 = math.floor((sensor_x + 0.45) / 0.05), math.floor((sensor_x + 0.7) / 0.05)
+            pool, lut, _, _ = tm.window(ix0, 0, ix1, 0)  # one tile (cells 0-255)
+            pool[lut[0, 0], 0, ix0 : ix1 + 1] = prior
+        before = _ir_cells(tm, sensor_x + 0.72, sensor_x + 0.78).copy()
+        integrate_scan(tm, pair, pose, ranges, "gated", rules=rules)
+        return _ir_cells(tm, sensor_x + 0.72, sensor_x + 0.78) - before
+
+    assert (after(None) == 0.0).all()  # truncated: nothing from the IR at 0.72-0.78 m
+    assert (after(-2.0) < 0.0).all()  # the band known free: the IR clears to its range
+    assert (after(+2.0) == 0.0).all()  # the band known occupied: truncated
+    assert (after(-2.0, FusionRules(trust_free_map=False)) == 0.0).all()  # the map-blind rule
+
+
 def test_plan_rules_scale_the_ir_noise_and_the_gate(pair: SensorLayout) -> None:
     # 0.40 vs 0.70 fails the gate; an IR sigma 10x too large (variance 100x) or an infinite threshold
     # passes it, and the fused range then sits by the sonar's (the miscalibrated IR weighs little).

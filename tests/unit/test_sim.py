@@ -8,13 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 from shapely.geometry import box
 
 from clients.sim import sonar
 from clients.sim.groundtruth import GroundTruth, ground_truth, rasterize
 from clients.sim.motion import MotionError, RouteFollower, compose, wrap
 from clients.sim.robot import SimRobot, SimStoppedError, fleet, generate_arrays
-from clients.sim.world import World, from_rectangles
+from clients.sim.world import CORNER, EDGE, World, from_rectangles
 from clients.sim.worlds import MIN1997_ROUTE, WORLDS, get_world
 from schemas.wire import RobotConfig, Scan, SensorSpec
 
@@ -76,6 +77,80 @@ def test_beam_kernel_matches_slow_twin() -> None:
     for p, w, f in zip(poses, width, fast, strict=True):
         s = slow_beam(p, w, model.n_rays(math.degrees(w)), seg, 0.5)
         assert (math.isnan(f) and math.isinf(s)) or f == pytest.approx(s, abs=1e-9)
+
+
+def slow_vertex_echo(  # noqa: PLR0917
+    pose: np.ndarray, width_rad: float, verts: np.ndarray, seg: np.ndarray, edge_m: float, corner_m: float
+) -> float:
+    best = math.inf
+    for vx, vy, kind in verts:
+        d = math.hypot(vx - pose[0], vy - pose[1])
+        off = abs(wrap(math.atan2(vy - pose[1], vx - pose[0]) - pose[2]))
+        if d > (edge_m if kind == EDGE else corner_m) or off > width_rad / 2:
+            continue
+        ang = math.atan2(vy - pose[1], vx - pose[0])
+        if slow_ray(pose[0], pose[1], ang, seg, -1.0) < d - 1e-6:  # something nearer on the line to it
+            continue
+        best = min(best, d)
+    return best
+
+
+def test_corner_and_edge_echoes_match_slow_twin() -> None:
+    solids = [(2, 2, 3, 3), (0.5, 3.5, 1.5, 5.5), (5, 0.5, 5.2, 2.5)]  # a pillar, a cupboard, a fin
+    world = from_rectangles("t", (0, 0, 8, 6), (0.5, 0.5, 7.5, 5.5), solids)
+    rng = np.random.default_rng(11)
+    xy = rng.uniform(0.6, 7.4, (1500, 2))
+    xy = xy[world.is_free(xy[:, 0], xy[:, 1])][:600]
+    poses = np.c_[xy, rng.uniform(-math.pi, math.pi, len(xy))]
+    width, r_max = math.radians(30), 5.0
+    model = sonar.SonarModel(max_incidence_deg=45.0, noise=False, corner_echo=True, edge_range_m=2.0)
+    fast = sonar.simulate_ranges(poses, world.segments, width, 0.0, r_max, model=model, vertices=world.vertices)
+    plain = sonar.simulate_ranges(poses, world.segments, width, 0.0, r_max,
+                                  model=sonar.SonarModel(max_incidence_deg=45.0, noise=False))  # fmt: skip
+    cos_min = math.cos(math.radians(45.0))
+    n_vertex = 0
+    for p, f, q in zip(poses, fast, plain, strict=True):
+        rays = slow_beam(p, width, model.n_rays(30.0), world.segments, cos_min)
+        vert = slow_vertex_echo(p, width, world.vertices, world.segments, 2.0, r_max * 1.1)
+        s = min(rays, vert)
+        s = math.nan if s > r_max else s
+        assert (math.isnan(f) and math.isnan(s)) or f == pytest.approx(s, abs=1e-9)
+        n_vertex += int(vert < rays and vert <= r_max)
+        assert math.isnan(q) or math.isnan(f) or f <= q + 1e-12  # a point target only ever shortens a beam
+    assert n_vertex >= 10  # the comparison covers beams a vertex decides
+
+
+def test_world_vertices_are_edges_and_corners() -> None:
+    world = from_rectangles("t", (0, 0, 10, 10), (1, 1, 9, 9), [(4, 4, 5, 5), (1, 6, 3, 9), (6, 1, 7, 2)])
+    kinds = {(round(x, 6), round(y, 6)): int(k) for x, y, k in world.vertices}
+    assert kinds[(4.0, 4.0)] == kinds[(5.0, 5.0)] == EDGE  # a pillar's corners jut into the room
+    assert kinds[(3.0, 6.0)] == EDGE and kinds[(1.0, 6.0)] == CORNER and kinds[(3.0, 9.0)] == CORNER
+    assert kinds[(1.0, 1.0)] == kinds[(9.0, 9.0)] == CORNER  # the room's own corners
+    assert kinds[(6.0, 2.0)] == kinds[(7.0, 2.0)] == EDGE and kinds[(6.0, 1.0)] == CORNER
+    assert (6.5, 1.0) not in kinds and len(kinds) == len(world.vertices)  # no collinear joins, no repeats
+
+
+def test_an_edge_echoes_where_its_faces_are_specular_misses() -> None:
+    # A wedge whose apex (2, 0) points at a sensor at (0.5, 0): its faces lie 80 deg or more off every ray
+    # of the 30 deg cone that meets them, so as planes they are specular misses (75 deg), and the planes
+    # answer from the room's far wall at x = 5. The apex is an edge: heard within edge_range_m.
+    wedge = shapely.Polygon([(2.0, 0.0), (4.0, 0.35), (4.0, -0.35)])
+    world = from_rectangles("wedge", (0, -3, 6, 3), (0.2, -2.8, 5, 2.8), [wedge])
+    pose = np.array([[0.5, 0.0, 0.0]])
+
+    def r(model: sonar.SonarModel) -> float:
+        return float(sonar.simulate_ranges(pose, world.segments, math.radians(30), 0.15, 5.0, model=model,
+                                           vertices=world.vertices)[0])  # fmt: skip
+
+    planes = r(sonar.SonarModel(noise=False))
+    assert 4.5 <= planes < 4.7
+    assert r(sonar.SonarModel(noise=False, edge_range_m=2.0)) == pytest.approx(1.5, abs=1e-12)
+    assert r(sonar.SonarModel(noise=False, edge_range_m=1.0)) == planes  # too far to hear
+    # Turned 20 deg away, the apex is outside the cone; the room's corners too.
+    turned = sonar.simulate_ranges(np.array([[0.5, 0.0, math.radians(20)]]), world.segments, math.radians(30), 0.15,
+                                   5.0, model=sonar.SonarModel(noise=False, corner_echo=True, edge_range_m=2.0),
+                                   vertices=world.vertices)  # fmt: skip
+    assert float(turned[0]) > 1.6
 
 
 def test_thirty_degree_beam_has_31_rays() -> None:
