@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from services.errors import BadRequestError
+from services.mapper.scan_prep import random_walk_step
 
 # chi-square quantile, 2 dof, 0.90: the 90% ellipse is d^T C^-1 d <= K2_90 (1.6).
 K2_90 = -2.0 * math.log(0.10)
@@ -244,13 +245,10 @@ class PoseTracker:
         return self.pose, self.covariance
 
     def _random_walk(self, step: np.ndarray) -> None:
+        # x (+) u and J1 C J1^T + J2 C_u J2^T with C_u = ds C_M + |dtheta| C_T, in one jitted call.
         m = self.model
-        ds, dth = _path_length(step), abs(step[2])
-        c_u = ds * _in_travel_frame(m.c_move, step[0] < 0.0) + dth * m.c_turn
         assert self._x is not None
-        self._x, j1, j2 = _compound_scalar(self._x, step)
-        out = j1 @ self._c @ j1.T + j2 @ c_u @ j2.T
-        self._c = 0.5 * (out + out.T)
+        self._x, self._c = random_walk_step(self._x, self._c, step, m.c_move, m.c_turn, _path_length(step))
 
     def _step_kind(self, step: np.ndarray) -> str | None:
         m = self.model

@@ -38,9 +38,10 @@ from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
 from services.mapper.map_state import MapState, atomic_write
 from services.mapper.pose import MotionModel, PoseTracker, ellipse90
+from services.mapper.scan_prep import prepare_scan
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
-from services.mapper.update import integrate_readings, sensor_world_poses
+from services.mapper.update import integrate_readings
 from services.mapper.update_uncertain import integrate_readings_uncertain
 from services.observation import Observation
 from services.planning.topology import TopologyGraph
@@ -380,7 +381,7 @@ class MapperService:
         scan = obs.scan
         pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
         state.trajectories.note(obs.robot_id, pose)
-        ranges = np.array([np.nan if r is None else r for r in scan.ranges_m])
+        ranges = np.array([np.nan if r is None else r for r in scan.ranges_m], dtype=np.float64)
         # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
         residual = None if uncertain else cov
         g = groups.get(obs.robot_id)
@@ -399,14 +400,11 @@ class MapperService:
                 self.readings_skipped += len(ranges)
             self._fuse(state, grid, pose, residual)
             return
-        poses = sensor_world_poses(pose, table.mounts)
-        echo = ~np.isnan(ranges)
-        # Rate limit per sensor: moved at least one cell or turned at least min_turn since last use.
-        moved = np.hypot(poses[:, 0] - table.last_pose[:, 0], poses[:, 1] - table.last_pose[:, 1])
-        turned = np.abs(np.angle(np.exp(1j * (poses[:, 2] - table.last_pose[:, 2]))))
-        fresh = np.isnan(moved) | (moved >= min_move) | (turned >= min_turn)
-        use = fresh & table.is_sonar & (echo | (self.settings.params.no_echo == "free"))
-        ir = fresh & ~table.is_sonar
+        # Sensor poses and the rate limit per sensor (moved at least one cell or turned at least min_turn
+        # since its last used reading), last_pose updated, in one jitted call.
+        no_echo_free = self.settings.params.no_echo == "free"
+        poses, use, ir, echo = prepare_scan(pose, table.mounts, table.last_pose, ranges, table.is_sonar, min_move,
+                                            min_turn, no_echo_free, not uncertain)  # fmt: skip
         covs = None
         if uncertain and use.any():
             # Too uncertain in position or heading: the expanded footprint would cover everything.
@@ -416,12 +414,13 @@ class MapperService:
                 use[:] = False
             else:
                 covs = sensor_covariances(pose, cov, poses[use])
+        if uncertain:  # the readings dropped as too uncertain do not count for the rate limit
+            table.last_pose[use | ir] = poses[use | ir]
         sonar_echo = table.is_sonar & echo
         if sonar_echo.any():
             # Every sonar echo, rate limit or not: the line fit wants all returns (ALGORITHMS.md 7).
             state.lines.add(obs.robot_id, poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
         self.readings_skipped += int(len(ranges) - use.sum() - ir.sum())
-        table.last_pose[use | ir] = poses[use | ir]
         certain = state.anchor_is_certain(residual) or state.anchor_policy == "insert"
         if not certain and g.pending and g.certain:
             # Per-scan semantics: the certain scans before this one are fused before its evidence,

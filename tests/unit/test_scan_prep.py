@@ -1,0 +1,91 @@
+"""The mapper's jitted per-scan bookkeeping (services/mapper/scan_prep.py) against its numpy twins."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from services.mapper.pose import C_MOVE_SIM, C_TURN_SIM, MotionModel, PoseTracker
+from services.mapper.scan_prep import prepare_scan, random_walk_step
+from services.mapper.update import sensor_world_poses
+
+
+def _numpy_prepare(pose, mounts, last_pose, ranges, is_sonar, min_move, min_turn, no_echo_free):  # noqa: PLR0917
+    """The mapper's rate limit as it was written in numpy (ALGORITHMS.md 2.6)."""
+    poses = sensor_world_poses(pose, mounts)
+    echo = ~np.isnan(ranges)
+    moved = np.hypot(poses[:, 0] - last_pose[:, 0], poses[:, 1] - last_pose[:, 1])
+    turned = np.abs(np.angle(np.exp(1j * (poses[:, 2] - last_pose[:, 2]))))
+    fresh = np.isnan(moved) | (moved >= min_move) | (turned >= min_turn)
+    use = fresh & is_sonar & (echo | no_echo_free)
+    ir = fresh & ~is_sonar
+    new_last = last_pose.copy()
+    new_last[use | ir] = poses[use | ir]
+    return poses, use, ir, echo, new_last
+
+
+@pytest.mark.parametrize("no_echo_free", [False, True])
+def test_prepare_scan_matches_the_numpy_rate_limit(no_echo_free: bool) -> None:
+    rng = np.random.default_rng(5)
+    m = 24
+    mounts = np.c_[rng.uniform(-0.3, 0.3, (m, 2)), rng.uniform(-math.pi, math.pi, m)]
+    is_sonar = rng.random(m) < 0.7
+    last = np.full((m, 3), np.nan)
+    pose = np.array([1.0, 2.0, 0.3])
+    decided = 0
+    for _ in range(300):
+        # Small steps around the thresholds (5 cm, 5 deg), some readings without an echo.
+        pose = pose + np.r_[rng.normal(0.0, 0.03, 2), rng.normal(0.0, 0.06)]
+        ranges = np.where(rng.random(m) < 0.2, np.nan, rng.uniform(0.2, 5.0, m))
+        want = _numpy_prepare(pose, mounts, last, ranges, is_sonar, 0.05, math.radians(5), no_echo_free)
+        got_last = last.copy()
+        poses, use, ir, echo = prepare_scan(pose, mounts, got_last, ranges, is_sonar, 0.05, math.radians(5),
+                                            no_echo_free, True)  # fmt: skip
+        np.testing.assert_allclose(poses, want[0], rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(use, want[1])
+        np.testing.assert_array_equal(ir, want[2])
+        np.testing.assert_array_equal(echo, want[3])
+        np.testing.assert_allclose(got_last, want[4], rtol=0, atol=1e-15)
+        # Without commit the sensor table is left alone.
+        untouched = last.copy()
+        prepare_scan(pose, mounts, untouched, ranges, is_sonar, 0.05, math.radians(5), no_echo_free, False)
+        np.testing.assert_array_equal(untouched, last)
+        decided += int((~want[1] & is_sonar).sum())
+        last = want[4]
+    assert decided > 500  # the rate limit refused readings, not only passed them
+
+
+def test_random_walk_step_matches_the_numpy_propagation() -> None:
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        x = np.r_[rng.uniform(-5, 5, 2), rng.uniform(-math.pi, math.pi)]
+        a = rng.normal(size=(3, 3))
+        cov = a @ a.T * 1e-3
+        step = np.r_[rng.normal(0.0, 0.1, 2), rng.normal(0.0, 0.2)]
+        ds = float(rng.uniform(0.0, 0.2))
+        # ALGORITHMS.md 1.4 in numpy: C_u = ds C_M' + |dtheta| C_T, C_M' turned by pi for a backward step.
+        f = np.diag([-1.0, -1.0, 1.0]) if step[0] < 0.0 else np.eye(3)
+        c_u = ds * (f @ C_MOVE_SIM @ f) + abs(step[2]) * C_TURN_SIM
+        c, s = math.cos(x[2]), math.sin(x[2])
+        ex, ey = step[0] * c - step[1] * s, step[0] * s + step[1] * c
+        j1 = np.array([[1.0, 0.0, -ey], [0.0, 1.0, ex], [0.0, 0.0, 1.0]])
+        j2 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        want_c = j1 @ cov @ j1.T + j2 @ c_u @ j2.T
+        want_x = np.array([x[0] + ex, x[1] + ey, math.atan2(math.sin(x[2] + step[2]), math.cos(x[2] + step[2]))])
+        got_x, got_c = random_walk_step(x, cov, step, C_MOVE_SIM, C_TURN_SIM, ds)
+        np.testing.assert_allclose(got_x, want_x, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(got_c, 0.5 * (want_c + want_c.T), rtol=1e-12, atol=1e-18)
+        np.testing.assert_array_equal(got_c, got_c.T)
+
+
+def test_tracker_random_walk_grows_the_covariance_along_a_drive() -> None:
+    tracker = PoseTracker(MotionModel(kind="random_walk"))
+    traces = []
+    for k in range(50):
+        _, cov = tracker.update((0.05 * k, 0.0, 0.01 * k))
+        traces.append(float(np.trace(cov)))
+        assert np.all(np.linalg.eigvalsh(cov) >= -1e-15)
+    assert traces[0] == 0.0 and all(b > a for a, b in itertools.pairwise(traces))
