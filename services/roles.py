@@ -134,7 +134,13 @@ def add_mapper(sub: SubParsers[argparse.ArgumentParser]) -> None:
     p.add_argument("--maps", default="*", help="comma-separated map ids this mapper owns ('*': all; default)")
     p.add_argument("--node-id", default="mapper1", help="name of this mapper in health and logs")
     p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
-                   help="where the mapper keeps its operator settings (contribution weights)")
+                   help="where the mapper keeps its snapshots and operator settings (contribution weights)")
+    p.add_argument("--snapshot-every", type=float, default=60.0, metavar="S",
+                   help="snapshot the maps every S seconds once --snapshot-rows more observations were applied "
+                   "(0: only at shutdown; default 60); a restart loads the newest and catches up after it")
+    p.add_argument("--snapshot-rows", type=int, default=1000,
+                   help="observations applied between snapshots (default 1000)")
+    p.add_argument("--no-snapshots", action="store_true", help="keep no snapshots (a restart re-maps the journal)")
     add_mapping_flags(p)
     p.set_defaults(func=cmd_mapper)
 
@@ -147,9 +153,12 @@ def cmd_mapper(args: argparse.Namespace) -> int:
     session = open_session(args)
     owned = tuple(m.strip() for m in args.maps.split(",") if m.strip()) or ("*",)
     node = MapperNode(session, KeySpace(args.key_prefix), mapper_settings(args), owned, args.node_id,
-                      weights_path=args.data_dir / f"contribution-weights-{args.node_id}.json")
+                      weights_path=args.data_dir / f"contribution-weights-{args.node_id}.json",
+                      snapshot_dir=None if args.no_snapshots else args.data_dir / f"snapshots-{args.node_id}",
+                      snapshot_every_s=args.snapshot_every, snapshot_min_obs=args.snapshot_rows)  # fmt: skip
     node.start()
-    log.info("mapper %s up, owning %s", args.node_id, ", ".join(owned))
+    log.info("mapper %s up, owning %s%s", args.node_id, ", ".join(owned),
+             f" (from a snapshot of {node.restored_from} observations)" if node.restored_from else "")
     print("sonarmap mapper: ready", flush=True)
     try:
         wait_for_signal()

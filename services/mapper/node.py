@@ -6,6 +6,12 @@ mapper keeps its maps in memory and rebuilds them from the journal), when a batc
 the expected number, and every few seconds as a check, so a notice lost with a zenoh link costs
 latency, never data. After each batch it announces the tiles that changed; its queryables answer the
 api's reads (summaries, regions, tiles, changes, local grids, poses) and the admin re-weighting.
+
+Snapshots (``snapshot_dir``): every ``snapshot_every_s`` once ``snapshot_min_obs`` more observations were
+applied, and at shutdown, the worker waits for the mapper to apply all it submitted and writes its maps,
+local grids, trackers and features with the next rseq expected per map (services/snapshot.py's store:
+atomic, the newest two kept). A restart loads the newest and fetches only the observations after it,
+so it serves the same bytes as before the stop without re-mapping the whole journal.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from services.errors import BadRequestError, NotFoundError, UnavailableError
 from services.mapper.service import MapperService, MapperSettings
 from services.observation import Observation
 from services.progress import Progress
+from services.snapshot import SnapshotInfo, SnapshotStore
 from services.transport import (
     Handler,
     QueryServer,
@@ -60,7 +67,8 @@ def parse_bbox(text: str | None) -> tuple[float, float, float, float] | None:
 class MapperNode:
     def __init__(
         self, session: zenoh.Session, keys: KeySpace, settings: MapperSettings, owned: tuple[str, ...] = ("*",),
-        node_id: str = "mapper1", *, weights_path: Path | None = None,
+        node_id: str = "mapper1", *, weights_path: Path | None = None, snapshot_dir: Path | None = None,
+        snapshot_every_s: float = 60.0, snapshot_min_obs: int = 1000, snapshot_on_shutdown: bool = True,
     ) -> None:
         self._session = session
         self._keys = keys
@@ -77,6 +85,13 @@ class MapperNode:
         self._announced: dict[str, int] = {}
         self._change_pubs: dict[str, zenoh.Publisher] = {}
         self.caught_up = threading.Event()
+        self._store = SnapshotStore(snapshot_dir) if snapshot_dir is not None else None
+        self.snapshot_every_s = snapshot_every_s
+        self.snapshot_min_obs = snapshot_min_obs
+        self.snapshot_on_shutdown = snapshot_on_shutdown
+        self._snapshot_at = 0  # observations handed to the mapper when the last snapshot was written
+        self.restored_from = 0  # observations the loaded snapshot held (0: started empty)
+        self.snapshots: list[SnapshotInfo] = []
 
     def owns(self, map_id: str) -> bool:
         return "*" in self.owned or map_id in self.owned
@@ -84,6 +99,7 @@ class MapperNode:
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
+        self._restore()
         self.mapper.start()
         keys = [self._keys.observations("*")] if "*" in self.owned else [self._keys.observations(m) for m in self.owned]
         for key in keys:
@@ -106,7 +122,56 @@ class MapperNode:
         if self._queries is not None:
             self._queries.close()
         self.mapper.wait_idle(timeout_s=30.0)
+        if self.snapshot_on_shutdown:
+            try:
+                self.maybe_snapshot(force=True)
+            except Exception:
+                log.exception("snapshot at shutdown failed (the next start catches up from the journal)")
         self.mapper.stop()
+
+    # ------------------------------------------------------------------ snapshots
+
+    def _handed(self) -> int:
+        return sum(self._expected.values())
+
+    def _restore(self) -> None:
+        if self._store is None:
+            return
+        found = self._store.latest()
+        if found is None:
+            return
+        handed, data = found
+        if data.get("node_id") != self.node_id:
+            log.warning("snapshot %d is of mapper %s, not %s: ignored", handed, data.get("node_id"), self.node_id)
+            return
+        t0 = time.monotonic()
+        self.mapper.restore_bytes(data["mapper"])
+        self._expected = {str(k): int(v) for k, v in dict(data["expected"]).items()}
+        self._snapshot_at = self.restored_from = handed
+        log.info("mapper %s: snapshot of %d observations loaded in %.2f s (maps %s)", self.node_id, handed,
+                 time.monotonic() - t0, self._expected)  # fmt: skip
+
+    def maybe_snapshot(self, *, force: bool = False) -> SnapshotInfo | None:
+        """Snapshot if due (or ``force``) and anything changed; call from the thread that submits (the
+        worker, or after it stopped), so that nothing is submitted while the mapper drains."""
+        if self._store is None:
+            return None
+        handed = self._handed()
+        if handed == self._snapshot_at or (not force and handed - self._snapshot_at < self.snapshot_min_obs):
+            return None
+        t0 = time.monotonic()
+        if not self.mapper.wait_idle(timeout_s=3600.0):
+            msg = "the mapper did not drain for the snapshot"
+            raise UnavailableError(msg)
+        payload = {"node_id": self.node_id, "owned": list(self.owned), "expected": dict(self._expected),
+                   "mapper": self.mapper.snapshot_bytes(), "created_unix_s": time.time()}  # fmt: skip
+        path = self._store.write(handed, payload)
+        info = SnapshotInfo(handed, path, path.stat().st_size, time.monotonic() - t0)
+        self._snapshot_at = handed
+        self.snapshots.append(info)
+        log.info("mapper %s: snapshot of %d observations, %.1f MB in %.2f s", self.node_id, handed,
+                 info.bytes / 1e6, info.seconds)  # fmt: skip
+        return info
 
     # ------------------------------------------------------------------ observations in
 
@@ -116,7 +181,14 @@ class MapperNode:
 
     def _run(self) -> None:
         next_sync = 0.0
+        next_snapshot = time.monotonic() + self.snapshot_every_s
         while not self._stop.is_set():
+            if self.snapshot_every_s > 0 and time.monotonic() >= next_snapshot:
+                try:
+                    self.maybe_snapshot()
+                except Exception:
+                    log.exception("snapshot failed (the journal keeps everything; retrying later)")
+                next_snapshot = time.monotonic() + self.snapshot_every_s
             if time.monotonic() >= next_sync:
                 try:
                     self._sync()

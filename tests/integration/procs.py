@@ -215,7 +215,7 @@ class Topology:
 
     def _mapper(self, name: str) -> RoleProcess:
         return RoleProcess("mapper", ["--zenoh-connect", self.endpoint, "--maps", self.mapper_maps[name],
-                                      "--node-id", name, *self.mapper_args])
+                                      "--node-id", name, "--data-dir", str(self.data_dir), *self.mapper_args])
 
     def restart_mapper(self, name: str, *, hard: bool) -> None:
         old = self.mappers[name]

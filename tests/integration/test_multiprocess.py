@@ -95,3 +95,63 @@ def test_topology_matches_embedded_and_survives_replica_and_mapper_loss(tmp_path
         for map_id, digest in digests.items():
             status, _, body = srv.get_bytes(f"/v1/maps/{map_id}/grid?format=npy")
             assert status == 200 and hashlib.sha256(body).hexdigest() == digest, map_id
+
+
+def _sim(endpoint: str, map_id: str, prefix: str, *, robots: int, scans: int, seed: str) -> None:
+    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, "--robots", str(robots), "--map-id",
+           map_id, "--robot-prefix", prefix, "--duration", str(scans / 10), "--speedup", "5", "--seed", seed]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0 and " 0 unacked, 0 refused" in out.stdout + out.stderr, (out.stdout + out.stderr)[-2000:]
+
+
+def _integrated(api: RoleProcess, map_id: str) -> int:
+    try:
+        maps = {m["map_id"]: m for m in api.get_json("/v1/maps")["maps"]}
+        lag = api.get_json("/healthz")["mapper_lag"]
+    except OSError:
+        return -1
+    return int(maps.get(map_id, {}).get("scans_integrated", 0)) if lag == 0 else -1
+
+
+def test_mapper_restarts_from_its_snapshot_and_catches_up_only_the_rest(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    args = ["--snapshot-every", "0.5", "--snapshot-rows", "50"]
+    with Topology(data, mappers={"m1": "*"}, apis=1, mapper_args=args) as topo:
+        (api,) = topo.apis
+        _sim(topo.endpoint, "a", "a", robots=2, scans=100, seed="21")
+        assert wait_until(lambda: _integrated(api, "a") == 200, 120)
+        snaps = data / "snapshots-m1"
+        # Periodic snapshots (checked twice a second, once 50 more observations were applied) ...
+        assert wait_until(lambda: any(snaps.glob("snapshot-*.pkl")), 60)
+        assert 50 <= max(int(p.stem.split("-")[1]) for p in snaps.glob("snapshot-*.pkl")) <= 200
+        # ... and one at a clean stop, which the next start loads.
+        topo.restart_mapper("m1", hard=False)
+        assert any("from a snapshot of 200 observations" in line for line in topo.mappers["m1"].lines), \
+            topo.mappers["m1"].lines[-20:]  # fmt: skip
+        # 30 more observations stay below --snapshot-rows: no newer snapshot holds them.
+        _sim(topo.endpoint, "a", "c", robots=1, scans=30, seed="22")
+        assert wait_until(lambda: _integrated(api, "a") == 230, 120)
+        digest = grid_digest(api, "a")[0]
+        assert max(p.name for p in snaps.glob("snapshot-*.pkl")) == f"snapshot-{200:012d}.pkl"
+
+        # SIGKILL: the restarted mapper loads the snapshot of 200 and fetches only the last 30.
+        topo.restart_mapper("m1", hard=True)
+        assert any("from a snapshot of 200 observations" in line for line in topo.mappers["m1"].lines), \
+            topo.mappers["m1"].lines[-20:]  # fmt: skip
+        assert wait_until(lambda: _integrated(api, "a") == 230, 120)
+        assert grid_digest(api, "a")[0] == digest
+
+        # A clean stop snapshots everything; the next start has nothing to catch up.
+        topo.restart_mapper("m1", hard=False)
+        assert any("from a snapshot of 230 observations" in line for line in topo.mappers["m1"].lines)
+        assert wait_until(lambda: _integrated(api, "a") == 230, 120)
+        assert grid_digest(api, "a")[0] == digest
+
+    # The same journal served by a server that never stopped: the same map, bit for bit.
+    copy = tmp_path / "copy"
+    shutil.copytree(data, copy)
+    shutil.rmtree(copy / "snapshots-m1")
+    with serving(copy) as srv:
+        assert wait_until(lambda: srv.get_json("/healthz")["mapper_lag"] == 0, 120)
+        status, _, body = srv.get_bytes("/v1/maps/a/grid?format=npy")
+        assert status == 200 and hashlib.sha256(body).hexdigest() == digest
