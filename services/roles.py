@@ -99,6 +99,11 @@ def add_ingest(sub: SubParsers[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("ingest", help="run the ingest role: validation, journal, acks; publishes per map")
     _zenoh_flags(p, listen_default=[], connect_default=[DEFAULT_SERVER_LISTEN])
     p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"), help="directory of the journal")
+    p.add_argument("--snapshot-every", type=float, default=60.0, metavar="S",
+                   help="snapshot the validation state and release log every S seconds once the journal grew by "
+                   "--snapshot-rows (0: only at shutdown; default 60); a restart replays only the rows after it")
+    p.add_argument("--snapshot-rows", type=int, default=1000, help="journal rows between snapshots (default 1000)")
+    p.add_argument("--no-snapshots", action="store_true", help="keep no snapshots (a restart replays the journal)")
     p.set_defaults(func=cmd_ingest)
 
 
@@ -109,9 +114,13 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     setup_logging(args.log_json)
     session = open_session(args)
     journal = Journal(args.data_dir / "journal.sqlite3")
-    node = IngestNode(session, KeySpace(args.key_prefix), journal)
+    node = IngestNode(session, KeySpace(args.key_prefix), journal,
+                      snapshot_dir=None if args.no_snapshots else args.data_dir / "snapshots-ingest",
+                      snapshot_every_s=args.snapshot_every, snapshot_min_rows=args.snapshot_rows)  # fmt: skip
     replayed = node.start()
-    log.info("ingest up: %d journal entries replayed, maps %s", replayed, node.releases.counts())
+    log.info("ingest up: %s%d journal entries replayed, maps %s",
+             f"snapshot at journal position {node.restored_jseq} loaded, " if node.restored_jseq else "", replayed,
+             node.releases.counts())  # fmt: skip
     print("sonarmap ingest: ready", flush=True)
     try:
         wait_for_signal()

@@ -5,15 +5,24 @@ observations (``rseq``, the release order, rebuilt identically by the journal re
 publishes them per map, so mappers subscribe only to the maps they own. A mapper that starts late,
 restarts or sees a gap asks the ``released`` queryable for what it missed; the answer is read back
 from the journal, so nothing acked is ever only in memory.
+
+Snapshots (``snapshot_dir``): every ``snapshot_every_s`` once the journal grew by ``snapshot_min_rows``,
+and at a clean stop, the validation state and the release log are written with the journal position they
+include, at a quiescent point (no batch half done: the service's batch lock). A restart loads the newest
+and replays only the journal rows after it; the release numbering goes on where it was. The journal itself
+is kept whole: mappers fetch their catch-up from it (see deploy/SCALING.md).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import pickle
 import threading
+import time
 from array import array
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -23,6 +32,7 @@ from services.errors import NotFoundError
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.observation import Observation
+from services.snapshot import SnapshotInfo, SnapshotStore
 from services.transport import QueryServer, encode_observations, frame, int_param, observation_blobs, param
 
 log = logging.getLogger("sonarmap.ingest")
@@ -60,6 +70,16 @@ class ReleaseLog:
                 mlog.configs.append(c)
             return first
 
+    def __getstate__(self) -> dict[str, object]:
+        with self._lock:
+            return {"maps": self._maps, "config_blobs": self._config_blobs}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self._lock = threading.Lock()
+        self._maps = state["maps"]  # type: ignore[assignment]
+        self._config_blobs = state["config_blobs"]  # type: ignore[assignment]
+        self._config_index = {blob: k for k, blob in enumerate(self._config_blobs)}
+
     def counts(self) -> dict[str, int]:
         with self._lock:
             return {m: len(v.jseqs) for m, v in sorted(self._maps.items())}
@@ -77,7 +97,10 @@ class ReleaseLog:
 class IngestNode:
     """IngestService + release log + per-map publishers + queryables (released, robots, health)."""
 
-    def __init__(self, session: zenoh.Session, keys: KeySpace, journal: Journal) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: KeySpace, journal: Journal, *, snapshot_dir: Path | None = None,
+        snapshot_every_s: float = 60.0, snapshot_min_rows: int = 1000, snapshot_on_shutdown: bool = True,
+    ) -> None:
         self._session = session
         self._keys = keys
         self._journal = journal
@@ -87,6 +110,15 @@ class IngestNode:
         self._live = False
         self.service = IngestService(session, keys, journal, self._sink)
         self._queries: QueryServer | None = None
+        self._store = SnapshotStore(snapshot_dir) if snapshot_dir is not None else None
+        self.snapshot_every_s = snapshot_every_s
+        self.snapshot_min_rows = snapshot_min_rows
+        self.snapshot_on_shutdown = snapshot_on_shutdown
+        self.restored_jseq = 0  # journal position of the snapshot loaded at start (0: none)
+        self._snapshot_jseq = 0
+        self._stop = threading.Event()
+        self._snapshotter: threading.Thread | None = None
+        self.snapshots: list[SnapshotInfo] = []
 
     def _sink(self, released: list[Observation]) -> None:
         by_map: dict[str, list[tuple[Observation, bytes, bytes]]] = {}
@@ -108,21 +140,78 @@ class IngestNode:
         return pub
 
     def start(self) -> int:
-        replayed = self.service.replay()
+        """Load the newest snapshot, replay the journal after it, then serve; returns the rows replayed."""
+        self._restore()
+        replayed = self.service.replay(after_jseq=self.restored_jseq)
+        self._snapshot_jseq = self.restored_jseq
         self._live = True
         self._queries = QueryServer(self._session, {
             f"{self._keys.root}/ingest/released/*": self._q_released,
             self._keys.ingest_query("*"): self._q_ingest,
         })
         self.service.start()
+        if self._store is not None and self.snapshot_every_s > 0:
+            self._snapshotter = threading.Thread(target=self._snapshot_loop, name="ingest-snapshots", daemon=True)
+            self._snapshotter.start()
         return replayed
 
     def stop(self) -> None:
+        self._stop.set()
+        if self._snapshotter is not None:
+            self._snapshotter.join(timeout=120.0)
         self.service.stop()
         if self._queries is not None:
             self._queries.close()
+        if self.snapshot_on_shutdown and not self.service.failed:
+            try:
+                self.maybe_snapshot(force=True)
+            except Exception:
+                log.exception("snapshot at shutdown failed (the next start replays the journal)")
         for pub in self._publishers.values():
             pub.undeclare()  # type: ignore[no-untyped-call]
+
+    # ------------------------------------------------------------------ snapshots
+
+    def _restore(self) -> None:
+        if self._store is None:
+            return
+        found = self._store.latest()
+        if found is None:
+            return
+        jseq, data = found
+        if jseq > self._journal.last_jseq:
+            log.warning("snapshot at journal position %d is ahead of the journal (%d): ignored", jseq,
+                        self._journal.last_jseq)  # fmt: skip
+            return
+        self.service.restore_bytes(data["ingest"])
+        self.releases = pickle.loads(data["releases"])  # our own snapshot file, never network input
+        self.restored_jseq = jseq
+
+    def maybe_snapshot(self, *, force: bool = False) -> SnapshotInfo | None:
+        """Snapshot if the journal moved (by ``snapshot_min_rows`` unless ``force``)."""
+        if self._store is None:
+            return None
+        last = self._journal.last_jseq
+        if last == self._snapshot_jseq or (not force and last - self._snapshot_jseq < self.snapshot_min_rows):
+            return None
+        t0 = time.monotonic()
+        with self.service.batch_lock:  # no batch half journaled, acked or released
+            jseq = self._journal.last_jseq
+            payload = {"ingest": self.service.snapshot_bytes(), "releases": pickle.dumps(self.releases, protocol=5),
+                       "created_unix_s": time.time()}  # fmt: skip
+        path = self._store.write(jseq, payload)
+        info = SnapshotInfo(jseq, path, path.stat().st_size, time.monotonic() - t0)
+        self._snapshot_jseq = jseq
+        self.snapshots.append(info)
+        log.info("ingest snapshot at journal position %d: %.1f MB in %.2f s", jseq, info.bytes / 1e6, info.seconds)
+        return info
+
+    def _snapshot_loop(self) -> None:
+        while not self._stop.wait(self.snapshot_every_s):
+            try:
+                self.maybe_snapshot()
+            except Exception:
+                log.exception("ingest snapshot failed (the journal keeps everything; retrying later)")
 
     # ------------------------------------------------------------------ queryables
 

@@ -201,14 +201,16 @@ class RoleProcess(_SonarmapProcess):
 class Topology:
     """router + ingest + mappers + api replicas on loopback (the deploy/one-host layout, in a temp dir)."""
 
-    def __init__(self, data_dir: Path, mappers: dict[str, str], apis: int = 2, mapper_args: list[str] | None = None):
+    def __init__(self, data_dir: Path, mappers: dict[str, str], apis: int = 2, mapper_args: list[str] | None = None,
+                 ingest_args: list[str] | None = None):
         self.data_dir = data_dir
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.mapper_maps = mappers
         self.mapper_args = mapper_args or []
         self.router = RoleProcess("router", ["--listen", self.endpoint])
-        self.ingest = RoleProcess("ingest", ["--zenoh-connect", self.endpoint, "--data-dir", str(data_dir)])
+        self.ingest_args = ["--zenoh-connect", self.endpoint, "--data-dir", str(data_dir), *(ingest_args or [])]
+        self.ingest = RoleProcess("ingest", self.ingest_args)
         self.mappers = {name: self._mapper(name) for name in mappers}
         self.apis = [RoleProcess("api", ["--zenoh-connect", self.endpoint, "--http-port", "0", "--api-keys",
                                          str(data_dir / "api-keys.json")]) for _ in range(apis)]
@@ -216,6 +218,13 @@ class Topology:
     def _mapper(self, name: str) -> RoleProcess:
         return RoleProcess("mapper", ["--zenoh-connect", self.endpoint, "--maps", self.mapper_maps[name],
                                       "--node-id", name, "--data-dir", str(self.data_dir), *self.mapper_args])
+
+    def restart_ingest(self, *, hard: bool) -> None:
+        if hard:
+            self.ingest.kill()
+        else:
+            self.ingest.stop()
+        self.ingest = RoleProcess("ingest", self.ingest_args).start()
 
     def restart_mapper(self, name: str, *, hard: bool) -> None:
         old = self.mappers[name]

@@ -3,7 +3,8 @@
 Five simulated robots (three on map a, two on map b) stream through the router; the maps served by
 the api replicas must equal, bit for bit, the maps ``sonarmap serve`` rebuilds from the same journal;
 an api replica killed leaves the other answering; a mapper killed and restarted catches up from the
-journal and serves the same bytes again.
+journal and serves the same bytes again. The ingest and a mapper restarted (SIGKILL and clean stops) load
+their snapshots and catch up only what came after.
 """
 
 from __future__ import annotations
@@ -113,10 +114,10 @@ def _integrated(api: RoleProcess, map_id: str) -> int:
     return int(maps.get(map_id, {}).get("scans_integrated", 0)) if lag == 0 else -1
 
 
-def test_mapper_restarts_from_its_snapshot_and_catches_up_only_the_rest(tmp_path: Path) -> None:
+def test_ingest_and_mapper_restart_from_their_snapshots_and_catch_up_only_the_rest(tmp_path: Path) -> None:
     data = tmp_path / "data"
     args = ["--snapshot-every", "0.5", "--snapshot-rows", "50"]
-    with Topology(data, mappers={"m1": "*"}, apis=1, mapper_args=args) as topo:
+    with Topology(data, mappers={"m1": "*"}, apis=1, mapper_args=args, ingest_args=args) as topo:
         (api,) = topo.apis
         _sim(topo.endpoint, "a", "a", robots=2, scans=100, seed="21")
         assert wait_until(lambda: _integrated(api, "a") == 200, 120)
@@ -133,6 +134,16 @@ def test_mapper_restarts_from_its_snapshot_and_catches_up_only_the_rest(tmp_path
         assert wait_until(lambda: _integrated(api, "a") == 230, 120)
         digest = grid_digest(api, "a")[0]
         assert max(p.name for p in snaps.glob("snapshot-*.pkl")) == f"snapshot-{200:012d}.pkl"
+
+        # The ingest killed (SIGKILL): it loads its newest snapshot and replays only the journal rows after
+        # it; the release numbering it rebuilds is the one the mapper's snapshot counts on.
+        isnaps = data / "snapshots-ingest"
+        assert wait_until(lambda: any(isnaps.glob("snapshot-*.pkl")), 60)
+        topo.restart_ingest(hard=True)
+        loaded = [line for line in topo.ingest.lines if "journal entries replayed" in line]
+        assert loaded and "snapshot at journal position" in loaded[0], topo.ingest.lines[-20:]
+        replayed = int(loaded[0].split(" loaded, ")[1].split()[0])
+        assert replayed < 230 + 3  # not the whole journal (230 scans and 3 configs)
 
         # SIGKILL: the restarted mapper loads the snapshot of 200 and fetches only the last 30.
         topo.restart_mapper("m1", hard=True)
