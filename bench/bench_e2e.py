@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 ROBOT_HZ = 16.0
+SWITCH_S: list[float] = []  # --switch-interval
 
 
 def free_port() -> int:
@@ -87,6 +88,10 @@ def publisher(endpoint: str, rate: float, seconds: float, tracks: int) -> None:
 
 
 def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[str, float]:
+    from services.cli import SWITCH_INTERVAL_S
+
+    # As `sonarmap serve` sets it; --switch-interval compares (Python's default is 0.005 s).
+    sys.setswitchinterval(SWITCH_S[0] if SWITCH_S else SWITCH_INTERVAL_S)
     import zenoh
 
     from schemas.keys import KeySpace
@@ -155,12 +160,15 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--model", default="halting", choices=["halting", "simplified", "uncertainty", "case4"])
     parser.add_argument("--no-rate-limit", action="store_true", help="integrate every reading (worst case)")
+    parser.add_argument("--switch-interval", type=float, help="sys.setswitchinterval of the server side (s)")
     parser.add_argument("--publisher", help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.publisher:
         publisher(args.publisher, args.rate, args.seconds, tracks=4)
         return
+    if args.switch_interval is not None:
+        SWITCH_S.append(args.switch_interval)
     # Warm the kernels (compile or load the cache) outside the measurement.
     from services.mapper.sensor_model import SonarModelParams
     from services.mapper.tiles import TileMap
@@ -174,6 +182,7 @@ def main() -> None:
         integrate_readings(TileMap(0.05), args.model, np.zeros((1, 3)), np.array([2.0]), np.array([True]),
                            0.5, 0.15, 5.0, SonarModelParams())
     print(f"model={args.model} rate_limit={'off' if args.no_rate_limit else 'on (1 cell / 5 deg)'}"
+          f" switch_interval={SWITCH_S[0] if SWITCH_S else 'as sonarmap serve'}"
           f" robots at {ROBOT_HZ:.0f} Hz x 16 sonars, {args.seconds:.0f} s per rate, cores={os.cpu_count()}")
     header = f"{'offered':>8} {'robots':>6} {'sent':>7} {'integr.':>7} {'lost':>5} {'sustained':>9} " \
              f"{'p50 ms':>7} {'p99 ms':>7} {'cpu/s':>6} {'skipped':>8} {'refused':>7} {'overl.':>6}"

@@ -341,9 +341,18 @@ def cmd_groundtruth(args: argparse.Namespace) -> int:
     return 0
 
 
+# The server's threads (zenoh callbacks, ingest, mapper, HTTP) share the GIL, and the mapper releases it
+# for every jitted kernel call of some tens of microseconds. With Python's default 5 ms switch interval
+# it then waits up to 5 ms to get it back from a busy ingest. At 2,000 scans/s in one process
+# (bench/bench_e2e.py --switch-interval, medians of 3 runs) publish-to-map p50/p99 were 378/1019 ms at
+# 5 ms, 150/613 ms at 1 ms, 160/700 ms at 0.2 ms.
+SWITCH_INTERVAL_S = 0.001
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         return int(args.func(args))
     except KeyboardInterrupt:
