@@ -143,8 +143,10 @@ def fleet(driver: Any, robots: int, fps_s: float, follow_s: float, intervals: li
             runs = [_follow(driver, srv, fps_s, follow_s, ms) for ms in intervals]
             status, _, grid = srv.get_bytes("/v1/maps/default/grid?format=npy")
             assert status == 200
-            return {"robots": robots, "runs": runs, "grid_npy_bytes": len(grid),
-                    "redownload_1hz_bytes_per_min": 60 * len(grid), "tile_gzip_ratio": _gzip_ratio(srv)}
+            _, zh, zgrid = srv.get_bytes("/v1/maps/default/grid?format=npy", headers={"Accept-Encoding": "gzip"})
+            wire = len(zgrid) if zh.get("content-encoding") == "gzip" else len(grid)
+            return {"robots": robots, "runs": runs, "grid_npy_bytes": len(grid), "grid_npy_wire_bytes": wire,
+                    "redownload_1hz_bytes_per_min": 60 * wire, "tile_gzip_ratio": _gzip_ratio(srv)}
         finally:
             sim.terminate()
             sim.wait(30)
@@ -173,8 +175,9 @@ def main() -> None:
         intervals = [int(v) for v in args.tile_intervals_ms.split(",")]
         live = fleet(driver, args.robots, args.fps_s, args.follow_s, intervals)
         grid = live["grid_npy_bytes"]
-        print(f"fleet of {live['robots']} robots; re-downloading the {grid / 1e6:.2f} MB npy grid at 1 Hz:"
-              f" {live['redownload_1hz_bytes_per_min'] / 1e6:.1f} MB/min; gzip would shrink tiles to"
+        print(f"fleet of {live['robots']} robots; re-downloading the {grid / 1e6:.2f} MB npy grid"
+              f" ({live['grid_npy_wire_bytes'] / 1e6:.3f} MB on the wire, gzipped) at 1 Hz:"
+              f" {live['redownload_1hz_bytes_per_min'] / 1e6:.1f} MB/min; zlib level 1 shrinks tiles to"
               f" {100 * live['tile_gzip_ratio']:.0f} %", flush=True)
         for r in live["runs"]:
             print(f"  tile_interval_ms {r['tile_interval_ms']:5d}: {r['fps']:.1f} frames/s"

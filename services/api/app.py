@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from starlette.middleware.gzip import GZipMiddleware
 
 from services.api import (
     routes_events,
@@ -43,6 +44,9 @@ class ApiSettings:
     render_cache_entries: int = 256
     render_cache_bytes: int = 256 << 20
     cors_origins: tuple[str, ...] = ()
+    # Responses of at least this many bytes are gzipped for clients that accept it (0: never).
+    gzip_min_bytes: int = 1024
+    gzip_level: int = 5
     # API keys and scopes (services/api/auth.py); None: no authentication (library use and unit tests
     # only: the command line always configures it).
     auth: AuthSettings | None = None
@@ -59,6 +63,11 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     # Outside the body limit (an unauthorised body is never read), inside the metrics (401s are timed).
     app.add_middleware(AuthMiddleware, settings=settings.auth)
+    if settings.gzip_min_bytes > 0:
+        # Raw tiles and grids (.npy) shrink about 25 times: an operator following a live map downloads
+        # far less. PNGs are compressed already and event streams must flush every event: Starlette's
+        # default exclusions (1.5+) leave both alone.
+        app.add_middleware(GZipMiddleware, minimum_size=settings.gzip_min_bytes, compresslevel=settings.gzip_level)
     app.add_middleware(HttpMetricsMiddleware, histogram=http_latency)
     if settings.cors_origins:
         # Added last so it is outermost: error responses (413 included) carry CORS headers too.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import io
 import json
 import threading
@@ -83,6 +84,18 @@ def test_tiles_updates_local_grid_and_contributions(tmp_path: Path) -> None:
         except urllib.error.HTTPError as err:
             not_modified = err.code == 304
         assert not_modified
+        # A client that accepts gzip gets the same tile in a fraction of the bytes; PNGs and the event
+        # stream are never gzipped (one is compressed already, the other must flush every event).
+        status, zh, zbody = srv.get_bytes(f"/v1/maps/default/tiles/{tx}/{ty}?format=npy",
+                                          headers={"Accept-Encoding": "gzip"})  # fmt: skip
+        assert status == 200 and zh["content-encoding"] == "gzip" and zh["etag"] == headers["etag"]
+        assert gzip.decompress(zbody) == body and len(zbody) < len(body) / 4
+        status, ph, _ = srv.get_bytes("/v1/maps/default/grid?format=png", headers={"Accept-Encoding": "gzip"})
+        assert status == 200 and "content-encoding" not in ph
+        req = urllib.request.Request(srv.base_url + "/v1/maps/default/updates?max_events=1",
+                                     headers={"Accept-Encoding": "gzip", **srv.auth})  # fmt: skip
+        with urllib.request.urlopen(req, timeout=30) as resp:
+            assert resp.headers.get("content-encoding") is None and b": " in resp.readline()
         assert srv.get_bytes("/v1/maps/default/tiles/9999/9999")[0] == 404
         assert srv.get_bytes("/v1/maps/default/tiles/0/0?format=tiff")[0] == 422
 
