@@ -111,7 +111,7 @@ def _vertex_echo(  # noqa: PLR0917
     """Distance to the nearest audible vertex (module docstring) of a beam at (ox, oy) along ``axis``."""
     best = np.inf
     for k in range(verts.shape[0]):
-        limit = edge_range if verts[k, 2] == 1.0 else corner_range
+        limit = edge_range if verts[k, 2] == 1.0 else corner_range  # kind 1: EDGE (clients/sim/world.py)
         vx = verts[k, 0] - ox
         vy = verts[k, 1] - oy
         d = math.sqrt(vx * vx + vy * vy)
@@ -212,6 +212,11 @@ class SonarModel:
     # edge_range_m. Off by default; the fusion scenarios turn them on (clients/sim/fusion_world.py).
     corner_echo: bool = False
     edge_range_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.edge_range_m is not None and not (math.isfinite(self.edge_range_m) and self.edge_range_m > 0.0):
+            msg = f"edge_range_m must be a finite range > 0 or None, got {self.edge_range_m!r}"
+            raise ValueError(msg)
 
     @property
     def hears_vertices(self) -> bool:

@@ -244,6 +244,8 @@ class FusionRules:
     truncate_ir_no_echo: bool = True
     no_echo_margin_m: float = 0.05
     trust_free_map: bool = True
+    # Case 4's "the map holds it free": log-odds below -0.4, p(occupied) < 0.40 (a cell seen free a few
+    # times; a cell never seen is 0 and keeps the dark-wall truncation).
     free_logodds: float = -0.4
     chi2: float = CHI2_1_99
     ir_sigma_scale: float = 1.0
@@ -251,6 +253,9 @@ class FusionRules:
     def __post_init__(self) -> None:
         if not (self.ir_sigma_scale > 0.0 and math.isfinite(self.ir_sigma_scale) and self.chi2 > 0.0):
             msg = f"need a finite ir_sigma_scale > 0 and chi2 > 0, got {self.ir_sigma_scale!r}, {self.chi2!r}"
+            raise BadRequestError(msg)
+        if not (math.isfinite(self.free_logodds) and self.free_logodds < 0.0):
+            msg = f"free_logodds must be finite and < 0, got {self.free_logodds!r}"
             raise BadRequestError(msg)
 
 

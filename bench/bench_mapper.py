@@ -1,0 +1,71 @@
+"""The mapper alone: scans per second of MapperService.apply on one core, and where the time goes.
+
+Recorded scans of ``--robots`` simulated robots (office world, P3-DX rings, 16 Hz, random-walk pose
+tracking as the simulator's configs ask), interleaved robot by robot as a busy ingest releases them,
+applied in batches of ``--batch`` (the mapper takes up to 512 queued observations at once). Printed per
+batch size (medians of ``--runs``): scans/s, the time per scan, and the part of it spent fusing into the
+global map (MapperService's assembly counter) with its share; the rest is the sensor-model kernels and
+the Python around them (pose tracking, the rate limit, bookkeeping). Small batches fuse each robot's
+increment once per scan, large ones once per several scans.
+
+    .venv/bin/python bench/bench_mapper.py [--robots 125] [--scans-per-robot 48] [--batch 64,512] [--runs 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> None:
+    from clients.sim.robot import SimRobot
+    from services.mapper.service import MapperService, MapperSettings
+    from services.observation import Observation
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--robots", type=int, default=125)
+    parser.add_argument("--scans-per-robot", type=int, default=48)
+    parser.add_argument("--batch", default="64,512")
+    parser.add_argument("--runs", type=int, default=3)
+    args = parser.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+    streams = []
+    for k in range(args.robots):
+        sim = SimRobot(f"r{k}", "office", route=k % 3, sensors="p3dx16", seed=k, rate_hz=16.0, start_index=k)
+        cfg = sim.config().model_copy(update={"robot_id": f"r{k}", "map_id": "m"})
+        streams.append([Observation(0, f"r{k}", "m", cfg, sim.next_scan()) for _ in range(args.scans_per_robot)])
+    obs = [streams[k][i] for i in range(args.scans_per_robot) for k in range(args.robots)]
+    warm = min(200, len(obs) // 4)
+
+    def run(batch: int) -> tuple[float, float, float]:
+        m = MapperService(MapperSettings())
+        m.apply(obs[:warm])  # compile or load the kernels, allocate the first tiles
+        a0 = m.assembly_seconds_total
+        t0 = time.perf_counter()
+        for i in range(warm, len(obs), batch):
+            m.apply(obs[i : i + batch])
+        wall = time.perf_counter() - t0
+        n = len(obs) - warm
+        return n / wall, (m.assembly_seconds_total - a0) / n, wall / n
+
+    print(f"{args.robots} robots x {args.scans_per_robot} scans, interleaved; one core; medians of {args.runs} runs")
+    print(f"{'batch':>6} {'scans/s':>9} {'us/scan':>8} {'assembly us':>12} {'share':>6}")
+    for batch in (int(b) for b in args.batch.split(",")):
+        runs = [run(batch) for _ in range(args.runs)]
+        rate = statistics.median(r[0] for r in runs)
+        per = statistics.median(r[2] for r in runs) * 1e6
+        asm = statistics.median(r[1] for r in runs) * 1e6
+        print(f"{batch:6d} {rate:9,.0f} {per:8.1f} {asm:12.1f} {asm / per:6.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
