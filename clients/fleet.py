@@ -6,10 +6,12 @@ exactly what a real fleet would send: configs, scans with seq and epoch, resends
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -40,6 +42,10 @@ class FleetSettings:
     # Robots report localised poses (truth + noise of these sigmas, with pose_covariance); None: they
     # report raw odometry with the Table 1 drift (dead reckoning).
     localiser_sigma: tuple[float, float] | None = (0.01, 0.0025)
+    # A directory written by ``sonarmap secure-config``: each robot opens its own session with
+    # ``robots/<id>/zenoh.json5`` (its password or certificate; the router's ACL lets it publish only its
+    # own keys), instead of one plain session to ``connect`` for all.
+    secure_dir: Path | None = None
 
 
 def make_robots(settings: FleetSettings) -> list[SimRobot]:
@@ -59,7 +65,8 @@ def make_robots(settings: FleetSettings) -> list[SimRobot]:
 
 
 class Fleet:
-    """Runs the robots on one thread, one zenoh client session shared by their RobotClients."""
+    """Runs the robots on one thread: one zenoh client session shared by their RobotClients, or with
+    ``secure_dir`` one session per robot under its own identity."""
 
     def __init__(self, settings: FleetSettings) -> None:
         self.settings = settings
@@ -77,13 +84,26 @@ class Fleet:
         if self._thread is not None:
             self._thread.join(timeout=flush_s + 10.0)
 
+    def _sessions(self, stack: contextlib.ExitStack, robots: list[SimRobot]) -> list[zenoh.Session]:
+        s = self.settings
+        if s.secure_dir is None:
+            conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(s.connect)))
+            return [stack.enter_context(zenoh.open(conf))] * len(robots)
+        paths = [s.secure_dir / "robots" / r.robot_id / "zenoh.json5" for r in robots]
+        missing = [str(p) for p in paths if not p.is_file()]
+        if missing:
+            msg = f"no zenoh client config for {len(missing)} robot(s) in {s.secure_dir}: {', '.join(missing)}"
+            raise FileNotFoundError(msg)
+        return [stack.enter_context(zenoh.open(zenoh.Config.from_file(str(p)))) for p in paths]
+
     def run(self) -> None:
         s = self.settings
-        conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(s.connect)))
         keys = KeySpace(s.key_prefix)
-        with zenoh.open(conf) as session:
+        with contextlib.ExitStack() as stack:
             robots = make_robots(s)
-            self.clients = [RobotClient(session, r.config(), keys=keys) for r in robots]
+            sessions = self._sessions(stack, robots)
+            self.clients = [RobotClient(session, r.config(), keys=keys) for r, session in zip(robots, sessions,
+                                                                                               strict=True)]
             for r in robots:
                 log.info("simulated robot %s driving in world %s (map %s)", r.robot_id, s.world, s.map_id)
             period = 1.0 / (s.rate_hz * s.speedup)

@@ -123,6 +123,9 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--seed", type=int, default=1, help="seed (robots, odometry error and sonar noise)")
     p.add_argument("--robot-prefix", default="sim", help="robot ids are PREFIX1, PREFIX2, ...")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    p.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                   help="a directory written by `sonarmap secure-config`: each robot connects with its own "
+                   "robots/<id>/zenoh.json5 (identity and router address) instead of --connect")
     p.add_argument("--navigate-to", metavar="X,Y", default=None,
                    help="navigation while mapping: robots start with an empty map at the --start poses and drive to "
                    "X,Y (map metres) with the server's /plan and /steer; --duration bounds the run (default 240 "
@@ -282,14 +285,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     setup_logging(False)
     if args.navigate_to is not None:
+        if args.secure is not None:
+            raise SystemExit("sonarmap sim: --secure drives a plain fleet; --navigate-to connects with --connect")
         return _cmd_navigate(args)
     fleet = Fleet(FleetSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), robots=args.robots,
                                 world=args.world, map_id=args.map_id, rate_hz=args.rate_hz, speed_m_s=args.speed,
                                 seed=args.seed, duration_s=args.duration, preset=args.preset,
                                 key_prefix=args.key_prefix, robot_prefix=args.robot_prefix,
-                                speedup=args.speedup))
-    with contextlib.suppress(KeyboardInterrupt):
-        fleet.run()
+                                speedup=args.speedup, secure_dir=args.secure))
+    try:
+        with contextlib.suppress(KeyboardInterrupt):
+            fleet.run()
+    except FileNotFoundError as error:  # --secure without a config for one of the robots
+        raise SystemExit(f"sonarmap sim: {error}") from None
     unacked = sum(c.unacked for c in fleet.clients)
     refused = sum(len(c.rejects) for c in fleet.clients)
     print(f"sonarmap sim: sent {fleet.sent} scans, {unacked} unacked, {refused} refused", flush=True)

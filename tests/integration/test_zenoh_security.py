@@ -17,6 +17,8 @@ import contextlib
 import json
 import os
 import stat
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -31,7 +33,7 @@ from clients.fleet import FleetSettings, make_robots
 from clients.robot import RobotClient
 from schemas.keys import KeySpace
 from services.zenoh_security import add_secure_config, issue, load_or_create_ca
-from tests.integration.procs import RoleProcess, free_port, wait_until
+from tests.integration.procs import ROOT, RoleProcess, free_port, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -353,7 +355,7 @@ def test_server_and_robot_under_tls_and_acl(tmp_path: Path) -> None:
 
     out, data, keys = tmp_path / "secure", tmp_path / "data", tmp_path / "api-keys.json"
     port = free_port()
-    secure_config("--out", str(out), "--robots", "r1,r2", "--tls", "--listen", f"tcp/127.0.0.1:{port}")
+    secure_config("--out", str(out), "--robots", "r1,r2,s1,s2", "--tls", "--listen", f"tcp/127.0.0.1:{port}")
     svc = {n: str(out / "services" / n / "zenoh.json5") for n in ("ingest", "mapper", "api")}
     [sim] = make_robots(FleetSettings(connect=(), robots=1, robot_prefix="r", map_id="lab", seed=3))
     scans = sim.scans(80)
@@ -366,6 +368,16 @@ def test_server_and_robot_under_tls_and_acl(tmp_path: Path) -> None:
     try:
         for p in procs:
             started.append(p.start(120))
+        # `sonarmap sim --secure`: each simulated robot under its own certificate and password ...
+        sim_cmd = [sys.executable, "-m", "services.cli", "sim", "--secure", str(out), "--robot-prefix", "s",
+                   "--map-id", "lab2", "--duration", "3", "--speedup", "5"]
+        run = subprocess.run([*sim_cmd, "--robots", "2"], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                             check=False)
+        assert run.returncode == 0 and "sent 60 scans, 0 unacked, 0 refused" in run.stdout, run.stdout + run.stderr
+        # ... and a robot without an identity in the directory is named, not started.
+        run = subprocess.run([*sim_cmd, "--robots", "3"], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                             check=False)
+        assert run.returncode != 0 and "robots/s3/zenoh.json5" in run.stderr, run.stdout + run.stderr
         with open_conf(client_dict(out / "robots" / "r1" / "zenoh.json5")) as session:
             robot = RobotClient(session, sim.config())
             for scan in scans[:40]:
