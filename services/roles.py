@@ -104,6 +104,11 @@ def add_ingest(sub: SubParsers[argparse.ArgumentParser]) -> None:
                    "--snapshot-rows (0: only at shutdown; default 60); a restart replays only the rows after it")
     p.add_argument("--snapshot-rows", type=int, default=1000, help="journal rows between snapshots (default 1000)")
     p.add_argument("--no-snapshots", action="store_true", help="keep no snapshots (a restart replays the journal)")
+    p.add_argument("--no-compact", action="store_true",
+                   help="keep the whole journal (default: after each snapshot, drop the rows that neither this "
+                   "ingest's restart nor any mapper it has heard from can still need)")
+    p.add_argument("--forget-mapper", action="append", default=[], metavar="NODE_ID",
+                   help="a decommissioned mapper whose last snapshot position no longer holds compaction back")
     p.set_defaults(func=cmd_ingest)
 
 
@@ -116,7 +121,8 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     journal = Journal(args.data_dir / "journal.sqlite3")
     node = IngestNode(session, KeySpace(args.key_prefix), journal,
                       snapshot_dir=None if args.no_snapshots else args.data_dir / "snapshots-ingest",
-                      snapshot_every_s=args.snapshot_every, snapshot_min_rows=args.snapshot_rows)  # fmt: skip
+                      snapshot_every_s=args.snapshot_every, snapshot_min_rows=args.snapshot_rows,
+                      compact=not args.no_compact, forget_mappers=tuple(args.forget_mapper))  # fmt: skip
     replayed = node.start()
     log.info("ingest up: %s%d journal entries replayed, maps %s",
              f"snapshot at journal position {node.restored_jseq} loaded, " if node.restored_jseq else "", replayed,

@@ -53,6 +53,10 @@ ROLE_RULES: dict[Role, tuple[Rule, ...]] = {
         ("egress", ("declare_subscriber",), ("robots/*/ack", "robots/*/reject", "maps/*/observations")),
         ("ingress", ("declare_queryable", "reply"), ("ingest/**",)),
         ("egress", ("query",), ("ingest/**",)),
+        # The mappers' snapshot floors, which journal compaction waits for (services/ingest/node.py).
+        ("ingress", ("query",), ("mappers/*/q/health",)),
+        ("egress", ("declare_queryable",), ("mappers/*/q/*",)),
+        ("egress", ("reply",), ("mappers/*/q/health",)),
     ),
     "mapper": (
         ("ingress", ("declare_subscriber",), ("maps/*/observations",)),

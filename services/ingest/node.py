@@ -9,8 +9,15 @@ from the journal, so nothing acked is ever only in memory.
 Snapshots (``snapshot_dir``): every ``snapshot_every_s`` once the journal grew by ``snapshot_min_rows``,
 and at a clean stop, the validation state and the release log are written with the journal position they
 include, at a quiescent point (no batch half done: the service's batch lock). A restart loads the newest
-and replays only the journal rows after it; the release numbering goes on where it was. The journal itself
-is kept whole: mappers fetch their catch-up from it (see deploy/SCALING.md).
+and replays only the journal rows after it; the release numbering goes on where it was.
+
+Compaction (``compact``, after each periodic snapshot): mappers catch up from the journal, so a row may go
+only once no mapper can need it. Each mapper reports, per map it holds or owns, the release position all
+its kept snapshots have reached (``snapshot_floor`` in its health). The ingest remembers the last report
+of every mapper it has heard from (kept in its own snapshot, so a mapper that is down still counts at its
+last floor; ``forget_mappers`` drops decommissioned ones) and drops the rows before the lowest floor of
+every map, and never past its own older kept snapshot. A map that no known mapper owns keeps its whole
+history (a future owner will need it), and so does the journal.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ import time
 from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -33,7 +41,16 @@ from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.observation import Observation
 from services.snapshot import SnapshotInfo, SnapshotStore
-from services.transport import QueryServer, encode_observations, frame, int_param, observation_blobs, param
+from services.transport import (
+    QueryServer,
+    encode_observations,
+    frame,
+    get_all,
+    int_param,
+    observation_blobs,
+    param,
+    unframe,
+)
 
 log = logging.getLogger("sonarmap.ingest")
 
@@ -84,6 +101,11 @@ class ReleaseLog:
         with self._lock:
             return {m: len(v.jseqs) for m, v in sorted(self._maps.items())}
 
+    def jseq_at(self, map_id: str, rseq: int) -> int:
+        """Journal position of the map's observation number ``rseq``."""
+        with self._lock:
+            return int(self._maps[map_id].jseqs[rseq])
+
     def page(self, map_id: str, first: int, limit: int) -> list[tuple[int, bytes]]:
         """(jseq, config JSON) of observations first .. first + limit - 1."""
         with self._lock:
@@ -100,6 +122,7 @@ class IngestNode:
     def __init__(
         self, session: zenoh.Session, keys: KeySpace, journal: Journal, *, snapshot_dir: Path | None = None,
         snapshot_every_s: float = 60.0, snapshot_min_rows: int = 1000, snapshot_on_shutdown: bool = True,
+        compact: bool = True, forget_mappers: tuple[str, ...] = (),
     ) -> None:
         self._session = session
         self._keys = keys
@@ -119,6 +142,10 @@ class IngestNode:
         self._stop = threading.Event()
         self._snapshotter: threading.Thread | None = None
         self.snapshots: list[SnapshotInfo] = []
+        self.compact_enabled = compact and snapshot_dir is not None
+        self._forget = set(forget_mappers)
+        # node id -> {"owned": [...], "floor": {map: rseq}}: the last report of every mapper heard from.
+        self._mapper_floors: dict[str, dict[str, Any]] = {}
 
     def _sink(self, released: list[Observation]) -> None:
         by_map: dict[str, list[tuple[Observation, bytes, bytes]]] = {}
@@ -185,6 +212,7 @@ class IngestNode:
             return
         self.service.restore_bytes(data["ingest"])
         self.releases = pickle.loads(data["releases"])  # our own snapshot file, never network input
+        self._mapper_floors = {k: v for k, v in dict(data.get("mappers", {})).items() if k not in self._forget}
         self.restored_jseq = jseq
 
     def maybe_snapshot(self, *, force: bool = False) -> SnapshotInfo | None:
@@ -198,7 +226,7 @@ class IngestNode:
         with self.service.batch_lock:  # no batch half journaled, acked or released
             jseq = self._journal.last_jseq
             payload = {"ingest": self.service.snapshot_bytes(), "releases": pickle.dumps(self.releases, protocol=5),
-                       "created_unix_s": time.time()}  # fmt: skip
+                       "mappers": dict(self._mapper_floors), "created_unix_s": time.time()}  # fmt: skip
         path = self._store.write(jseq, payload)
         info = SnapshotInfo(jseq, path, path.stat().st_size, time.monotonic() - t0)
         self._snapshot_jseq = jseq
@@ -209,9 +237,45 @@ class IngestNode:
     def _snapshot_loop(self) -> None:
         while not self._stop.wait(self.snapshot_every_s):
             try:
-                self.maybe_snapshot()
+                if self.maybe_snapshot() is not None and self.compact_enabled:
+                    self.compact()
             except Exception:
-                log.exception("ingest snapshot failed (the journal keeps everything; retrying later)")
+                log.exception("ingest snapshot or compaction failed (the journal keeps everything; retrying later)")
+
+    def _refresh_mapper_floors(self) -> None:
+        for _, ok, _ in get_all(self._session, self._keys.mapper_query("*", "health"), timeout_s=5.0):
+            if ok is None:
+                continue
+            header, _ = unframe(ok)
+            node = str(header.get("node_id", ""))
+            if node and node not in self._forget and isinstance(header.get("snapshot_floor"), dict):
+                self._mapper_floors[node] = {"owned": [str(m) for m in header.get("owned", [])],
+                                             "floor": {str(m): int(r) for m, r in header["snapshot_floor"].items()}}
+
+    def compaction_floor(self) -> int:
+        """The journal position up to which no known mapper, nor this ingest's restart, needs a row."""
+        self._refresh_mapper_floors()
+        upto = self._store.oldest_kept() if self._store is not None else None
+        if upto is None:
+            return 0
+        for map_id, count in self.releases.counts().items():
+            owners = [rec for rec in self._mapper_floors.values() if "*" in rec["owned"] or map_id in rec["owned"]]
+            if not owners:
+                return 0  # nobody known owns it: a future owner needs its whole history
+            needed = min(int(rec["floor"].get(map_id, 0)) for rec in owners)
+            if needed < count:
+                upto = min(upto, self.releases.jseq_at(map_id, needed) - 1)
+        return max(upto, 0)
+
+    def compact(self) -> int:
+        """Drop the journal rows no one can need (module docstring); returns the rows dropped."""
+        upto = self.compaction_floor()
+        if upto <= self._journal.compacted_to:
+            return 0
+        dropped = self._journal.compact(upto)
+        log.info("journal compacted up to position %d: %d rows dropped (mappers' floors %s)", upto, dropped,
+                 {n: r["floor"] for n, r in sorted(self._mapper_floors.items())})  # fmt: skip
+        return dropped
 
     # ------------------------------------------------------------------ queryables
 
@@ -222,6 +286,10 @@ class IngestNode:
         limit = min(MAX_PAGE, max(1, int_param(query, "limit", MAX_PAGE)))
         page = self.releases.page(map_id, first, limit)
         payloads = self._journal.payloads([j for j, _ in page])
+        if len(payloads) < len(page):
+            msg = (f"observations {first}.. of map {map_id!r} were compacted out of the journal behind the mappers' "
+                   "snapshots: start this mapper from a snapshot (copy another owner's snapshots-<node-id>)")
+            raise NotFoundError(msg)
         items = []
         for jseq, config_json in page:
             raw_scan = payloads[jseq]

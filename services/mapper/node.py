@@ -30,6 +30,7 @@ from schemas.keys import KeySpace
 from schemas.wire import RobotConfig
 from services.embedded import region_at
 from services.errors import BadRequestError, NotFoundError, UnavailableError
+from services.mapper.map_state import atomic_write
 from services.mapper.service import MapperService, MapperSettings
 from services.observation import Observation
 from services.progress import Progress
@@ -43,6 +44,7 @@ from services.transport import (
     get_one,
     int_param,
     param,
+    raise_error,
 )
 
 log = logging.getLogger("sonarmap.mapper")
@@ -134,6 +136,22 @@ class MapperNode:
     def _handed(self) -> int:
         return sum(self._expected.values())
 
+    def snapshot_floor(self) -> dict[str, int]:
+        """Per map this mapper holds or owns, the release position every kept snapshot has reached: a
+        restart (from the newest snapshot, or the older one if the newest is unreadable) never needs an
+        observation before it. 0 for a map without snapshots (all of its history may be needed)."""
+        maps = set(self._expected) | set(self.mapper.map_ids()) | {m for m in self.owned if m != "*"}
+        sides = [] if self._store is None else [p.with_suffix(".json") for _, p in self._store.list()]
+        positions = []
+        for side in sides:
+            try:
+                positions.append({str(k): int(v) for k, v in json.loads(side.read_text())["expected"].items()})
+            except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                return dict.fromkeys(maps, 0)  # a kept snapshot of unknown position: vouch for nothing
+        if not positions:
+            return dict.fromkeys(maps, 0)
+        return {m: min(p.get(m, 0) for p in positions) for m in maps}
+
     def _restore(self) -> None:
         if self._store is None:
             return
@@ -166,6 +184,12 @@ class MapperNode:
         payload = {"node_id": self.node_id, "owned": list(self.owned), "expected": dict(self._expected),
                    "mapper": self.mapper.snapshot_bytes(), "created_unix_s": time.time()}  # fmt: skip
         path = self._store.write(handed, payload)
+        # The release positions it holds, readable without loading it (the ingest compacts behind them).
+        atomic_write(path.with_suffix(".json"), json.dumps({"expected": dict(self._expected)}).encode())
+        kept = {p.with_suffix(".json") for _, p in self._store.list()}
+        for side in self._store.directory.glob("snapshot-*.json"):
+            if side not in kept:
+                side.unlink(missing_ok=True)
         info = SnapshotInfo(handed, path, path.stat().st_size, time.monotonic() - t0)
         self._snapshot_at = handed
         self.snapshots.append(info)
@@ -195,6 +219,8 @@ class MapperNode:
                     self.caught_up.set()
                 except UnavailableError as exc:
                     log.warning("cannot reach the ingest to catch up (%s); retrying", exc)
+                except NotFoundError as exc:
+                    log.error("cannot catch up: %s", exc)
                 next_sync = time.monotonic() + SYNC_EVERY_S
             try:
                 payload = self._inbox.get(timeout=0.1)
@@ -211,6 +237,8 @@ class MapperNode:
                 self._take(batch.map_id, batch.first_rseq, batch.observations)
             except UnavailableError as exc:
                 log.warning("gap in map %s not filled yet (%s)", batch.map_id, exc)
+            except NotFoundError as exc:
+                log.error("gap in map %s cannot be filled: %s", batch.map_id, exc)
 
     def _take(self, map_id: str, first: int, observations: list[Observation]) -> None:
         expected = self._expected.get(map_id, 0)
@@ -239,11 +267,15 @@ class MapperNode:
             expected = self._expected.get(map_id, 0)
             selector = f"{self._keys.released(map_id)}?from={expected};limit={min(CATCHUP_PAGE, until - expected)}"
             replies = self._session.get(selector, timeout=30.0)
-            payload = None
+            payload = error = None
             for r in replies:
                 if r.ok is not None:
                     payload = r.ok.payload.to_bytes()
+                elif r.err is not None:
+                    error = r.err.payload.to_bytes()
             if payload is None:
+                if error is not None:
+                    raise_error(error)  # e.g. those observations were compacted away (NotFoundError)
                 msg = "no reply from the ingest's released queryable"
                 raise UnavailableError(msg)
             batch = decode_observations(payload, self._configs)
@@ -380,6 +412,7 @@ class MapperNode:
             "node_id": self.node_id, "owned": list(self.owned), "maps": self.mapper.map_ids(),
             "expected": dict(self._expected), "lag": self.mapper.lag, "last_jseq": self.mapper.last_jseq,
             "applied": self.mapper.applied, "caught_up": self.caught_up.is_set(),
+            "snapshot_floor": self.snapshot_floor(),
             "stats": {k: (v if k != "scan_seconds_buckets" else [[1e308 if e == float("inf") else e, n] for e, n in v])
                       for k, v in self.mapper.stats().items()},
         }))]

@@ -9,9 +9,11 @@ their snapshots and catch up only what came after.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import shutil
 import signal
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -117,7 +119,8 @@ def _integrated(api: RoleProcess, map_id: str) -> int:
 def test_ingest_and_mapper_restart_from_their_snapshots_and_catch_up_only_the_rest(tmp_path: Path) -> None:
     data = tmp_path / "data"
     args = ["--snapshot-every", "0.5", "--snapshot-rows", "50"]
-    with Topology(data, mappers={"m1": "*"}, apis=1, mapper_args=args, ingest_args=args) as topo:
+    # --no-compact: the end compares with a server rebuilding the map from the whole journal.
+    with Topology(data, mappers={"m1": "*"}, apis=1, mapper_args=args, ingest_args=[*args, "--no-compact"]) as topo:
         (api,) = topo.apis
         _sim(topo.endpoint, "a", "a", robots=2, scans=100, seed="21")
         assert wait_until(lambda: _integrated(api, "a") == 200, 120)
@@ -166,3 +169,42 @@ def test_ingest_and_mapper_restart_from_their_snapshots_and_catch_up_only_the_re
         assert wait_until(lambda: srv.get_json("/healthz")["mapper_lag"] == 0, 120)
         status, _, body = srv.get_bytes("/v1/maps/a/grid?format=npy")
         assert status == 200 and hashlib.sha256(body).hexdigest() == digest
+
+
+def _journal_rows(data: Path) -> int:
+    with contextlib.closing(sqlite3.connect(f"file:{data / 'journal.sqlite3'}?mode=ro", uri=True)) as db:
+        return int(db.execute("SELECT COUNT(*) FROM journal").fetchone()[0])
+
+
+def test_ingest_compacts_its_journal_behind_the_mappers_snapshots(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    args = ["--snapshot-every", "0.5", "--snapshot-rows", "50"]
+    with Topology(data, mappers={"m1": "a", "m2": "b"}, apis=1, mapper_args=args, ingest_args=args) as topo:
+        (api,) = topo.apis
+        _sim(topo.endpoint, "a", "a", robots=2, scans=100, seed="31")
+        _sim(topo.endpoint, "b", "b", robots=1, scans=100, seed="32")
+        assert wait_until(lambda: _integrated(api, "a") == 200 and _integrated(api, "b") == 100, 120)
+        # Both mappers snapshot; the ingest hears their floors and drops the rows behind them.
+        assert wait_until(lambda: any("journal compacted up to position" in line for line in topo.ingest.lines), 60), \
+            topo.ingest.lines[-20:]  # fmt: skip
+        assert _journal_rows(data) < 300  # 300 scans and 3 configs were journaled
+        digests = {m: grid_digest(api, m)[0] for m in ("a", "b")}
+
+        # A mapper killed after compaction restarts from its snapshot: nothing it needs was dropped.
+        topo.restart_mapper("m1", hard=True)
+        assert wait_until(lambda: _integrated(api, "a") == 200, 120)
+        assert grid_digest(api, "a")[0] == digests["a"]
+        # So does the ingest (its own snapshot is never compacted past).
+        topo.restart_ingest(hard=True)
+        _sim(topo.endpoint, "b", "c", robots=1, scans=20, seed="33")
+        assert wait_until(lambda: _integrated(api, "b") == 120, 120)
+
+        # A new mapper for map a without any snapshot cannot rebuild it from the compacted journal: it
+        # says so (and from then on its floor of 0 holds compaction of map a back).
+        fresh = RoleProcess("mapper", ["--zenoh-connect", topo.endpoint, "--maps", "a", "--node-id", "m3",
+                                       "--data-dir", str(tmp_path / "m3")]).start()  # fmt: skip
+        try:
+            assert wait_until(lambda: any("compacted out of the journal" in line for line in fresh.lines), 60), \
+                fresh.lines[-20:]  # fmt: skip
+        finally:
+            fresh.stop()
