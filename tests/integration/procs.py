@@ -202,14 +202,16 @@ class Topology:
     """router + ingest + mappers + api replicas on loopback (the deploy/one-host layout, in a temp dir)."""
 
     def __init__(self, data_dir: Path, mappers: dict[str, str], apis: int = 2, mapper_args: list[str] | None = None,
-                 ingest_args: list[str] | None = None):
+                 ingest_args: list[str] | None = None, *, compact: bool = False):
         self.data_dir = data_dir
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.mapper_maps = mappers
         self.mapper_args = mapper_args or []
         self.router = RoleProcess("router", ["--listen", self.endpoint])
-        self.ingest_args = ["--zenoh-connect", self.endpoint, "--data-dir", str(data_dir), *(ingest_args or [])]
+        # Tests compare with `sonarmap serve` on a copy of the journal, which compaction would cut short.
+        self.ingest_args = ["--zenoh-connect", self.endpoint, "--data-dir", str(data_dir), *(ingest_args or []),
+                            *([] if compact else ["--no-compact"])]
         self.ingest = RoleProcess("ingest", self.ingest_args)
         self.mappers = {name: self._mapper(name) for name in mappers}
         self.apis = [RoleProcess("api", ["--zenoh-connect", self.endpoint, "--http-port", "0", "--api-keys",

@@ -119,8 +119,8 @@ def _integrated(api: RoleProcess, map_id: str) -> int:
 def test_ingest_and_mapper_restart_from_their_snapshots_and_catch_up_only_the_rest(tmp_path: Path) -> None:
     data = tmp_path / "data"
     args = ["--snapshot-every", "0.5", "--snapshot-rows", "50"]
-    # --no-compact: the end compares with a server rebuilding the map from the whole journal.
-    with Topology(data, mappers={"m1": "*"}, apis=1, mapper_args=args, ingest_args=[*args, "--no-compact"]) as topo:
+    # Not compacted (Topology's default): the end compares with a server rebuilding from the whole journal.
+    with Topology(data, mappers={"m1": "*"}, apis=1, mapper_args=args, ingest_args=args) as topo:
         (api,) = topo.apis
         _sim(topo.endpoint, "a", "a", robots=2, scans=100, seed="21")
         assert wait_until(lambda: _integrated(api, "a") == 200, 120)
@@ -179,7 +179,8 @@ def _journal_rows(data: Path) -> int:
 def test_ingest_compacts_its_journal_behind_the_mappers_snapshots(tmp_path: Path) -> None:
     data = tmp_path / "data"
     args = ["--snapshot-every", "0.5", "--snapshot-rows", "50"]
-    with Topology(data, mappers={"m1": "a", "m2": "b"}, apis=1, mapper_args=args, ingest_args=args) as topo:
+    with Topology(data, mappers={"m1": "a", "m2": "b"}, apis=1, mapper_args=args, ingest_args=args,
+                  compact=True) as topo:
         (api,) = topo.apis
         _sim(topo.endpoint, "a", "a", robots=2, scans=100, seed="31")
         _sim(topo.endpoint, "b", "b", robots=1, scans=100, seed="32")

@@ -142,8 +142,8 @@ def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: 
 
 def test_sim_navigate_command(server: ServeProcess) -> None:
     cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", server.zenoh_endpoint, "--api-key",
-           str(server.admin_key), "--api-url", server.base_url, "--navigate-to", ",".join(str(v) for v in DEFAULT_GOAL), "--map-id", "nav-cli",
-           "--robot-prefix", "cli", "--speedup", str(SPEEDUP), "--duration", "150"]
+           str(server.admin_key), "--api-url", server.base_url, "--navigate-to", ",".join(str(v) for v in DEFAULT_GOAL),
+           "--map-id", "nav-cli", "--robot-prefix", "cli", "--speedup", str(SPEEDUP), "--duration", "150"]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     lines = [line for line in out.stdout.splitlines() if line.startswith("sonarmap sim: cli")]
     assert out.returncode == 0, out.stdout + out.stderr[-2000:]

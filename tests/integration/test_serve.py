@@ -76,7 +76,7 @@ def test_simulated_fleet_maps_the_room(tmp_path: Path) -> None:
         assert scores.precision > 0.6
         assert scores.recall > 0.5
 
-        status, headers, png = srv.get_bytes("/v1/maps/default/grid?format=png")
+        status, _, png = srv.get_bytes("/v1/maps/default/grid?format=png")
         assert status == 200 and png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
