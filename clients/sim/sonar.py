@@ -52,8 +52,8 @@ _T_MIN = 1e-9  # a ray starting on a surface does not hit that surface at t = 0
 
 
 @numba.njit(cache=True, nogil=True)
-def _ray_hit(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray, cos_min: float) -> float:  # noqa: PLR0917
-    """Distance along the unit ray to the first surface, inf if none or a specular miss."""
+def _nearest(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray) -> tuple[float, float]:
+    """(distance along the unit ray to the first surface, |cos| of its angle of incidence); (inf, 1) if none."""
     best = np.inf
     best_cos = 1.0
     for k in range(seg.shape[0]):
@@ -75,31 +75,15 @@ def _ray_hit(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray, cos_mi
         best = t
         # |cos(incidence)| = |d x e| / |e| for a unit ray direction d.
         best_cos = abs(denom) / math.sqrt(ex * ex + ey * ey)
-    if best_cos < cos_min:
-        return np.inf
-    return best
+    return best, best_cos
 
 
 @numba.njit(cache=True, nogil=True)
-def _first_hit(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray) -> float:
-    """Distance along the unit ray to the first surface at any incidence, inf if none."""
-    best = np.inf
-    for k in range(seg.shape[0]):
-        ax = seg[k, 0]
-        ay = seg[k, 1]
-        ex = seg[k, 2] - ax
-        ey = seg[k, 3] - ay
-        denom = dx * ey - dy * ex
-        if denom == 0.0:
-            continue
-        wx = ax - ox
-        wy = ay - oy
-        t = (wx * ey - wy * ex) / denom
-        if t <= _T_MIN or t >= best:
-            continue
-        s = (wx * dy - wy * dx) / denom
-        if 0.0 <= s <= 1.0:
-            best = t
+def _ray_hit(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray, cos_min: float) -> float:  # noqa: PLR0917
+    """Distance along the unit ray to the first surface, inf if none or a specular miss."""
+    best, best_cos = _nearest(ox, oy, dx, dy, seg)
+    if best_cos < cos_min:
+        return np.inf
     return best
 
 
@@ -122,7 +106,7 @@ def _vertex_echo(  # noqa: PLR0917
         if off > half_width:
             continue
         # In line of sight: nothing before the vertex itself (its own surfaces meet the line at d).
-        if _first_hit(ox, oy, vx / d, vy / d, seg) < d * (1.0 - 1e-7) - 1e-9:
+        if _nearest(ox, oy, vx / d, vy / d, seg)[0] < d * (1.0 - 1e-7) - 1e-9:
             continue
         best = d
     return best
