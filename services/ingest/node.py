@@ -22,6 +22,7 @@ history (a future owner will need it), and so does the journal.
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import pickle
@@ -62,10 +63,12 @@ MAX_PAGE = 4096
 class _MapLog:
     jseqs: array = field(default_factory=lambda: array("q"))  # type: ignore[type-arg]
     configs: array = field(default_factory=lambda: array("i"))  # type: ignore[type-arg]
+    base: int = 0  # rseq of jseqs[0]: the entries before it were trimmed with the journal rows they named
 
 
 class ReleaseLog:
-    """Per map, the journal position and config of every released observation, in release order."""
+    """Per map, the journal position and config of every released observation, in release order; the
+    entries behind a journal compaction are trimmed (``trim``), their numbers stay taken."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -77,7 +80,7 @@ class ReleaseLog:
         """Record observations of one map; returns the rseq of the first."""
         with self._lock:
             mlog = self._maps.setdefault(map_id, _MapLog())
-            first = len(mlog.jseqs)
+            first = mlog.base + len(mlog.jseqs)
             for obs, config_json, _ in items:
                 c = self._config_index.get(config_json)
                 if c is None:
@@ -99,21 +102,43 @@ class ReleaseLog:
 
     def counts(self) -> dict[str, int]:
         with self._lock:
-            return {m: len(v.jseqs) for m, v in sorted(self._maps.items())}
+            return {m: v.base + len(v.jseqs) for m, v in sorted(self._maps.items())}
 
-    def jseq_at(self, map_id: str, rseq: int) -> int:
-        """Journal position of the map's observation number ``rseq``."""
+    def retained(self) -> int:
+        """Entries held (not trimmed), over all maps."""
         with self._lock:
-            return int(self._maps[map_id].jseqs[rseq])
+            return sum(len(v.jseqs) for v in self._maps.values())
 
-    def page(self, map_id: str, first: int, limit: int) -> list[tuple[int, bytes]]:
-        """(jseq, config JSON) of observations first .. first + limit - 1."""
+    def jseq_at(self, map_id: str, rseq: int) -> int | None:
+        """Journal position of the map's observation number ``rseq``; None if it was trimmed."""
+        with self._lock:
+            mlog = self._maps[map_id]
+            return None if rseq < mlog.base else int(mlog.jseqs[rseq - mlog.base])
+
+    def trim(self, upto_jseq: int) -> int:
+        """Drop the entries naming journal rows at or below ``upto_jseq`` (compacted); returns how many."""
+        dropped = 0
+        with self._lock:
+            for mlog in self._maps.values():
+                k = bisect.bisect_right(mlog.jseqs, upto_jseq)  # a map's jseqs increase with its rseq
+                if k:
+                    del mlog.jseqs[:k]
+                    del mlog.configs[:k]
+                    mlog.base += k
+                    dropped += k
+        return dropped
+
+    def page(self, map_id: str, first: int, limit: int) -> list[tuple[int, bytes]] | None:
+        """(jseq, config JSON) of observations first .. first + limit - 1; None if ``first`` was trimmed."""
         with self._lock:
             mlog = self._maps.get(map_id)
             if mlog is None:
                 return []
-            end = min(len(mlog.jseqs), first + limit)
-            return [(mlog.jseqs[k], self._config_blobs[mlog.configs[k]]) for k in range(first, end)]
+            if first < mlog.base:
+                return None
+            end = min(mlog.base + len(mlog.jseqs), first + limit)
+            return [(mlog.jseqs[k - mlog.base], self._config_blobs[mlog.configs[k - mlog.base]])
+                    for k in range(first, end)]  # fmt: skip
 
 
 class IngestNode:
@@ -264,7 +289,9 @@ class IngestNode:
                 return 0  # nobody known owns it: a future owner needs its whole history
             needed = min(int(rec["floor"].get(map_id, 0)) for rec in owners)
             if needed < count:
-                upto = min(upto, self.releases.jseq_at(map_id, needed) - 1)
+                at = self.releases.jseq_at(map_id, needed)
+                # Trimmed already (a mapper new since then needs history that is gone): no further.
+                upto = min(upto, self._journal.compacted_to if at is None else at - 1)
         return max(upto, 0)
 
     def compact(self) -> int:
@@ -273,8 +300,9 @@ class IngestNode:
         if upto <= self._journal.compacted_to:
             return 0
         dropped = self._journal.compact(upto)
-        log.info("journal compacted up to position %d: %d rows dropped (mappers' floors %s)", upto, dropped,
-                 {n: r["floor"] for n, r in sorted(self._mapper_floors.items())})  # fmt: skip
+        trimmed = self.releases.trim(upto)
+        log.info("journal compacted up to position %d: %d rows dropped, %d release entries trimmed (mappers' "
+                 "floors %s)", upto, dropped, trimmed, {n: r["floor"] for n, r in sorted(self._mapper_floors.items())})
         return dropped
 
     # ------------------------------------------------------------------ queryables
@@ -285,8 +313,8 @@ class IngestNode:
         first = max(0, int_param(query, "from", 0))
         limit = min(MAX_PAGE, max(1, int_param(query, "limit", MAX_PAGE)))
         page = self.releases.page(map_id, first, limit)
-        payloads = self._journal.payloads([j for j, _ in page])
-        if len(payloads) < len(page):
+        payloads = self._journal.payloads([j for j, _ in page or ()])
+        if page is None or len(payloads) < len(page):
             msg = (f"observations {first}.. of map {map_id!r} were compacted out of the journal behind the mappers' "
                    "snapshots: start this mapper from a snapshot (copy another owner's snapshots-<node-id>)")
             raise NotFoundError(msg)
@@ -304,7 +332,8 @@ class IngestNode:
         svc = self.service
         if op == "health":
             body = {"journal_jseq": svc.journal_jseq, "failed": svc.failed, "robots": len(svc.robot_ids()),
-                    "released": self.releases.counts(), "totals": svc.totals()}
+                    "released": self.releases.counts(), "totals": svc.totals(),
+                    "journal_compacted_to": self._journal.compacted_to, "release_entries": self.releases.retained()}
             return [(key, frame(body))]
         if op == "robots":
             states = [s for r in svc.robot_ids() if (s := svc.robot_state(r)) is not None]

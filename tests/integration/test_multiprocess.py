@@ -17,10 +17,15 @@ import sqlite3
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
+import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
+from schemas.keys import KeySpace
+from schemas.zenoh_conf import zenoh_config_json5
+from services.transport import get_one
 from tests.integration.procs import ROOT, RoleProcess, Topology, serving, wait_until
 
 pytestmark = pytest.mark.integration
@@ -171,6 +176,13 @@ def test_ingest_and_mapper_restart_from_their_snapshots_and_catch_up_only_the_re
         assert status == 200 and hashlib.sha256(body).hexdigest() == digest
 
 
+def _ingest_health(endpoint: str) -> dict[str, Any]:
+    conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=[endpoint]))
+    with zenoh.open(conf) as session:
+        header, _ = get_one(session, KeySpace().ingest_query("health"), what="the ingest")
+    return header
+
+
 def _journal_rows(data: Path) -> int:
     with contextlib.closing(sqlite3.connect(f"file:{data / 'journal.sqlite3'}?mode=ro", uri=True)) as db:
         return int(db.execute("SELECT COUNT(*) FROM journal").fetchone()[0])
@@ -189,6 +201,10 @@ def test_ingest_compacts_its_journal_behind_the_mappers_snapshots(tmp_path: Path
         assert wait_until(lambda: any("journal compacted up to position" in line for line in topo.ingest.lines), 60), \
             topo.ingest.lines[-20:]  # fmt: skip
         assert _journal_rows(data) < 300  # 300 scans and 3 configs were journaled
+        # The release log is trimmed with the journal; the release numbers stay where they were.
+        health = _ingest_health(topo.endpoint)
+        assert health["released"] == {"a": 200, "b": 100} and health["journal_compacted_to"] > 0, health
+        assert health["release_entries"] < 300, health
         digests = {m: grid_digest(api, m)[0] for m in ("a", "b")}
 
         # A mapper killed after compaction restarts from its snapshot: nothing it needs was dropped.
