@@ -94,6 +94,7 @@ class MapperNode:
         self._snapshot_at = 0  # observations handed to the mapper when the last snapshot was written
         self.restored_from = 0  # observations the loaded snapshot held (0: started empty)
         self.snapshots: list[SnapshotInfo] = []
+        self._positions: list[dict[str, int]] | None = []  # see _read_positions
 
     def owns(self, map_id: str) -> bool:
         return "*" in self.owned or map_id in self.owned
@@ -101,6 +102,7 @@ class MapperNode:
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
+        self._positions = self._read_positions()
         self._restore()
         self.mapper.start()
         keys = [self._keys.observations("*")] if "*" in self.owned else [self._keys.observations(m) for m in self.owned]
@@ -136,18 +138,26 @@ class MapperNode:
     def _handed(self) -> int:
         return sum(self._expected.values())
 
+    def _read_positions(self) -> list[dict[str, int]] | None:
+        """The release positions of the kept snapshots, from their sidecars (at start and after each
+        snapshot, not per query); None if one of them is unreadable (vouch for nothing)."""
+        if self._store is None:
+            return []
+        positions = []
+        for _, path in self._store.list():
+            try:
+                expected = json.loads(path.with_suffix(".json").read_text())["expected"]
+                positions.append({str(k): int(v) for k, v in expected.items()})
+            except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                return None
+        return positions
+
     def snapshot_floor(self) -> dict[str, int]:
         """Per map this mapper holds or owns, the release position every kept snapshot has reached: a
         restart (from the newest snapshot, or the older one if the newest is unreadable) never needs an
         observation before it. 0 for a map without snapshots (all of its history may be needed)."""
         maps = set(self._expected) | set(self.mapper.map_ids()) | {m for m in self.owned if m != "*"}
-        sides = [] if self._store is None else [p.with_suffix(".json") for _, p in self._store.list()]
-        positions = []
-        for side in sides:
-            try:
-                positions.append({str(k): int(v) for k, v in json.loads(side.read_text())["expected"].items()})
-            except (OSError, ValueError, KeyError, TypeError, AttributeError):
-                return dict.fromkeys(maps, 0)  # a kept snapshot of unknown position: vouch for nothing
+        positions = self._positions
         if not positions:
             return dict.fromkeys(maps, 0)
         return {m: min(p.get(m, 0) for p in positions) for m in maps}
@@ -190,6 +200,7 @@ class MapperNode:
         for side in self._store.directory.glob("snapshot-*.json"):
             if side not in kept:
                 side.unlink(missing_ok=True)
+        self._positions = self._read_positions()
         info = SnapshotInfo(handed, path, path.stat().st_size, time.monotonic() - t0)
         self._snapshot_at = handed
         self.snapshots.append(info)

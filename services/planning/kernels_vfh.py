@@ -147,6 +147,18 @@ def _smooth_circular(h: np.ndarray, l_half: int) -> np.ndarray:
 
 
 @_kernel
+def _cells_within(
+    nx: int, ny: int, ox: float, oy: float, res: float, x: float, y: float, reach_m: float,
+) -> tuple[int, int, int, int]:  # fmt: skip
+    """(ix0, ix1, iy0, iy1), inclusive and clipped to an (ny, nx) grid: the cells within reach_m of (x, y)."""
+    ix0 = max(0, math.floor((x - reach_m - ox) / res))
+    ix1 = min(nx - 1, math.floor((x + reach_m - ox) / res))
+    iy0 = max(0, math.floor((y - reach_m - oy) / res))
+    iy1 = min(ny - 1, math.floor((y + reach_m - oy) / res))
+    return ix0, ix1, iy0, iy1
+
+
+@_kernel
 def _blocked_ahead(
     grid: np.ndarray, ox: float, oy: float, res: float, x: float, y: float, yaw: float, length_m: float,
     half_width_m: float, cv_min: int,
@@ -155,10 +167,7 @@ def _blocked_ahead(
     ny, nx = grid.shape
     reach = math.hypot(length_m, half_width_m)
     c, s = math.cos(yaw), math.sin(yaw)
-    ix0 = max(0, math.floor((x - reach - ox) / res))
-    ix1 = min(nx - 1, math.floor((x + reach - ox) / res))
-    iy0 = max(0, math.floor((y - reach - oy) / res))
-    iy1 = min(ny - 1, math.floor((y + reach - oy) / res))
+    ix0, ix1, iy0, iy1 = _cells_within(nx, ny, ox, oy, res, x, y, reach)
     for iy in range(iy0, iy1 + 1):
         dy = oy + (iy + 0.5) * res - y
         for ix in range(ix0, ix1 + 1):
@@ -186,10 +195,7 @@ def _near_mask(
     out = np.zeros(n_sectors, dtype=np.bool_)
     ny, nx = grid.shape
     alpha = _TWO_PI / n_sectors
-    ix0 = max(0, math.floor((x - reach_m - ox) / res))
-    ix1 = min(nx - 1, math.floor((x + reach_m - ox) / res))
-    iy0 = max(0, math.floor((y - reach_m - oy) / res))
-    iy1 = min(ny - 1, math.floor((y + reach_m - oy) / res))
+    ix0, ix1, iy0, iy1 = _cells_within(nx, ny, ox, oy, res, x, y, reach_m)
     for iy in range(iy0, iy1 + 1):
         dy = oy + (iy + 0.5) * res - y
         for ix in range(ix0, ix1 + 1):

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import base64
 import json
-import time
 import urllib.parse
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -137,15 +136,6 @@ def browser(playwright_driver: Any, tmp_path: Path) -> Iterator[BrowserPage]:
         yield bp
     finally:
         context.close()
-
-
-def wait_for(predicate: Any, timeout_s: float, interval_s: float = 0.1) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(interval_s)
-    return bool(predicate())
 
 
 def dumps(value: Any) -> str:
