@@ -26,6 +26,10 @@ Scores (``score_map``), ``near_m`` = 0.2 m:
 - ``coverage``: observable cells predicted occupied or free / observable cells (for information).
 
 Each ratio is 0 where its denominator is 0.
+
+Issue 13's targets for the mapper's default settings, against the naive axis-only baseline of the same
+run (clients/sim/naive.py): ``F1_RATIO_TARGET`` (F1 at least 1.5 times the baseline's) and
+``FALSE_FREE_TARGET`` (at most 3 % of the observable walls read free), in every scenario.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ FREE_THRESH = 0.35
 NEAR_M = 0.2
 MIN_MOVE_M = 0.1
 MIN_TURN_DEG = 5.0
+F1_RATIO_TARGET = 1.5
+FALSE_FREE_TARGET = 0.03
 
 
 def sensor_table(config: RobotConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
