@@ -73,6 +73,26 @@ class RobotState(ApiModel):
         default=None, description="row-major 3x3 covariance of (x, y, yaw) at the last integrated scan"
     )
     ellipse_90: Ellipse | None = Field(default=None, description="90% confidence ellipse of the position")
+    # What became of the robot's readings (one range of one sensor in one scan), summed over its maps.
+    readings_mapped: int = Field(
+        default=0, description="readings whose evidence reached the global map (at once, or after being held)"
+    )
+    readings_not_mapped: dict[str, int] = Field(
+        default_factory=dict,
+        description="readings that did not reach the map when they arrived, by reason: rate_limit (the sensor "
+        "moved less than a cell and turned less than 5 deg since its last used reading), repeated_pose (the "
+        "same at exactly the previous scan's pose), no_echo (no-echo readings the sensor model skips), "
+        "too_uncertain (pose too uncertain for the uncertainty-aware update), held (kept in the robot's local "
+        "grid while its anchor pose is more uncertain than half a cell; readings_held_then_fused of them "
+        "reached the map later)",
+    )
+    readings_held_then_fused: int = Field(default=0, description="held readings that reached the map later")
+    localiser: bool | None = Field(
+        default=None,
+        description="the robot sent a pose_covariance within the last 30 s of its clock: under the default anchor "
+        "policy (auto) its evidence is held while its pose is uncertain, otherwise it is mapped at its odometry "
+        "pose; None before the mapper has seen a scan",
+    )
 
 
 class RobotList(ApiModel):

@@ -77,10 +77,12 @@ def add_mapping_flags(p: argparse.ArgumentParser) -> None:
                    help="cell size of the robots' local grids in metres (default: the map's; e.g. 0.02 as in "
                    "the papers for close-range work, with a map resolution that is a multiple of it)")
     p.add_argument("--local-size", type=int, default=200, help="local grid window in cells (default 200)")
-    p.add_argument("--anchor-policy", choices=["hold", "insert"], default="hold",
+    p.add_argument("--anchor-policy", choices=["auto", "hold", "insert"], default="auto",
                    help="evidence whose anchor pose is more uncertain than half a cell (ALGORITHMS.md 10.4): "
-                   "hold it in the local grid until the pose is certain again, or insert it anyway "
-                   "(default hold; maps with the uncertainty model account for the pose error per reading)")
+                   "hold it in the local grid until the pose is certain again, insert it anyway, or auto: hold it "
+                   "for robots with a localiser (a pose_covariance in their last 30 s) and insert it for "
+                   "odometry-only robots, whose pose never becomes certain again (default auto; maps with the "
+                   "uncertainty model account for the pose error per reading)")
 
 
 def add_auth_flags(p: argparse.ArgumentParser) -> None:

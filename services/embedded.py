@@ -12,6 +12,7 @@ from schemas.api import Ellipse, Health, MapSummary, RobotState
 from services.api.backend import MAX_REGION_CELLS, ChangeBatch, LocalGridData, Region, TileData
 from services.errors import NotFoundError, RegionTooLargeError
 from services.ingest.service import IngestService
+from services.mapper.accounting import merge_accounts
 from services.mapper.assembly import clamp_read
 from services.mapper.pose import ellipse90
 from services.mapper.service import MapperService
@@ -95,15 +96,18 @@ class EmbeddedBackend:
         return self._with_pose(state)
 
     def _with_pose(self, state: RobotState) -> RobotState:
+        """The ingest's view of the robot plus the mapper's: pose covariance, what became of its readings."""
+        update: dict[str, Any] = {}
         tracked = self._mapper.robot_pose(state.robot_id)
-        if tracked is None:
-            return state
-        _, cov = tracked
-        major, minor, angle = ellipse90(cov[:2, :2])
-        return state.model_copy(update={
-            "pose_covariance": [float(v) for v in cov.ravel()],
-            "ellipse_90": Ellipse(confidence=0.9, semi_major_m=major, semi_minor_m=minor, angle_rad=angle),
-        })
+        if tracked is not None:
+            _, cov = tracked
+            major, minor, angle = ellipse90(cov[:2, :2])
+            update["pose_covariance"] = [float(v) for v in cov.ravel()]
+            update["ellipse_90"] = Ellipse(confidence=0.9, semi_major_m=major, semi_minor_m=minor, angle_rad=angle)
+        accounts, current = self._mapper.robot_accounts(state.robot_id)
+        if accounts:
+            update.update(merge_accounts(accounts.values(), accounts.get(current) if current is not None else None))
+        return state.model_copy(update=update) if update else state
 
     def health(self) -> Health:
         lag = self._mapper.lag

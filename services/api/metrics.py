@@ -63,14 +63,29 @@ def _robot_metrics(robots: list[Any]) -> Iterator[Metric]:
     dups = CounterMetricFamily("sonarmap_scans_duplicate", "duplicate scans dropped (and re-acked)", labels=["robot"])
     refused = CounterMetricFamily("sonarmap_messages_refused", "messages refused, by reason",
                                   labels=["robot", "reason"])
+    # What became of the readings of accepted scans (the mapper's per-robot accounts).
+    mapped = CounterMetricFamily("sonarmap_readings_mapped", "readings whose evidence reached the global map",
+                                 labels=["robot"])
+    not_mapped = CounterMetricFamily(
+        "sonarmap_readings_not_mapped", "readings that did not reach the map when they arrived, by reason "
+        "(rate_limit, repeated_pose, no_echo, too_uncertain, held)", labels=["robot", "reason"])
+    held_fused = CounterMetricFamily("sonarmap_readings_held_then_fused", "held readings that reached the map later",
+                                     labels=["robot"])
     for r in robots:
         accepted.add_metric([r.robot_id], float(r.counts.accepted))
         dups.add_metric([r.robot_id], float(r.counts.duplicates))
         for reason, n in sorted(r.counts.refused.items()):
             refused.add_metric([r.robot_id, reason], float(n))
+        mapped.add_metric([r.robot_id], float(r.readings_mapped))
+        held_fused.add_metric([r.robot_id], float(r.readings_held_then_fused))
+        for reason, n in sorted(r.readings_not_mapped.items()):
+            not_mapped.add_metric([r.robot_id, reason], float(n))
     yield accepted
     yield dups
     yield refused
+    yield mapped
+    yield not_mapped
+    yield held_fused
 
 
 def _mapper_metrics(stats: dict[str, Any]) -> Iterator[Metric]:
@@ -90,7 +105,8 @@ def _mapper_metrics(stats: dict[str, Any]) -> Iterator[Metric]:
         ("assembly_seconds_total", "sonarmap_mapper_assembly_seconds", "time fusing local-grid increments"),
         ("tiles_changed_total", "sonarmap_tiles_changed", "global tile changes (one per tile per scan)"),
         ("readings_integrated_total", "sonarmap_readings_integrated", "sonar and IR readings integrated"),
-        ("readings_skipped_total", "sonarmap_readings_skipped", "readings skipped (rate limit, no echo)"),
+        ("readings_skipped_total", "sonarmap_readings_skipped", "readings skipped (rate limit, no echo; per robot: "
+         "sonarmap_readings_not_mapped)"),
         ("readings_too_uncertain_total", "sonarmap_readings_too_uncertain", "readings skipped: pose too uncertain"),
         ("held_fusions_total", "sonarmap_fusions_held", "fusions held back by the anchor policy"),
     ):

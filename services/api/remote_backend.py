@@ -19,7 +19,8 @@ import zenoh
 from schemas.api import Ellipse, Health, MapSummary, RobotState
 from schemas.keys import KeySpace
 from services.api.backend import ChangeBatch, LocalGridData, Region, TileData
-from services.errors import NotFoundError, UnavailableError
+from services.errors import UnavailableError
+from services.mapper.accounting import merge_accounts
 from services.mapper.pose import ellipse90
 from services.transport import array_of, get_all, get_one, raise_error, unframe
 
@@ -28,6 +29,11 @@ Bbox = tuple[float, float, float, float]
 
 def _bbox_param(bbox: Bbox | None) -> str:
     return "" if bbox is None else "bbox=" + ",".join(repr(float(v)) for v in bbox)
+
+
+def _readings(account: dict[str, Any]) -> int:
+    """Readings an account has decided on (to pick the most advanced of a map's replicas)."""
+    return int(account["mapped"]) + sum(int(n) for n in account["not_mapped"].values())
 
 
 def _sel(key: str, *params: str) -> str:
@@ -151,17 +157,29 @@ class RemoteBackend:
         return self._with_pose(RobotState.model_validate(self._ingest("robot", f"id={robot_id}")))
 
     def _with_pose(self, state: RobotState) -> RobotState:
-        try:
-            header, _ = get_one(self._session, self._keys.robot_query(state.robot_id, "pose"),
-                                timeout_s=self._timeout)
-        except (NotFoundError, UnavailableError):
+        """The ingest's view of the robot plus the mappers': pose covariance, what became of its readings."""
+        replies = [unframe(ok)[0] for _, ok, _ in get_all(self._session, self._keys.robot_query(state.robot_id, "pose"),
+                                                          timeout_s=self._timeout) if ok is not None]
+        if not replies:  # not tracked by any mapper (yet), or none answered: the ingest's view alone
             return state
+        header = replies[0]
         cov = np.reshape(np.array(header["covariance"], dtype=np.float64), (3, 3))
         major, minor, angle = ellipse90(cov[:2, :2])
-        return state.model_copy(update={
+        update: dict[str, Any] = {
             "pose_covariance": [float(v) for v in cov.ravel()],
             "ellipse_90": Ellipse(confidence=0.9, semi_major_m=major, semi_minor_m=minor, angle_rad=angle),
-        })
+        }
+        # Replicas of a map count the same readings: one account per map (the most advanced), summed over maps.
+        accounts: dict[str, dict[str, Any]] = {}
+        for reply in replies:
+            for map_id, acc in dict(reply.get("accounts") or {}).items():
+                old = accounts.get(map_id)
+                if old is None or _readings(acc) > _readings(old):
+                    accounts[map_id] = acc
+        if accounts:
+            current = next((r["map_id"] for r in replies if r.get("map_id") in accounts), None)
+            update.update(merge_accounts(accounts.values(), accounts.get(current) if current is not None else None))
+        return state.model_copy(update=update)
 
     def lines(self, map_id: str) -> tuple[list[dict[str, Any]], int]:
         header = self._map(map_id, "lines")[0]

@@ -6,8 +6,11 @@
   effective pose spread sigma_eff = sqrt(sigma_t^2 + rho^2 sigma_theta^2) at the local window's
   half-width is under half a cell. Otherwise the ``hold`` policy keeps it in the local grid until a later
   anchor is certain enough (a robot whose localiser reports a tighter covariance); ``insert`` fuses it
-  anyway (counted). Maps with the uncertainty-aware sensor model (Min et al. 1997) already spread each
-  reading over the robot's pose error, so their local evidence carries no residual anchor error.
+  anyway (counted); ``auto`` (the default) holds it for a robot with a localiser (it sent a
+  pose_covariance lately: it will be certain again) and inserts it for an odometry-only robot, whose
+  pose never becomes certain again (held, its evidence would never reach the map). Maps with the
+  uncertainty-aware sensor model (Min et al. 1997) already spread each reading over the robot's pose
+  error, so their local evidence carries no residual anchor error.
 - 10.5, a coarser global map (an integer multiple k of the local cells): a coarse cell takes the
   largest positive fine evidence if any, else the mean; applied to each robot's cumulative
   contribution, and the global map takes differences of the reduced snapshots.
@@ -27,7 +30,7 @@ from services.errors import BadRequestError
 from services.mapper.local_grid import Box, LocalGrid, union
 from services.mapper.tiles import TileMap
 
-AnchorPolicy = Literal["hold", "insert"]
+AnchorPolicy = Literal["auto", "hold", "insert"]
 
 
 def resolution_factor(global_m: float, local_m: float) -> int:

@@ -10,13 +10,15 @@ import math
 import os
 import threading
 from collections import deque
+from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from schemas.api import Bounds, MapSummary
 from services.errors import BadRequestError, RegionTooLargeError
+from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
     AnchorPolicy,
     clamp_read,
@@ -74,7 +76,7 @@ class MapState:
     def __init__(
         self, map_id: str, resolution_m: float, model: SensorModelName, fusion: FusionMode = "independent",
         dynamic: bool = False, *, local_resolution_m: float | None = None, local_size_cells: int = 200,
-        anchor_policy: AnchorPolicy = "hold", weights: dict[str, float] | None = None,
+        anchor_policy: AnchorPolicy = "auto", weights: dict[str, float] | None = None,
     ) -> None:
         self.map_id = map_id
         self.model = model
@@ -109,6 +111,9 @@ class MapState:
         self.trajectories = Trajectories()
         self.graph_cache = GraphCache()
         self.lines = WallLines()
+        # What became of each robot's readings (services/mapper/accounting.py), and its published copy.
+        self.accounts: dict[str, RobotAccount] = {}
+        self._published_accounts: dict[str, dict[str, Any]] = {}
         self.publish()
 
     # Snapshots pickle a map whole (services/snapshot.py); the lock is recreated, the readers'
@@ -117,11 +122,15 @@ class MapState:
         state = dict(self.__dict__)
         del state["lock"]
         state.pop("_published", None)
+        state.pop("_published_accounts", None)
         return state
 
     def __setstate__(self, state: dict[str, object]) -> None:
         self.__dict__.update(state)
         self.lock = threading.Lock()
+        self.__dict__.setdefault("accounts", {})  # snapshots written before the accounts existed
+        self._published_accounts = {}
+        self.publish_accounts(self.accounts)
         self.publish()
 
     def local_for(self, robot_id: str) -> LocalGrid:
@@ -130,6 +139,22 @@ class MapState:
             grid = self.locals[robot_id] = LocalGrid(robot_id, self.local_res_m, self.local_size_cells)
             self.contributions[robot_id] = TileMap(self.local_res_m, dtype=np.int64)
         return grid
+
+    def account(self, robot_id: str) -> RobotAccount:
+        acc = self.accounts.get(robot_id)
+        if acc is None:
+            acc = self.accounts[robot_id] = RobotAccount()
+        return acc
+
+    def publish_accounts(self, robot_ids: Iterable[str]) -> None:
+        """Copy these robots' accounts for readers without the lock (caller holds it; after a batch)."""
+        for robot_id in robot_ids:
+            acc = self.accounts.get(robot_id)
+            if acc is not None:
+                self._published_accounts[robot_id] = acc.to_dict()  # one assignment: readers see old or new
+
+    def published_account(self, robot_id: str) -> dict[str, Any] | None:
+        return self._published_accounts.get(robot_id)
 
     def anchor_is_certain(self, residual_cov: np.ndarray | None) -> bool:
         """10.4: the anchor's effective spread at the window's half-width is under half a cell.
@@ -144,20 +169,29 @@ class MapState:
         half_m = 0.5 * self.local_size_cells * self.local_res_m
         return sigma_eff_m(residual_cov, half_m) <= 0.5 * self.local_res_m
 
-    def fuse(self, grid: LocalGrid, pose: np.ndarray, residual_cov: np.ndarray | None) -> None:
-        """Fuse a local grid's increments at its new anchor (10.3, 10.4); caller holds the lock."""
+    def fuse(self, grid: LocalGrid, pose: np.ndarray, residual_cov: np.ndarray | None, *, hold: bool) -> None:
+        """Fuse a local grid's increments at its new anchor (10.3, 10.4); caller holds the lock.
+
+        ``hold``: the anchor policy's verdict for this robot (MapperService decides it per robot, as
+        ``auto`` holds only for robots with a localiser): keep an uncertain anchor's evidence in the
+        local grid instead of fusing it. A fusion that is not held lets the held evidence in, even with
+        nothing new of its own: whether a scan releases it must not depend on how scans were batched.
+        """
         box = grid.dirty
         grid.set_anchor(pose, residual_cov if residual_cov is not None else np.zeros((3, 3)))
-        if box is None:
+        certain = self.anchor_is_certain(residual_cov)
+        if box is None and (grid.held is None or (hold and not certain)):
             return
-        if not self.anchor_is_certain(residual_cov):
-            if self.anchor_policy == "hold":
+        if not certain:
+            if hold:
+                assert box is not None
                 grid.held = hold_box(grid.held, box)
                 grid.dirty = None
                 grid.stats.held_fusions += 1
                 return
             self.fusions_uncertain += 1
-        boxes = hold_box(grid.held, box)  # held boxes far apart stay apart: no dense box spans a jump
+        # Held boxes far apart stay apart: no dense box spans a jump.
+        boxes = list(grid.held or []) if box is None else hold_box(grid.held, box)
         grid.held = None
         grid.dirty = None
         changed: list[tuple[int, int]] = []

@@ -407,7 +407,10 @@ class MapperNode:
                 msg = f"robot {robot_id!r} is not tracked here"
                 raise NotFoundError(msg)
             pose, cov = tracked
-            return [(key, frame({"pose": [float(v) for v in pose], "covariance": [float(v) for v in np.ravel(cov)]}))]
+            # What became of its readings on the maps held here (the api sums over maps, not replicas).
+            accounts, current = self.mapper.robot_accounts(robot_id)
+            return [(key, frame({"pose": [float(v) for v in pose], "covariance": [float(v) for v in np.ravel(cov)],
+                                 "accounts": accounts, "map_id": current}))]
         if op == "local-grid":
             blurred = param(query, "blurred") == "1"
             map_id, data, ox, oy, res, pose, cov = self.mapper.local_grid(robot_id, blurred=blurred)

@@ -25,11 +25,13 @@ from schemas.grid import TILE_CELLS
 from schemas.wire import RobotConfig
 from services.errors import BadRequestError, NotFoundError
 from services.features.lines import WallSegment
+from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
     AnchorPolicy,
     blurred_for_navigation,
     clamp_read,
     resolution_factor,
+    sigma_eff_m,
 )
 from services.mapper.dynamic import integrate_scan_layers
 from services.mapper.features import resolve_states
@@ -87,8 +89,13 @@ class MapperSettings:
     # Local robot-centred grids (ALGORITHMS.md 10): window size and cell size (None: the map's).
     local_size_cells: int = 200
     local_resolution_m: float | None = None
-    # 10.4: what to do with evidence whose anchor is more uncertain than half a cell.
-    anchor_policy: AnchorPolicy = "hold"
+    # 10.4: what to do with evidence whose anchor is more uncertain than half a cell: "auto" holds it for
+    # robots with a localiser (they will report a certain pose again) and inserts it for odometry-only
+    # robots (held, their evidence would never reach the map); "hold" and "insert" do so for every robot.
+    anchor_policy: AnchorPolicy = "auto"
+    # A robot has a localiser while its last pose_covariance is at most this old on its own clock (same
+    # boot epoch): robot time, not the wall clock, so a replay decides the same.
+    localiser_timeout_s: float = 30.0
     # Initial per-map weights of robots' contributions (map_id, robot_id, weight); 0 removes one.
     contribution_weights: tuple[tuple[str, str, float], ...] = ()
 
@@ -139,7 +146,8 @@ class _Group:
     anchor: np.ndarray | None = None
     residual: np.ndarray | None = None
     pending: bool = False
-    certain: bool = True
+    certain: bool = True  # the anchor is certain, or the policy fuses this robot's evidence anyway
+    hold: bool = False  # the anchor policy's verdict for the last scan (see MapperService._holds)
 
     def add(self, part: tuple[Any, ...]) -> None:
         self.parts.append(part)
@@ -197,6 +205,8 @@ class MapperService:
         self.scans_timed = 0
         self._poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._poses_lock = threading.Lock()
+        # (robot, reason) already logged: each is logged once per process, not once per scan.
+        self._told: set[tuple[str, str]] = set()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -324,6 +334,15 @@ class MapperService:
             return previous.tracker  # a new sensor layout does not reset the pose chain
         return PoseTracker(model)
 
+    def robot_accounts(self, robot_id: str) -> tuple[dict[str, dict[str, Any]], str | None]:
+        """({map_id: account (accounting.RobotAccount.to_dict)} of the maps the robot wrote into, as of the
+        last batch; the map it writes into now, or None)."""
+        with self._maps_lock:
+            maps = list(self._maps.values())
+        accounts = {m.map_id: acc for m in maps if (acc := m.published_account(robot_id)) is not None}
+        table = self._tables.get(robot_id)
+        return accounts, (table.config.map_id if table is not None else None)
+
     def robot_pose(self, robot_id: str) -> tuple[np.ndarray, np.ndarray] | None:
         """(pose (3,), covariance (3, 3)) of a robot at its last integrated scan, if any."""
         with self._poses_lock:
@@ -366,6 +385,7 @@ class MapperService:
             state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
             state.robots.update(obs.robot_id for obs in group)
+            state.publish_accounts({obs.robot_id for obs in group})
             state.flush_changes()
             state.publish()
 
@@ -378,39 +398,65 @@ class MapperService:
         table = self._table(obs)
         cov = self._track(table, obs)
         grid = state.local_for(obs.robot_id)
+        acc = state.account(obs.robot_id)
+        hold = self._holds(state, acc, obs)
         scan = obs.scan
-        pose = np.array([scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad])
+        odom = (scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad)
+        stale_reason: Literal["repeated_pose", "rate_limit"] = (
+            "repeated_pose" if acc.repeated_pose(odom) else "rate_limit")
+        pose = np.array(odom)
         state.trajectories.note(obs.robot_id, pose)
         ranges = np.array([np.nan if r is None else r for r in scan.ranges_m], dtype=np.float64)
         # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
         residual = None if uncertain else cov
+        anchor_certain = state.anchor_is_certain(residual)
         g = groups.get(obs.robot_id)
         if g is None:
             g = groups[obs.robot_id] = _Group()
         if grid.needs_scroll(pose):
             # Scroll points depend on the robot's poses only: fuse what is pending, then scroll.
             self._flush_group(state, grid, g)
+            dropped = grid.stats.dropped_cells
             grid.scroll(pose)
+            if grid.stats.dropped_cells > dropped and self._once(obs.robot_id, "held_dropped"):
+                log.warning("robot %s: %d cells of held evidence dropped unfused: its local grid reached its memory "
+                            "bound (the anchor policy held its evidence too long)", obs.robot_id,
+                            grid.stats.dropped_cells - dropped, extra={"robot_id": obs.robot_id})
+        no_echo_free = self.settings.params.no_echo == "free"
+        # Sonar no-echo readings the model skips carry nothing, whatever the rate limit says.
+        n_no_echo = 0 if no_echo_free else int((table.is_sonar & np.isnan(ranges)).sum())
         if not uncertain and (table.has_ir or state.dynamic is not None):
             # The per-scan fusion path: everything before it first, then this scan alone.
             self._flush_group(state, grid, g)
+            n_used = 0
             if self._scan_is_fresh(table, pose, min_move, min_turn):
                 self._integrate_scan(state, grid, table.layout, pose, ranges, scan.stamp_ns)
+                self.readings_skipped += n_no_echo
+                n_used = len(ranges) - n_no_echo
             else:
                 self.readings_skipped += len(ranges)
-            self._fuse(state, grid, pose, residual)
+                self._skipped(acc, obs.robot_id, stale_reason, len(ranges) - n_no_echo)
+            self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
+            self._decided(state, acc, obs.robot_id, n_used, residual, anchor_certain, hold)
+            self._fuse(state, grid, pose, residual, hold)
             return
         # Sensor poses and the rate limit per sensor (moved at least one cell or turned at least min_turn
         # since its last used reading), last_pose updated, in one jitted call.
-        no_echo_free = self.settings.params.no_echo == "free"
         poses, use, ir, echo = prepare_scan(pose, table.mounts, table.last_pose, ranges, table.is_sonar, min_move,
                                             min_turn, no_echo_free, not uncertain)  # fmt: skip
+        n_stale = len(ranges) - int(use.sum()) - int(ir.sum()) - n_no_echo
+        self.readings_skipped += n_stale + n_no_echo
+        self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
+        self._skipped(acc, obs.robot_id, stale_reason, n_stale)
         covs = None
         if uncertain and use.any():
             # Too uncertain in position or heading: the expanded footprint would cover everything.
-            if (ellipse90(cov[:2, :2])[0] > self.settings.max_position_ellipse_m
-                    or not cov[2, 2] <= self.settings.max_heading_sigma_rad ** 2):
+            major_m = ellipse90(cov[:2, :2])[0]
+            heading_var, cfg = cov[2, 2], self.settings
+            if major_m > cfg.max_position_ellipse_m or not heading_var <= cfg.max_heading_sigma_rad**2:
                 self.readings_too_uncertain += int(use.sum())
+                self._skipped(acc, obs.robot_id, "too_uncertain", int(use.sum()), major_m,
+                              math.sqrt(max(heading_var, 0.0)))
                 use[:] = False
             else:
                 covs = sensor_covariances(pose, cov, poses[use])
@@ -420,12 +466,12 @@ class MapperService:
         if sonar_echo.any():
             # Every sonar echo, rate limit or not: the line fit wants all returns (ALGORITHMS.md 7).
             state.lines.add(obs.robot_id, poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
-        self.readings_skipped += int(len(ranges) - use.sum() - ir.sum())
-        certain = state.anchor_is_certain(residual) or state.anchor_policy == "insert"
+        certain = anchor_certain or not hold
         if not certain and g.pending and g.certain:
             # Per-scan semantics: the certain scans before this one are fused before its evidence,
             # which is then held (10.4); a run of uncertain scans is integrated together and held.
             self._flush_group(state, grid, g)
+        self._decided(state, acc, obs.robot_id, int(use.sum()) + int(ir.sum()), residual, anchor_certain, hold)
         if use.any():
             g.add((poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
                    table.rmin[use], table.rmax[use], covs))
@@ -435,7 +481,113 @@ class MapperService:
             self._integrate_group(state, grid, g)
             state.readings_integrated += int(ir.sum())
             integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
-        g.anchor, g.residual, g.pending, g.certain = pose, residual, True, certain
+        g.anchor, g.residual, g.pending, g.certain, g.hold = pose, residual, True, certain, hold
+
+    # ------------------------------------------------------------------ anchor policy and accounting
+
+    def _holds(self, state: MapState, acc: RobotAccount, obs: Observation) -> bool:
+        """The anchor policy's verdict for this scan: hold the robot's evidence while its anchor is uncertain?
+
+        ``auto`` holds only for a robot with a localiser (a pose_covariance in its last
+        localiser_timeout_s of robot time): it will report a certain pose again. An odometry-only robot
+        never does, so its evidence is inserted (on uncertainty maps the anchor is certain anyway).
+        """
+        scan = obs.scan
+        had = acc.localiser
+        timeout_ns = round(self.settings.localiser_timeout_s * 1e9)
+        localiser = acc.note_localiser(scan.epoch, scan.stamp_ns, scan.pose_covariance is not None, timeout_ns)
+        if state.anchor_policy == "auto":
+            if had and not localiser and acc.held and self._once(obs.robot_id, "localiser_lost"):
+                log.info("robot %s: no pose_covariance for %.0f s of its clock (or a new boot epoch): its evidence is "
+                         "fused at its odometry pose from now on, with the %d readings held so far (anchor policy "
+                         "auto)", obs.robot_id, self.settings.localiser_timeout_s, acc.held,
+                         extra={"robot_id": obs.robot_id})  # fmt: skip
+            return localiser
+        return state.anchor_policy == "hold"
+
+    def _once(self, robot_id: str, reason: str) -> bool:
+        """True the first time a robot meets a reason: each is logged once per robot, not once per scan."""
+        key = (robot_id, reason)
+        if key in self._told:
+            return False
+        self._told.add(key)
+        return True
+
+    def _skipped(self, acc: RobotAccount, robot_id: str, reason: Literal[  # noqa: PLR0917
+        "rate_limit", "repeated_pose", "no_echo", "too_uncertain"], n: int, major_m: float = 0.0,
+        heading_sigma_rad: float = 0.0,
+    ) -> None:
+        """Count readings that do not reach the map and say why, once per robot and reason."""
+        if not n:
+            return
+        acc.skip(reason, n)
+        if not self._once(robot_id, reason):
+            return
+        cfg = self.settings
+        extra = {"robot_id": robot_id}
+        if reason == "rate_limit":
+            log.info("robot %s: readings skipped by the rate limit: a sensor that moved less than %g cell(s) and "
+                     "turned less than %g deg since its last used reading adds no independent evidence "
+                     "(ALGORITHMS.md 2.6; counted at GET /v1/robots/%s)", robot_id, cfg.min_move_cells,
+                     cfg.min_turn_deg, robot_id, extra=extra)  # fmt: skip
+        elif reason == "repeated_pose":
+            log.info("robot %s: readings skipped: a scan at exactly the pose of its previous one (standing still) "
+                     "adds no independent evidence (rate limit, ALGORITHMS.md 2.6)", robot_id, extra=extra)
+        elif reason == "no_echo":
+            log.info("robot %s: no-echo readings skipped (the sensor model does not use them)", robot_id, extra=extra)
+        else:
+            log.warning("robot %s: readings skipped: its pose is too uncertain for the uncertainty-aware update "
+                        "(90%% ellipse %.2f m, limit %.2f m; heading sigma %.3f rad, limit %.3f rad); send a "
+                        "pose_covariance from a localiser to have them mapped", robot_id, major_m,
+                        cfg.max_position_ellipse_m, heading_sigma_rad, cfg.max_heading_sigma_rad, extra=extra)
+
+    def _decided(  # noqa: PLR0917
+        self, state: MapState, acc: RobotAccount, robot_id: str, n: int, residual: np.ndarray | None,
+        anchor_certain: bool, hold: bool,
+    ) -> None:
+        """Count a scan's n integrated readings as its fusion will treat them (held, or mapped with what was
+        held before), and say so once per robot."""
+        held = hold and not anchor_certain
+        if held:
+            self._note_held(state, acc, robot_id, residual)
+        elif not anchor_certain:
+            self._note_uncertain_insert(state, acc, robot_id, residual)
+        released = acc.integrated(n, held=held)
+        if released and self._once(robot_id, "held_then_fused"):
+            log.info("robot %s: %d held readings reached the map (its pose is certain again, or its evidence is "
+                     "no longer held; counted as held_then_fused)", robot_id, released, extra={"robot_id": robot_id})
+
+    def _uncertain_by_m(self, state: MapState, residual: np.ndarray) -> float:
+        return sigma_eff_m(residual, 0.5 * state.local_size_cells * state.local_res_m)
+
+    def _note_uncertain_insert(
+        self, state: MapState, acc: RobotAccount, robot_id: str, residual: np.ndarray | None
+    ) -> None:
+        """Say once that a robot's evidence is fused although its anchor is uncertain (the policy's choice)."""
+        if residual is None or not self._once(robot_id, "fused_uncertain"):
+            return
+        why = ("it sends no pose_covariance (odometry only: its pose will not be certain again)"
+               if not acc.localiser else "its localiser reports it")
+        log.info("robot %s: readings fused although its pose is uncertain by %.3f m at the local window's edge "
+                 "(more than half a cell, %.3f m): %s; anchor policy %s. The uncertainty model accounts for the "
+                 "pose error per reading", robot_id, self._uncertain_by_m(state, residual), 0.5 * state.local_res_m,
+                 why, state.anchor_policy, extra={"robot_id": robot_id})  # fmt: skip
+
+    def _note_held(self, state: MapState, acc: RobotAccount, robot_id: str, residual: np.ndarray | None) -> None:
+        if not self._once(robot_id, f"held:{acc.localiser}"):
+            return
+        by_m = 0.0 if residual is None else self._uncertain_by_m(state, residual)
+        extra = {"robot_id": robot_id}
+        if acc.localiser:
+            log.info("robot %s: readings held in its local grid: its pose is uncertain by %.3f m at the local "
+                     "window's edge (more than half a cell, %.3f m) and it has a localiser; they are fused when it "
+                     "reports a certain pose again (ALGORITHMS.md 10.4)", robot_id, by_m, 0.5 * state.local_res_m,
+                     extra=extra)  # fmt: skip
+        else:
+            log.warning("robot %s: readings held in its local grid: its pose is uncertain by %.3f m (more than half "
+                        "a cell, %.3f m) and it sends no pose_covariance, so its pose will not be certain again: "
+                        "under --anchor-policy hold they do not reach the map (use --anchor-policy auto or insert, "
+                        "or send pose_covariance)", robot_id, by_m, 0.5 * state.local_res_m, extra=extra)
 
     def _integrate_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
         """The group's sonar readings into the robot's local grid, in one kernel call (same result as
@@ -452,16 +604,18 @@ class MapperService:
         self._integrate_group(state, grid, g)
         if g.pending:
             assert g.anchor is not None
-            self._fuse(state, grid, g.anchor, g.residual)
+            self._fuse(state, grid, g.anchor, g.residual, g.hold)
             g.pending = False
 
-    def _fuse(self, state: MapState, grid: LocalGrid, pose: np.ndarray, residual: np.ndarray | None) -> None:
+    def _fuse(
+        self, state: MapState, grid: LocalGrid, pose: np.ndarray, residual: np.ndarray | None, hold: bool
+    ) -> None:
         # The update wrappers report the footprint they wrote; only that box is diffed and fused.
         t0 = time.perf_counter()
         box = grid.tiles.take_dirty()
         if box is not None:
             grid.note_changed(box)
-        state.fuse(grid, pose, residual)
+        state.fuse(grid, pose, residual, hold=hold)
         self.assembly_seconds_total += time.perf_counter() - t0
 
     def _time_scan(self, seconds: float) -> None:
@@ -565,6 +719,13 @@ class MapperService:
     def restore_bytes(self, data: bytes) -> None:
         """Load a snapshot's state (before any observation is applied; the file is our own)."""
         state = pickle.loads(data)  # our own snapshot file, never input from the network
+        for m in state["maps"].values():
+            # The anchor policy is an operator's choice for the evidence to come, not part of the map's:
+            # the current one applies (a snapshot from before "auto" existed says "hold").
+            if m.anchor_policy != self.settings.anchor_policy:
+                log.info("map %s: anchor policy %s from now on (the snapshot's was %s)", m.map_id,
+                         self.settings.anchor_policy, m.anchor_policy, extra={"map_id": m.map_id})
+                m.anchor_policy = self.settings.anchor_policy
         with self._maps_lock:
             self._maps = dict(state["maps"])
         self._tables = dict(state["tables"])

@@ -114,7 +114,7 @@ def test_reduce_rule_max_positive_else_mean() -> None:
 def test_anchor_uncertainty_holds_evidence_until_the_pose_is_certain_again() -> None:
     # Dead reckoning: the covariance grows, so after a while increments are held, not fused.
     drifting = observations("r1", 400, 4, localised=False)
-    held = MapperService()
+    held = MapperService(MapperSettings(anchor_policy="hold"))
     held.apply(drifting)
     grid = held.get_map("m").locals["r1"]
     assert grid.stats.held_fusions > 0 and grid.held is not None
