@@ -124,6 +124,9 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall-clock second")
     p.add_argument("--seed", type=int, default=1, help="seed (robots, odometry error and sonar noise)")
     p.add_argument("--robot-prefix", default="sim", help="robot ids are PREFIX1, PREFIX2, ...")
+    p.add_argument("--odometry-only", action="store_true",
+                   help="robots without a localiser: they report their drifting odometry and no pose_covariance "
+                   "(default: localised poses, truth plus 1 cm / 0.14 deg noise, with pose_covariance)")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
     p.add_argument("--secure", type=Path, default=None, metavar="DIR",
                    help="a directory written by `sonarmap secure-config`: each robot connects with its own "
@@ -294,7 +297,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
                                 world=args.world, map_id=args.map_id, rate_hz=args.rate_hz, speed_m_s=args.speed,
                                 seed=args.seed, duration_s=args.duration, preset=args.preset,
                                 key_prefix=args.key_prefix, robot_prefix=args.robot_prefix,
-                                speedup=args.speedup, secure_dir=args.secure))
+                                speedup=args.speedup, secure_dir=args.secure,
+                                localiser_sigma=None if args.odometry_only else FleetSettings.localiser_sigma))
     try:
         with contextlib.suppress(KeyboardInterrupt):
             fleet.run()

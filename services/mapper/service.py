@@ -534,7 +534,8 @@ class MapperService:
             log.info("robot %s: readings skipped: a scan at exactly the pose of its previous one (standing still) "
                      "adds no independent evidence (rate limit, ALGORITHMS.md 2.6)", robot_id, extra=extra)
         elif reason == "no_echo":
-            log.info("robot %s: no-echo readings skipped (the sensor model does not use them)", robot_id, extra=extra)
+            log.info("robot %s: no-echo readings skipped: the sensor model does not use them (counted as no_echo)",
+                     robot_id, extra=extra)
         else:
             log.warning("robot %s: readings skipped: its pose is too uncertain for the uncertainty-aware update "
                         "(90%% ellipse %.2f m, limit %.2f m; heading sigma %.3f rad, limit %.3f rad); send a "
@@ -568,8 +569,8 @@ class MapperService:
             return
         why = ("it sends no pose_covariance (odometry only: its pose will not be certain again)"
                if not acc.localiser else "its localiser reports it")
-        log.info("robot %s: readings fused although its pose is uncertain by %.3f m at the local window's edge "
-                 "(more than half a cell, %.3f m): %s; anchor policy %s. The uncertainty model accounts for the "
+        log.info("robot %s: readings fused although its pose is uncertain by %.3g m at the local window's edge "
+                 "(more than half a cell, %.3g m): %s; anchor policy %s. The uncertainty model accounts for the "
                  "pose error per reading", robot_id, self._uncertain_by_m(state, residual), 0.5 * state.local_res_m,
                  why, state.anchor_policy, extra={"robot_id": robot_id})  # fmt: skip
 
@@ -579,13 +580,13 @@ class MapperService:
         by_m = 0.0 if residual is None else self._uncertain_by_m(state, residual)
         extra = {"robot_id": robot_id}
         if acc.localiser:
-            log.info("robot %s: readings held in its local grid: its pose is uncertain by %.3f m at the local "
-                     "window's edge (more than half a cell, %.3f m) and it has a localiser; they are fused when it "
+            log.info("robot %s: readings held in its local grid: its pose is uncertain by %.3g m at the local "
+                     "window's edge (more than half a cell, %.3g m) and it has a localiser; they are fused when it "
                      "reports a certain pose again (ALGORITHMS.md 10.4)", robot_id, by_m, 0.5 * state.local_res_m,
                      extra=extra)  # fmt: skip
         else:
-            log.warning("robot %s: readings held in its local grid: its pose is uncertain by %.3f m (more than half "
-                        "a cell, %.3f m) and it sends no pose_covariance, so its pose will not be certain again: "
+            log.warning("robot %s: readings held in its local grid: its pose is uncertain by %.3g m (more than half "
+                        "a cell, %.3g m) and it sends no pose_covariance, so its pose will not be certain again: "
                         "under --anchor-policy hold they do not reach the map (use --anchor-policy auto or insert, "
                         "or send pose_covariance)", robot_id, by_m, 0.5 * state.local_res_m, extra=extra)
 
