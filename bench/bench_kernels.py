@@ -4,8 +4,9 @@
 random headings, either all at full range (4 m) or with ranges uniform in [0.5, 4] m. The kernels run
 through the public wrapper (one call for the whole batch, plus a row with 16-reading calls, one sonar ring
 per call as the mapper does); the numpy baselines update a dense float32 grid one reading at a time,
-vectorised over the reading's cells, with the same closed forms (empty-region lambda, band-only
-recursion via cumulative products and sums). Medians of several runs after a warm-up compile.
+vectorised over the reading's cells, with the same model (docs/sensor_model.md: cell extents, sparse
+prior, empty-region lambda, band-only recursion via cumulative products and sums). Medians of several
+runs after a warm-up compile.
 
     .venv/bin/python bench/bench_kernels.py [--runs 7] [--readings 20000] [--numpy-readings 300]
 """
@@ -90,13 +91,31 @@ OX = OY = -round((AREA + 5.0) / RES)
 SIDE = -2 * OX
 
 
-def _cells(sx: float, sy: float, th: float, reach: float) -> tuple[np.ndarray, ...]:
-    """Footprint cells of one reading: rows, cols into the dense grid, r, |phi|."""
-    half = 0.5 * BEAM
-    angs = [th - half, th + half] + [
+_E_MAX = RES / math.sqrt(2.0)
+
+
+def _erfc_pos(z: np.ndarray) -> np.ndarray:
+    """erfc(z), z >= 0 (Numerical Recipes' erfcc, as services/mapper/beam_model.py)."""
+    t = 1.0 / (1.0 + 0.5 * z)
+    p = np.full_like(z, 0.17087277)
+    for c in (-0.82215223, 1.48851587, -1.13520398, 0.27886807, -0.18628806, 0.09678418, 0.37409196,
+              1.00002368, -1.26551223):  # fmt: skip
+        p = p * t + c
+    return np.asarray(t * np.exp(np.minimum(-z * z + p, 0.0)))
+
+
+def _phi(x: np.ndarray) -> np.ndarray:
+    h = 0.5 * _erfc_pos(np.abs(x) / math.sqrt(2.0))
+    return np.where(x >= 0.0, 1.0 - h, h)
+
+
+def _cells(sx: float, sy: float, th: float, reach: float, hw: float) -> tuple[np.ndarray, ...]:
+    """Footprint cells of one reading (centres within hw of the axis): rows, cols into the dense grid, r,
+    |phi|, half extent e."""
+    angs = [th - hw, th + hw] + [
         a
         for a in (0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi, -math.pi)
-        if abs(math.remainder(a - th, 2 * math.pi)) <= half
+        if abs(math.remainder(a - th, 2 * math.pi)) <= hw
     ]
     xs = [sx] + [sx + reach * math.cos(a) for a in angs]
     ys = [sy] + [sy + reach * math.sin(a) for a in angs]
@@ -108,24 +127,28 @@ def _cells(sx: float, sy: float, th: float, reach: float) -> tuple[np.ndarray, .
     dot = dx * c + dy * s
     crs = dy * c - dx * s
     r = np.sqrt(dx * dx + dy * dy)
-    inside = (dot >= r * math.cos(half)) & (r >= RMIN) & (r > 0.0) & (r <= reach)
+    inside = (dot >= r * math.cos(hw)) & (r >= RMIN) & (r > 0.0) & (r <= reach)
     rows, cols = np.nonzero(inside)
-    return (
-        rows + (iy[0] - OY),
-        cols + (ix[0] - OX),
-        r[rows, cols],
-        np.abs(np.arctan2(crs[rows, cols], dot[rows, cols])),
-    )
+    rr = r[rows, cols]
+    e = 0.5 * RES * (np.abs(dx[cols]) + np.abs(dy[rows, 0])) / rr
+    return rows + (iy[0] - OY), cols + (ix[0] - OX), rr, np.abs(np.arctan2(crs[rows, cols], dot[rows, cols])), e
+
+
+def _free_weight(r: np.ndarray) -> np.ndarray:
+    return np.asarray(np.clip((PARAMS.free_zero_m - r) / (PARAMS.free_zero_m - PARAMS.free_full_m), 0.0, 1.0))
 
 
 def numpy_simplified(grid: np.ndarray, poses: np.ndarray, ranges: np.ndarray) -> int:
     p, total = PARAMS, 0
+    half = 0.5 * BEAM
     for (sx, sy, th), rng in zip(poses, ranges, strict=True):
-        win = max(p.eps_r_cells * RES, p.window_sigmas * p.sigma_r_m(rng, RES))
-        rows, cols, r, phi = _cells(sx, sy, th, rng + win)
+        rows, cols, r, phi, e = _cells(sx, sy, th, rng + _E_MAX, half)
+        free = r + e < rng - p.sigma_r_m(rng)
+        keep = free | (r - e <= rng)
+        rows, cols, r, phi, free = rows[keep], cols[keep], r[keep], phi[keep], free[keep]
         g = np.maximum(0.0, 1.0 - (2.0 * phi / BEAM) ** 2)
         h = 1.0 - p.h_slope * r / RMAX
-        delta = np.where(r - rng < -win, p.l_free, p.l_occ) * g * h
+        delta = np.where(free, p.l_free * _free_weight(r), p.l_occ) * g * h
         grid[rows, cols] = np.clip(grid[rows, cols] + delta, -p.l_max, p.l_max)
         total += rows.size
     return total
@@ -133,31 +156,37 @@ def numpy_simplified(grid: np.ndarray, poses: np.ndarray, ranges: np.ndarray) ->
 
 def numpy_halting(grid: np.ndarray, poses: np.ndarray, ranges: np.ndarray) -> int:
     p, total = PARAMS, 0
-    sig_phi = p.sigma_phi_frac * BEAM
+    half = 0.5 * BEAM
+    l0 = math.log(p.prior(RES) / (1.0 - p.prior(RES)))
     for (sx, sy, th), rng in zip(poses, ranges, strict=True):
-        sig_r = p.sigma_r_m(rng, RES)
-        win = p.window_sigmas * sig_r
-        rows, cols, r, phi = _cells(sx, sy, th, rng + win)
-        a = p.a0 * np.exp(-0.5 * (phi / sig_phi) ** 2)
-        band = r - rng >= -win
+        sig = p.sigma_r_m(rng)
+        win = p.window_sigmas * sig
+        hw = min(half + 2.0 / math.sqrt(3.0) * _E_MAX / max(rng - win - _E_MAX, RMIN, 0.5 * RES), 1.16)
+        rows, cols, r, phi, e = _cells(sx, sy, th, rng + win + _E_MAX, hw)
+        sd = e / r / math.sqrt(3.0)
+        f = np.maximum(_phi((half - phi) / sd) - _phi((-half - phi) / sd), 0.0)
+        a = p.a0 * f
+        empty = (phi <= half) & (r + e < rng - win)
+        band = ~empty & (phi <= np.minimum(half + 2.0 * sd, hw)) & (r + e >= rng - win) & (r - e <= rng + win)
         if not band.any():
             continue
-        delta = np.log((1.0 - a) / (1.0 - p.b))
+        delta = np.where(empty, _free_weight(r) * np.log((1.0 - a) / (1.0 - p.b)), 0.0)
         bi = np.nonzero(band)[0]
         bi = bi[np.lexsort((cols[bi], rows[bi], phi[bi], r[bi]))]
         ab = a[bi]
-        occ = 1.0 / (1.0 + np.exp(-grid[rows[bi], cols[bi]].astype(np.float64)))
+        occ = 1.0 / (1.0 + np.exp(-(grid[rows[bi], cols[bi]].astype(np.float64) + l0)))
         q = np.minimum(ab * occ + p.b * (1.0 - occ), p.q_max)
-        w = np.exp(-0.5 * ((r[bi] - rng) / sig_r) ** 2)
+        w = (_phi((r[bi] + e[bi] - rng) / sig) - _phi((r[bi] - e[bi] - rng) / sig)) / (2.0 * e[bi])
         s = np.concatenate([[1.0], np.cumprod(1.0 - q)])
         t = w * q * s[:-1]
-        e = np.concatenate([[0.0], np.cumsum(t)[:-1]])
+        ecum = np.concatenate([[0.0], np.cumsum(t)[:-1]])
         u = (t.sum() - np.cumsum(t)) / s[1:]
-        num = e + s[:-1] * (ab * w + (1.0 - ab) * u)
-        den = e + s[:-1] * (p.b * w + (1.0 - p.b) * u)
+        num = ecum + s[:-1] * (ab * w + (1.0 - ab) * u)
+        den = ecum + s[:-1] * (p.b * w + (1.0 - p.b) * u)
         delta[bi] = np.log(num / den)
-        grid[rows, cols] = np.clip(grid[rows, cols] + delta, -p.l_max, p.l_max)
-        total += rows.size
+        keep = empty | band
+        grid[rows[keep], cols[keep]] = np.clip(grid[rows[keep], cols[keep]] + delta[keep], -p.l_max, p.l_max)
+        total += int(keep.sum())
     return total
 
 

@@ -1,19 +1,20 @@
-"""Numba kernels of the certainty-grid update (ALGORITHMS.md 2.1-2.6). Private: call services.mapper.update.
+"""Numba kernels of the certainty-grid update (docs/sensor_model.md). Private: call services.mapper.update.
 
 Arrays in, arrays out; the kernels never raise (they skip what they cannot address) and write the tile pool
 in place. Readings are applied one after the other, in the order given, so the result is deterministic.
 
-Geometry of one reading (both models): cell centres with range r and off-axis angle phi, inside the cone
-|phi| <= beta/2 (tested as dot >= r cos(beta/2)) and r >= r_min, r > 0. Each grid row is visited only over the
-x-interval that the cone's two edge half-planes and the outer circle leave (computed, not searched), padded
-to whole SIMD blocks; the exact per-cell test decides membership. |phi| = 2 atan(|cross| / (r + dot)) with
-a rational arctangent (Cephes atan: 1 ulp for arguments <= 0.66, i.e. beams up to 120 deg), so the row
-loops make no libm calls and LLVM vectorises them.
+Geometry of one reading: cells with range r, off-axis angle phi and half extent e (beam_model). Each grid
+row is visited only over the x-interval that the wedge's two edge half-planes and the outer circle leave
+(computed, not searched), padded to whole SIMD blocks; the exact per-cell test decides membership.
+|phi| = 2 atan(|cross| / (r + dot)) with a rational arctangent (Cephes atan: 1 ulp for arguments <= 0.66,
+i.e. up to 66.8 deg), and the beam terms are polynomial, so the row loops make no libm calls and LLVM
+vectorises them.
 
-Halting model: with d = r - R and W = window_sigmas * sigma_r(R), the footprint is d <= W, the occupied
-region |d| <= W, the empty region d < -W. Empty cells precede every occupied cell in range order and have
-w = 0, so E = 0 there and lambda = (1 - a) / (1 - b) whatever the map holds (read from the packed table);
-the reach probability S at the start of the occupied region is a common factor of num and den of every
+Halting model: with W = window_sigmas sigma_n(R), the empty region holds the cells whose centre lies in the
+cone and whose range extent ends before R - W; the occupied region the cells whose extent meets
+[R - W, R + W] and whose bearing lies within 2 sd of the cone. Empty cells precede every occupied cell in
+range order and have w = 0, so E = 0 there and lambda = (1 - a) / (1 - b) whatever the map holds; the
+reach probability S at the start of the occupied region is a common factor of num and den of every
 occupied cell, and so is the normalisation of w: both cancel. So only the occupied region reads the map;
 it is sorted (bucket pass, then a stable insertion sort by (r, |phi|); cells are generated in row-major
 (iy, ix) order, which breaks the remaining ties) and run through the S/E/U recursion. This is exact also
@@ -29,24 +30,23 @@ import math
 import numpy as np
 from numba import njit
 
+from services.mapper import beam_model as bm
 from services.mapper.sensor_model import (
     P_A0,
     P_B,
-    P_EPS_R_CELLS,
+    P_FREE_FULL_M,
     P_FREE_RANGE_FRAC,
     P_FREE_WEIGHT,
+    P_FREE_ZERO_M,
     P_H_SLOPE,
-    P_HEADER,
     P_L_FREE,
     P_L_MAX,
     P_L_OCC,
     P_NO_ECHO_FREE,
     P_Q_MAX,
-    P_SIGMA_PHI_FRAC,
     P_SIGMA_R_ABS,
     P_SIGMA_R_REL,
-    P_TABLE_INV_H,
-    P_TABLE_N,
+    P_SURFACE_PER_M,
     P_WINDOW_SIGMAS,
 )
 
@@ -60,6 +60,10 @@ _vec_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contr
 # Row segments are padded to multiples of this many cells so the vector loop has no scalar tail.
 _PAD = 8
 _SQRT2 = math.sqrt(2.0)
+_SQRT1_2 = 1.0 / _SQRT2
+_INV_SQRT3 = 1.0 / math.sqrt(3.0)
+# Widest wedge of cell centres: keeps |phi| within the range of the rational arctangent (66.8 deg).
+_HALF_MAX = 1.16
 _LN2 = math.log(2.0)
 _LOG_STAGES = (
     (16.0, 65536.0, 2.0**-16),
@@ -125,24 +129,29 @@ def _log_pos(x: float) -> float:
 
 
 @_kernel
-def _sigma_r(range_m: float, res_m: float, params: np.ndarray) -> float:
-    e = params[P_SIGMA_R_REL] * range_m + params[P_SIGMA_R_ABS]
-    return math.sqrt(e * e + res_m * res_m / 12.0)
+def _sigma_r(range_m: float, params: np.ndarray) -> float:
+    """sigma_n(R): the reading's range noise (the cell's own extent is modelled by beam_model)."""
+    return float(params[P_SIGMA_R_REL] * range_m + params[P_SIGMA_R_ABS])
 
 
 @_kernel
 def _reading_reach(
-    model: int, range_m: float, echo: bool, rmax: float, res_m: float, params: np.ndarray
-) -> float:
-    """Outer radius of the cells a reading updates; -1 if the reading is skipped."""
+    model: int, range_m: float, echo: bool, rmin: float, rmax: float, half: float, res_m: float,
+    params: np.ndarray,
+) -> tuple[float, float]:  # fmt: skip
+    """(outer radius of the cell centres a reading updates, -1 if it is skipped; half-angle of the wedge
+    that holds them). An occupied region may hold cells whose centre lies just outside the cone (a
+    surface inside them lies inside it): the wedge is widened by 2 sd of their bearing spread."""
     if (not echo) or range_m >= rmax:
         if params[P_NO_ECHO_FREE] != 0.0:
-            return float(params[P_FREE_RANGE_FRAC] * rmax)
-        return -1.0
-    win = params[P_WINDOW_SIGMAS] * _sigma_r(range_m, res_m, params)
+            return float(params[P_FREE_RANGE_FRAC] * rmax), half
+        return -1.0, half
+    e_max = res_m * _SQRT1_2
     if model == MODEL_SIMPLIFIED:
-        win = max(params[P_EPS_R_CELLS] * res_m, win)
-    return float(range_m + win)
+        return float(range_m + e_max), half
+    win = params[P_WINDOW_SIGMAS] * _sigma_r(range_m, params)
+    r_near = max(range_m - win - e_max, rmin, 0.5 * res_m)
+    return float(range_m + win + e_max), min(half + 2.0 * _INV_SQRT3 * e_max / r_near, _HALF_MAX)
 
 
 @_kernel
@@ -168,15 +177,16 @@ def _sector_cells(
 @_kernel
 def _footprint_bboxes(
     model: int, res_m: float, poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray,
-    beam_width_rad: np.ndarray, rmax: np.ndarray, params: np.ndarray,
+    beam_width_rad: np.ndarray, rmin: np.ndarray, rmax: np.ndarray, params: np.ndarray,
 ) -> np.ndarray:  # fmt: skip
     """(n, 5) int64: ix0, iy0, ix1, iy1 of each reading's cells, and 1 if the reading updates anything."""
     n = poses.shape[0]
     out = np.zeros((n, 5), dtype=np.int64)
     for k in range(n):
-        reach = _reading_reach(model, ranges[k], echo[k] != 0, rmax[k], res_m, params)
+        reach, hw = _reading_reach(model, ranges[k], echo[k] != 0, rmin[k], rmax[k], 0.5 * beam_width_rad[k],
+                                   res_m, params)  # fmt: skip
         if reach >= 0.0:
-            box = _sector_cells(poses[k, 0], poses[k, 1], poses[k, 2], 0.5 * beam_width_rad[k], reach, res_m)
+            box = _sector_cells(poses[k, 0], poses[k, 1], poses[k, 2], hw, reach, res_m)
             out[k, 0], out[k, 1], out[k, 2], out[k, 3] = box
             out[k, 4] = 1
     return out
@@ -283,11 +293,16 @@ def _padded(a: int, b: int, tc: int) -> tuple[int, int]:
 
 @_vec_kernel
 def _seg_classify(
-    n: int, u: np.ndarray, rr: np.ndarray, pp: np.ndarray, dx0: float, res_m: float, dy: float, c: float,
-    s: float, cosh: float, rin2: float, rlo2: float, rhi2: float, u_scale: float, umax: float,
+    n: int, ev: np.ndarray, rr: np.ndarray, pp: np.ndarray, ee: np.ndarray, dx0: float, res_m: float,
+    dy: float, c: float, s: float, cosh: float, half: float, hw: float, rin2: float, r_empty: float,
+    r_band: float, a0: float, log1mb: float, weight: float, free_full: float, free_zero: float,
 ) -> None:  # fmt: skip
-    """Vector part of a halting-model row segment: per cell, u = table coordinate of an empty-region
-    cell (r2 < rlo2), -2 for an occupied-region cell (rlo2 <= r2 <= rhi2), -1 outside; rr = r, pp = |phi|."""
+    """Vector part of a halting-model row segment. Per cell: ev = its empty-region evidence if it is an
+    empty-region cell (centre in the cone, range extent ending before ``r_empty``), -2e300 for an
+    occupied-region cell (bearing within 2 sd of the cone, extent meeting [r_empty, r_band]), -1e300
+    outside (the wedge hw bounds the bearing of every footprint cell); rr = r, pp = |phi|, ee = the cell's
+    half extent e."""
+    half_cell = 0.5 * res_m
     for k in range(n):
         dx = dx0 + k * res_m
         dot = dx * c + dy * s
@@ -297,30 +312,32 @@ def _seg_classify(
         den = r + dot
         t = min(abs(crs) / den if den > 0.0 else 0.0, 1.0)
         phi = 2.0 * _atan_small(t)
-        cone = (dot >= r * cosh) & (r2 >= rin2)
-        empty = cone & (r2 < rlo2)
-        band = cone & (r2 >= rlo2) & (r2 <= rhi2)
-        u[k] = min(phi * u_scale, umax) if empty else (-2.0 if band else -1.0)
+        e = bm.cell_extent(dx, dy, r, half_cell)
+        sd = bm.angular_sd(e, r, 0.0)
+        f = bm.angular_factor(phi, half, sd)
+        near = r2 >= rin2
+        cone = (dot >= r * cosh) & near
+        empty = cone & (r + e < r_empty)
+        band = near & (phi <= min(half + 2.0 * sd, hw)) & (r + e >= r_empty) & (r - e <= r_band)
+        g = weight * bm.free_weight(r, free_full, free_zero)
+        lev = g * (_log_pos(max(1.0 - a0 * f, 1e-9)) - log1mb)
+        ev[k] = lev if empty else (-2e300 if band else -1e300)
         rr[k] = r
         pp[k] = phi
-
-
-@_kernel
-def _empty_evidence(params: np.ndarray, u: float) -> float:
-    """ln((1 - a) / (1 - b)) at table coordinate u, by cubic interpolation of the packed table."""
-    i = int(u)
-    f = u - i
-    b = P_HEADER + 4 * i
-    return float(params[b] + f * (params[b + 1] + f * (params[b + 2] + f * params[b + 3])))
+        ee[k] = e
 
 
 @_vec_kernel
 def _seg_simplified(
     seg: np.ndarray, dx0: float, res_m: float, dy: float, c: float, s: float, cosh: float, rin2: float,
-    rlo2: float, rout2: float, inv_half2: float, h_k: float, l_empty: float, l_arc: float, lmax: float,
+    r_free: float, rng: float, inv_half2: float, h_k: float, l_empty: float, l_arc: float, lmax: float,
+    free_full: float, free_zero: float,
 ) -> int:  # fmt: skip
-    """Simplified model on a row slice: L += l g(phi) h(r), l = l_empty if r2 < rlo2 else l_arc."""
+    """Simplified model on a row slice (cells with their centre in the cone): L += l g(phi) h(r), with
+    l = l_empty (times the free weight) if the cell's range extent ends before ``r_free``, else l_arc if
+    it begins at or before ``rng``, else nothing."""
     cnt = 0
+    half_cell = 0.5 * res_m
     for k in range(seg.shape[0]):
         dx = dx0 + k * res_m
         dot = dx * c + dy * s
@@ -330,9 +347,12 @@ def _seg_simplified(
         den = r + dot
         t = min(abs(crs) / den if den > 0.0 else 0.0, 1.0)
         phi = 2.0 * _atan_small(t)
+        e = bm.cell_extent(dx, dy, r, half_cell)
         g = max(1.0 - phi * phi * inv_half2, 0.0)
-        lev = l_empty if r2 < rlo2 else l_arc
-        inside = (dot >= r * cosh) & (r2 >= rin2) & (r2 <= rout2)
+        free = r + e < r_free
+        arc = (not free) & (r - e <= rng)
+        lev = l_empty * bm.free_weight(r, free_full, free_zero) if free else l_arc
+        inside = (dot >= r * cosh) & (r2 >= rin2) & (free | arc)
         old = seg[k]
         new = min(max(old + lev * g * (1.0 - h_k * r), -lmax), lmax)
         seg[k] = new if inside else old
@@ -404,19 +424,16 @@ def _sort_band(
 
 @_vec_kernel
 def _band_terms(
-    r: np.ndarray, phi: np.ndarray, lv: np.ndarray, q: np.ndarray, a: np.ndarray, w: np.ndarray,
-    rng: float, inv_2sr2: float, inv_sig_phi: float, a0: float, b: float, qmax: float,
+    r: np.ndarray, phi: np.ndarray, e: np.ndarray, lv: np.ndarray, q: np.ndarray, a: np.ndarray,
+    w: np.ndarray, rng: float, isig: float, half: float, a0: float, b: float, qmax: float, l0: float,
 ) -> None:  # fmt: skip
-    """Per occupied-region cell: a = P(H | o), q = P(H | A) from the map's log-odds lv, w (unnormalised)."""
+    """Per occupied-region cell: a = P(H | o), q = P(H | A) from the map's evidence lv under the sparse
+    prior (logit l0), w = density of the reading if the beam halts there (beam_model)."""
     for j in range(r.shape[0]):
-        x = phi[j] * inv_sig_phi
-        aj = a0 * _exp_neg(-0.5 * x * x)
-        e = _exp_neg(-abs(lv[j]))
-        p = 1.0 / (1.0 + e) if lv[j] >= 0.0 else e / (1.0 + e)
+        aj = a0 * bm.angular_factor(phi[j], half, bm.angular_sd(e[j], r[j], 0.0))
         a[j] = aj
-        q[j] = min(b + (aj - b) * p, qmax)
-        d = r[j] - rng
-        w[j] = _exp_neg(-d * d * inv_2sr2)
+        q[j] = min(b + (aj - b) * bm.occupancy(lv[j], l0), qmax)
+        w[j] = bm.range_weight(r[j], e[j], rng, isig)
 
 
 @_vec_kernel
@@ -427,17 +444,28 @@ def _log_lambda(lam: np.ndarray) -> None:
 
 
 @_kernel
+def _wedge(th: float, hw: float) -> tuple[int, float, int, float]:
+    """The two edge half-planes of a wedge of half-angle hw about th (none when hw >= pi/2)."""
+    if hw >= 0.5 * math.pi:
+        return 0, 0.0, 0, 0.0
+    e1, k1 = _edge(math.sin(th + hw), -math.cos(th + hw))
+    e2, k2 = _edge(-math.sin(th - hw), math.cos(th - hw))
+    return e1, k1, e2, k2
+
+
+@_kernel
 def _update_halting(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
     rmin: np.ndarray, rmax: np.ndarray, params: np.ndarray,
 ) -> int:  # fmt: skip
-    """Halting-probability model (2.2-2.4) for every reading in order; returns the number of cell updates.
+    """Halting-probability model (docs/sensor_model.md) for every reading in order; returns the number
+    of cell updates.
 
     One pass over the footprint's rows classifies each cell once: empty-region cells are updated at once
     (their lambda does not depend on the map), occupied-region cells are collected, then sorted and run
-    through the recursion. An echo whose occupied region holds no cell centre changes nothing (2.4); when
-    the geometry cannot guarantee a centre there, the empty-region updates wait until one is found.
+    through the recursion. An echo whose occupied region holds no cell changes nothing; when the geometry
+    cannot guarantee a cell there, the empty-region updates wait until one is found.
     """
     tc = tile_cells
     nty, ntx = lut.shape
@@ -445,51 +473,52 @@ def _update_halting(
     wx1, wy1 = wx0 + ntx * tc - 1, wy0 + nty * tc - 1
     inv_res = 1.0 / res_m
     flat = pool.reshape(pool.size)
-    lmax = params[P_L_MAX]
-    umax = params[P_TABLE_N] - 1e-9
-    su, srr, spp = np.empty(tc), np.empty(tc), np.empty(tc)
+    lmax, a0, b, qmax = params[P_L_MAX], params[P_A0], params[P_B], params[P_Q_MAX]
+    log1mb = math.log1p(-b)
+    l0 = bm.prior_logit(params[P_SURFACE_PER_M], res_m)
+    free_full, free_zero = params[P_FREE_FULL_M], params[P_FREE_ZERO_M]
+    e_max = res_m * _SQRT1_2
+    sev, srr, spp, see = np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc)
     cap = 0
-    br = bt = sr = sp = sl = sq = sa = sb = sw = lam = eu = np.empty(0, dtype=np.float64)
+    br = bt = be = sr = sp = se = sl = sq = sa = sb = sw = lam = eu = np.empty(0, dtype=np.float64)
     boff = perm = cnt = so = eoff = np.empty(0, dtype=np.int64)
     total = 0
     for k in range(poses.shape[0]):
         sx, sy, th = poses[k, 0], poses[k, 1], poses[k, 2]
         half = 0.5 * beam_width_rad[k]
         rng = ranges[k]
-        reach = _reading_reach(MODEL_HALTING, rng, echo[k] != 0, rmax[k], res_m, params)
+        reach, hw = _reading_reach(MODEL_HALTING, rng, echo[k] != 0, rmin[k], rmax[k], half, res_m, params)
         if reach < 0.0:
             continue
         has_echo = echo[k] != 0 and rng < rmax[k]
         c, s, cosh = math.cos(th), math.sin(th), math.cos(half)
-        e1, k1 = _edge(math.sin(th + half), -math.cos(th + half))
-        e2, k2 = _edge(-math.sin(th - half), math.cos(th - half))
+        e1, k1, e2, k2 = _wedge(th, hw)
         rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
-        u_scale = params[P_TABLE_INV_H] / (params[P_SIGMA_PHI_FRAC] * beam_width_rad[k])
-        _, by0, _, by1 = _sector_cells(sx, sy, th, half, reach, res_m)
+        _, by0, _, by1 = _sector_cells(sx, sy, th, hw, reach, res_m)
+        sig_r = 1.0
         if has_echo:
-            sig_r = _sigma_r(rng, res_m, params)
+            sig_r = _sigma_r(rng, params)
             win = params[P_WINDOW_SIGMAS] * sig_r
-            r_lo = rng - win
-            rlo2 = r_lo * r_lo if r_lo > 0.0 else -1.0
-            rhi2 = reach * reach
+            r_empty, r_band = rng - win, rng + win
+            r_lo = max(r_empty - e_max, 0.0)
             weight = 1.0
-            # Any disk of radius s/sqrt(2) holds a cell centre: if one fits in the occupied region, the
-            # region is not empty and the empty-region updates need not wait.
+            # The cell holding the axis point at R is an occupied-region cell (its extent holds R, its
+            # bearing is within its own extent): if it exists, the empty-region updates need not wait.
             rho = 0.75 * res_m
-            defer = not (win >= rho and rng * math.sin(half) >= rho and rng - rho >= rmin[k])
+            defer = not (rng * math.sin(half) >= rho and rng - rho >= rmin[k])
         else:
-            rlo2, rhi2 = reach * reach, -1.0
+            r_empty, r_band, r_lo = reach, -np.inf, reach
             weight = params[P_FREE_WEIGHT]
             defer = False
         # Bound on the cells to collect (area + perimeter of the annular sector they lie in, doubled) for
         # the scratch buffers: the occupied region, or the whole sector when empty cells wait too.
-        r_in = 0.0 if defer or not has_echo else min(max(r_lo, rmin[k], 0.0), reach)
-        r_in = reach if not has_echo else r_in
-        need = int(2.0 * (half * (reach * reach - r_in * r_in) * inv_res * inv_res
-                          + (2.0 * (reach - r_in) + 2.0 * half * (reach + r_in)) * inv_res)) + 64  # fmt: skip
+        r_in = 0.0 if defer else min(r_lo, reach)
+        need = int(2.0 * (hw * (reach * reach - r_in * r_in) * inv_res * inv_res
+                          + (2.0 * (reach - r_in) + 2.0 * hw * (reach + r_in)) * inv_res)) + 64  # fmt: skip
         if need > cap:
             cap = max(need, 2 * cap)
-            br, bt, sr, sp = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
+            br, bt, be = np.empty(cap), np.empty(cap), np.empty(cap)
+            sr, sp, se = np.empty(cap), np.empty(cap), np.empty(cap)
             sl, sq, sa, sw, lam = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
             sb, eu = np.full(cap, params[P_B]), np.empty(cap)
             boff, perm, so, eoff = (
@@ -515,45 +544,43 @@ def _update_halting(
                 end = min(cb, tx * tc + tc - 1)
                 slot = lut[ty - ty0, tx - tx0]
                 if slot >= 0:
-                    a, b = _padded(ix - tx * tc, end - tx * tc, tc)
-                    _seg_classify(b - a + 1, su, srr, spp, (tx * tc + a + 0.5) * res_m - sx, res_m, dy, c, s,
-                                  cosh, rin2, rlo2, rhi2, u_scale, umax)  # fmt: skip
+                    a, bb = _padded(ix - tx * tc, end - tx * tc, tc)
+                    _seg_classify(bb - a + 1, sev, srr, spp, see, (tx * tc + a + 0.5) * res_m - sx, res_m, dy, c,
+                                  s, cosh, half, hw, rin2, r_empty, r_band, a0, log1mb, weight, free_full,
+                                  free_zero)  # fmt: skip
                     base = (slot * tc + ly) * tc + a
-                    for j in range(b - a + 1):
-                        uj = su[j]
-                        if uj >= 0.0:
+                    for j in range(bb - a + 1):
+                        evj = sev[j]
+                        if evj > -1e299:
                             if defer:
                                 if ne < cap:
                                     eoff[ne] = base + j
-                                    eu[ne] = uj
+                                    eu[ne] = evj
                                     ne += 1
                             else:
                                 off = base + j
-                                flat[off] = min(
-                                    max(flat[off] + weight * _empty_evidence(params, uj), -lmax), lmax
-                                )
+                                flat[off] = min(max(flat[off] + evj, -lmax), lmax)
                                 cells += 1
-                        elif uj == -2.0 and nb < cap:
+                        elif evj < -1.5e300 and nb < cap:
                             br[nb] = srr[j]
                             bt[nb] = spp[j]
+                            be[nb] = see[j]
                             boff[nb] = base + j
                             nb += 1
                 ix = end + 1
         if has_echo and nb == 0:
             continue
         for j in range(ne):
-            flat[eoff[j]] = min(max(flat[eoff[j]] + _empty_evidence(params, eu[j]), -lmax), lmax)
+            flat[eoff[j]] = min(max(flat[eoff[j]] + eu[j], -lmax), lmax)
         total += cells + ne + nb
         if nb == 0:
             continue
-        _sort_band(br, bt, nb, max(r_lo, 0.0), reach, cnt, perm)
+        _sort_band(br, bt, nb, r_lo, reach, cnt, perm)
         for j in range(nb):
             i = perm[j]
-            sr[j], sp[j], so[j] = br[i], bt[i], boff[i]
+            sr[j], sp[j], se[j], so[j] = br[i], bt[i], be[i], boff[i]
             sl[j] = flat[boff[i]]
-        _band_terms(sr[:nb], sp[:nb], sl[:nb], sq, sa, sw, rng, 0.5 / (sig_r * sig_r),
-                    1.0 / (params[P_SIGMA_PHI_FRAC] * beam_width_rad[k]), params[P_A0], params[P_B],
-                    params[P_Q_MAX])  # fmt: skip
+        _band_terms(sr[:nb], sp[:nb], se[:nb], sl[:nb], sq, sa, sw, rng, 1.0 / sig_r, half, a0, b, qmax, l0)
         _halting_lambda_into(sq, sa, sb, sw, nb, lam)
         _log_lambda(lam[:nb])
         for j in range(nb):
@@ -567,34 +594,31 @@ def _update_simplified(
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
     rmin: np.ndarray, rmax: np.ndarray, params: np.ndarray,
 ) -> int:  # fmt: skip
-    """Simplified log-odds inverse model (2.5) for every reading in order; returns the cell updates made."""
+    """Simplified log-odds inverse model for every reading in order; returns the cell updates made."""
     tc = tile_cells
     nty, ntx = lut.shape
     wx0, wy0 = tx0 * tc, ty0 * tc
     wx1, wy1 = wx0 + ntx * tc - 1, wy0 + nty * tc - 1
     inv_res = 1.0 / res_m
     lmax = params[P_L_MAX]
+    free_full, free_zero = params[P_FREE_FULL_M], params[P_FREE_ZERO_M]
     total = 0
     for k in range(poses.shape[0]):
         sx, sy, th = poses[k, 0], poses[k, 1], poses[k, 2]
         half = 0.5 * beam_width_rad[k]
         rng = ranges[k]
-        reach = _reading_reach(MODEL_SIMPLIFIED, rng, echo[k] != 0, rmax[k], res_m, params)
+        reach, _ = _reading_reach(MODEL_SIMPLIFIED, rng, echo[k] != 0, rmin[k], rmax[k], half, res_m, params)
         if reach < 0.0:
             continue
-        rout2 = reach * reach
         if echo[k] != 0 and rng < rmax[k]:
-            r_lo = rng - (reach - rng)
-            rlo2 = r_lo * r_lo if r_lo > 0.0 else -1.0
+            r_free = rng - _sigma_r(rng, params)
             l_empty, l_arc = params[P_L_FREE], params[P_L_OCC]
         else:
-            # No echo, free mode: the empty evidence only, scaled, for r < free_range_frac * r_max.
-            rlo2 = rout2
-            rout2 = np.nextafter(rout2, 0.0)
+            # No echo, free mode: the empty evidence only, scaled, for cells within free_range_frac r_max.
+            r_free, rng = reach, -np.inf
             l_empty, l_arc = params[P_FREE_WEIGHT] * params[P_L_FREE], 0.0
         c, s, cosh = math.cos(th), math.sin(th), math.cos(half)
-        e1, k1 = _edge(math.sin(th + half), -math.cos(th + half))
-        e2, k2 = _edge(-math.sin(th - half), math.cos(th - half))
+        e1, k1, e2, k2 = _wedge(th, half)
         inv_half2 = 1.0 / (half * half)
         h_k = params[P_H_SLOPE] / rmax[k]
         rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
@@ -615,7 +639,8 @@ def _update_simplified(
                     a, b = _padded(ix - tx * tc, end - tx * tc, tc)
                     total += _seg_simplified(
                         pool[slot, ly, a : b + 1], (tx * tc + a + 0.5) * res_m - sx, res_m, dy, c, s, cosh,
-                        rin2, rlo2, rout2, inv_half2, h_k, l_empty, l_arc, lmax,
+                        rin2, r_free, rng, inv_half2, h_k, l_empty,
+                        l_arc, lmax, free_full, free_zero,
                     )  # fmt: skip
                 ix = end + 1
     return total

@@ -20,16 +20,14 @@ Fused update (8.4 b), ``clear_m < 0``: one halting-model reading (2.2-2.4) at R 
   <= s/2 at L, the axis included), and w_c = mean over the rays of the Gaussian mass of [t_in, t_out] in cell
   c: the probability that the surface lies in c. No s^2/12 term here: a narrow beam knows where along its
   axis the surface falls inside a cell (the wide cone's arc does not, 2.3).
-- Footprint: the full sonar cone up to R + W, W = window_sigmas sqrt(sigma_r^2 + s^2/12), the sonar
-  model's band (2.3). Cone cells nearer than R - W are the empty region and get (1 - a) / (1 - b)
-  directly (w = 0 precedes every weighted cell, see kernels.py). Band cells (|r - R| <= W) and the
-  weighted cells are sorted by (r, |phi|) and run through the S/E/U recursion, unweighted ones with
-  w = 0: those nearer than the weighted cells get empty evidence from the sonar cone, those behind
-  lambda -> 1.
+- Footprint: the conventional kernel's (kernels.py, docs/sensor_model.md) with W = window_sigmas
+  sigma: cone cells whose range extent ends before R - W (and nearer than every weighted cell) are the
+  empty region and get (1 - a) / (1 - b) directly. The occupied-region cells and the weighted cells are
+  sorted by (r, |phi|) and run through the S/E/U recursion, unweighted ones with w = 0.
 
 Cleared-axis sonar update, ``clear_m >= 0`` (8.3: the gate failed with the IR seeing farther than the
 sonar, so "IR for the narrow axis, sonar for the wider cone"): the conventional halting reading at the
-sonar's R and sigma_r (sigma_r^2 = sigma^2 + s^2/12, w = N(r; R, sigma_r) on the band, as kernels.py),
+sonar's R and sigma_n (the range weights of beam_model on the occupied region, as kernels.py),
 except that the cells the IR beam meets before ``clear_m`` carry no occupied weight: the echo came from
 elsewhere in the cone.
 
@@ -51,14 +49,17 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas.grid import L_MAX
 from services.errors import BadRequestError
-from services.mapper.kernels import _halting_lambda_into
+from services.mapper import beam_model as bm
+from services.mapper.kernels import _HALF_MAX, _halting_lambda_into
 from services.mapper.sensor_model import (
     MAX_BEAM_WIDTH_RAD,
     P_A0,
     P_B,
+    P_FREE_FULL_M,
+    P_FREE_ZERO_M,
     P_L_MAX,
     P_Q_MAX,
-    P_SIGMA_PHI_FRAC,
+    P_SURFACE_PER_M,
     P_WINDOW_SIGMAS,
     SonarModelParams,
     packed_params,
@@ -76,6 +77,7 @@ I_SIZE = 4
 _kernel = njit(cache=True, nogil=True, error_model="numpy")
 _F64 = NDArray[np.float64]
 _SQRT1_2 = 1.0 / math.sqrt(2.0)
+_INV_SQRT3 = 1.0 / math.sqrt(3.0)
 
 
 @_kernel
@@ -218,32 +220,34 @@ def _update_fused(
     returns the number of cell updates."""
     flat = pool.reshape(pool.size)
     lmax, a0, b, qmax, ws = params[P_L_MAX], params[P_A0], params[P_B], params[P_Q_MAX], params[P_WINDOW_SIGMAS]
+    l0 = bm.prior_logit(params[P_SURFACE_PER_M], res_m)
+    free_full, free_zero = params[P_FREE_FULL_M], params[P_FREE_ZERO_M]
+    e_max = res_m * _SQRT1_2
     total = 0
     for k in range(poses.shape[0]):
         sx, sy, th = poses[k, 0], poses[k, 1], poses[k, 2]
         c, s = math.cos(th), math.sin(th)
         rng, sig = ranges[k], sigmas[k]
-        sig2 = sig * sig + res_m * res_m / 12.0
-        win = ws * math.sqrt(sig2)
-        reach = rng + win
+        win = ws * sig
+        reach = rng + win + e_max
+        half = 0.5 * sonar_beam[k]
+        hw = min(half + 2.0 * _INV_SQRT3 * e_max / max(rng - win - e_max, rmin[k], 0.5 * res_m), _HALF_MAX)
         cleared = clear_m[k] >= 0.0
         if cleared:
             wx, wy, ww = _beam_cells(sx, sy, th, min(clear_m[k], reach), ir_beam[k], res_m, 0.0, 0.0)
         else:
             wx, wy, ww = _beam_cells(sx, sy, th, rng + ws * sig, ir_beam[k], res_m, rng, sig)
-        half = 0.5 * sonar_beam[k]
-        sig_phi = params[P_SIGMA_PHI_FRAC] * sonar_beam[k]
-        ix0, ix1 = math.floor((sx - reach) / res_m), math.floor((sx + reach) / res_m)
-        iy0, iy1 = math.floor((sy - reach) / res_m), math.floor((sy + reach) / res_m)
-        # Empty region: nearer than the band and than every weighted cell (these may lie outside the cone's
-        # box when the cone is tiny, or nearer than R - W when sigma_r is large: both join in).
-        r_lo = rng - win
+        ix0, ix1 = math.floor((sx - reach) / res_m) - 1, math.floor((sx + reach) / res_m) + 1
+        iy0, iy1 = math.floor((sy - reach) / res_m) - 1, math.floor((sy + reach) / res_m) + 1
+        # Empty region: nearer than every weighted cell too (those may lie outside the cone's box when the
+        # cone is tiny, or nearer than R - W when sigma is large: both join in).
+        r_w = np.inf
         r_hi = reach  # farthest footprint centre
         for e in range(wx.shape[0] if not cleared else 0):
             ix0, ix1 = min(ix0, wx[e]), max(ix1, wx[e])
             iy0, iy1 = min(iy0, wy[e]), max(iy1, wy[e])
             ex, ey = (wx[e] + 0.5) * res_m - sx, (wy[e] + 0.5) * res_m - sy
-            r_lo = min(r_lo, math.sqrt(ex * ex + ey * ey))
+            r_w = min(r_w, math.sqrt(ex * ex + ey * ey))
             r_hi = max(r_hi, math.sqrt(ex * ex + ey * ey))
         cap = (ix1 - ix0 + 1) * (iy1 - iy0 + 1)
         e_off, e_lam = np.empty(cap, np.int64), np.empty(cap)
@@ -263,19 +267,27 @@ def _update_fused(
                     if wx[e] == ix and wy[e] == iy:
                         listed, w = True, ww[e]
                 phi = abs(math.atan2(dy * c - dx * s, dx * c + dy * s))
-                in_cone = r > 0.0 and r >= rmin[k] and phi <= half and r <= reach
+                ext = bm.cell_extent(dx, dy, r, 0.5 * res_m)
+                sd = bm.angular_sd(ext, r, 0.0)
+                near = r > 0.0 and r >= rmin[k] and r <= reach and phi <= hw
+                in_cone = near and phi <= half
+                empty = in_cone and r + ext < rng - win
+                band = near and phi <= half + 2.0 * sd and not empty and r + ext >= rng - win and r - ext <= rng + win
                 if cleared:  # the sonar's own weights, except on the cells the IR beam saw clear
-                    w = 0.0 if listed else math.exp(-0.5 * (r - rng) ** 2 / sig2)
-                    if not in_cone:
+                    w = 0.0 if (listed or not band) else bm.range_weight(r, ext, rng, 1.0 / sig)
+                    if not (empty or band):
                         continue
-                elif not (in_cone or w > 0.0):
-                    continue
+                else:
+                    empty = empty and not listed and r < r_w
+                    if not (empty or band or w > 0.0):
+                        continue
                 off = _cell_offset(ix, iy, lut, tx0, ty0, tile_cells)
                 if off < 0:
                     continue
-                a = a0 * math.exp(-0.5 * (phi / sig_phi) ** 2)
-                if r < r_lo and (cleared or w == 0.0):
-                    e_off[ne], e_lam[ne] = off, (1.0 - a) / (1.0 - b)
+                a = a0 * bm.angular_factor(phi, half, sd)
+                if empty:
+                    e_off[ne] = off
+                    e_lam[ne] = bm.free_weight(r, free_full, free_zero) * (math.log1p(-a) - math.log1p(-b))
                     ne += 1
                     continue
                 b_off[nb], b_r[nb], b_phi[nb], b_a[nb], b_w[nb] = off, r, phi, a, w
@@ -284,16 +296,15 @@ def _update_fused(
         if w_sum <= 0.0:
             continue
         for j in range(ne):
-            flat[e_off[j]] = min(max(flat[e_off[j]] + math.log(e_lam[j]), -lmax), lmax)
+            flat[e_off[j]] = min(max(flat[e_off[j]] + e_lam[j], -lmax), lmax)
         perm = _insertion_order(b_r, b_phi, nb)
         q, a_s, w_s, lam, old = np.empty(nb), np.empty(nb), np.empty(nb), np.empty(nb), np.empty(nb)
         b_s = np.full(nb, b)
         for j in range(nb):
             i = perm[j]
             old[j] = flat[b_off[i]]
-            p = 1.0 / (1.0 + math.exp(-old[j]))
             a_s[j], w_s[j] = b_a[i], b_w[i]
-            q[j] = min(a_s[j] * p + b * (1.0 - p), qmax)
+            q[j] = min(a_s[j] * bm.occupancy(old[j], l0) + b * (1.0 - bm.occupancy(old[j], l0)), qmax)
         _halting_lambda_into(q, a_s, b_s, w_s, nb, lam)
         for j in range(nb):
             lv = math.log(min(max(lam[j], 2.0**-30), 2.0**30))
@@ -441,7 +452,7 @@ def _halting_readings(
         return 0
     p, r, sg, bm, ib, rn, cl = (np.ascontiguousarray(a[keep]) for a in (poses, rng, sig, beam, ir_beam, rmin, clear))
     packed = packed_params(params)
-    boxes = _boxes(p, r + params.window_sigmas * np.sqrt(sg * sg + res * res / 12.0), res)
+    boxes = _boxes(p, r + params.window_sigmas * sg + res, res)
 
     def call(pool: NDArray[np.float32], lut: NDArray[np.int32], tx0: int, ty0: int, lo: int, hi: int) -> int:
         return int(_update_fused(pool, lut, tx0, ty0, tilemap.tile_cells, res, p[lo:hi], r[lo:hi], sg[lo:hi],

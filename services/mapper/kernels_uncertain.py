@@ -37,7 +37,9 @@ import math
 import numpy as np
 from numba import njit
 
+from services.mapper import beam_model as bm
 from services.mapper.kernels import (
+    _HALF_MAX,
     _atan_small,
     _cols,
     _edge,
@@ -52,12 +54,14 @@ from services.mapper.kernels import (
 from services.mapper.sensor_model import (
     P_A0,
     P_B,
+    P_FREE_FULL_M,
     P_FREE_RANGE_FRAC,
     P_FREE_WEIGHT,
+    P_FREE_ZERO_M,
     P_L_MAX,
     P_NO_ECHO_FREE,
     P_Q_MAX,
-    P_SIGMA_PHI_FRAC,
+    P_SURFACE_PER_M,
     P_WINDOW_SIGMAS,
 )
 
@@ -81,6 +85,7 @@ _RING_RATIO = 1.5
 _MARGIN = 1e-9  # spans and boxes slightly outside the exact test, so rounding never loses a cell
 _TAN_3PI_8 = 2.414213562373095
 _SQRT2 = math.sqrt(2.0)
+_SQRT1_2 = 1.0 / _SQRT2
 _LN2 = math.log(2.0)
 _UP_STAGES = ((16.0, 65536.0), (8.0, 256.0), (4.0, 16.0), (2.0, 4.0), (1.0, 2.0))
 # Range of the rational arctangent without reduction: |phi| = 2 atan(t) <= 2 atan(0.66) = 66.8 deg.
@@ -148,16 +153,18 @@ def _quad_max(m: float, rho: float, delta: float, hw: float) -> float:
 
 @_kernel
 def _rings(half: float, reach: float, th: float, sxx: float, sxy: float, syy: float, stt: float,
-           rad: np.ndarray, hh: np.ndarray) -> int:  # fmt: skip
+           ext2: float, cap: float, rad: np.ndarray, hh: np.ndarray) -> int:  # fmt: skip
     """Rings [rad[j-1], rad[j]) covering the expanded cone, each with a bound hh[j] on its half-angle.
 
     On ring j, tau^2 <= s_tt + lat_j / max(r_j, 0.3)^2 with lat_j the largest u_perp^T S u_perp over the
     directions the ring can hold: lambda_max(S) first, then (twice) over the wedge that bound allows.
+    ``ext2`` bounds the bearing variance delta^2 / 3 of a footprint cell's own extent; no ring's
+    half-angle exceeds ``cap``.
     """
     m, rho = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
     if m + rho <= 0.0:
         rad[0] = reach
-        hh[0] = min(half + 2.0 * math.sqrt(stt), math.pi)
+        hh[0] = min(half + 2.0 * math.sqrt(stt + ext2), cap)
         return 1
     # u_perp^T S u_perp = m - rho cos(2 psi - 2 psi0) = m + rho cos(2 psi - 2 psi0 - pi).
     delta = 2.0 * th - math.atan2(sxy, 0.5 * (sxx - syy)) - math.pi
@@ -165,9 +172,9 @@ def _rings(half: float, reach: float, th: float, sxx: float, sxy: float, syy: fl
     r_in, r_out = 0.0, _R_FLOOR
     while True:
         f2 = max(r_in, _R_FLOOR) ** 2
-        h = min(half + 2.0 * math.sqrt(stt + (m + rho) / f2), math.pi)
+        h = min(half + 2.0 * math.sqrt(stt + ext2 + (m + rho) / f2), cap)
         for _ in range(2):
-            h = min(half + 2.0 * math.sqrt(stt + _quad_max(m, rho, delta, 2.0 * h) / f2), h)
+            h = min(half + 2.0 * math.sqrt(stt + ext2 + _quad_max(m, rho, delta, 2.0 * h) / f2), h)
         hh[n] = h
         rad[n] = min(r_out, reach)
         n += 1
@@ -179,15 +186,23 @@ def _rings(half: float, reach: float, th: float, sxx: float, sxy: float, syy: fl
 
 
 @_kernel
-def _reach_unc(rng: float, echo: bool, rmax: float, res_m: float, v0: float, lam: float,
-               params: np.ndarray) -> float:  # fmt: skip
-    """Outer radius of the expanded footprint of a reading; -1 if the reading is skipped."""
+def _reach_unc(rng: float, echo: bool, rmin: float, rmax: float, res_m: float, v0: float, lam: float,
+               stt: float, params: np.ndarray) -> tuple[float, float, float]:  # fmt: skip
+    """(outer radius of the expanded footprint's cell centres, -1 if the reading is skipped; a bound ext2
+    on a footprint cell's bearing variance from its own extent; the cap on the rings' half-angles).
+
+    At zero covariance this is the conventional kernel's footprint (kernels._reading_reach)."""
     if (not echo) or rng >= rmax:
         if params[P_NO_ECHO_FREE] != 0.0:
-            return float(params[P_FREE_RANGE_FRAC] * rmax)
-        return -1.0
-    sig = _sigma_r(rng, res_m, params)
-    return float(rng + params[P_WINDOW_SIGMAS] * math.sqrt(sig * sig + v0 + lam))
+            return float(params[P_FREE_RANGE_FRAC] * rmax), 0.0, math.pi
+        return -1.0, 0.0, math.pi
+    e_max = res_m * _SQRT1_2
+    sig = _sigma_r(rng, params)
+    win = params[P_WINDOW_SIGMAS] * math.sqrt(sig * sig + v0 + lam)
+    r_near = max(rng - win - e_max, rmin, 0.5 * res_m)
+    ext2 = e_max * e_max / (3.0 * r_near * r_near)
+    cap = _HALF_MAX if (stt <= 0.0 and lam <= 0.0) else math.pi
+    return float(rng + win + e_max), ext2, cap
 
 
 @_kernel
@@ -203,17 +218,18 @@ def _rings_box(sx: float, sy: float, th: float, rad: np.ndarray, hh: np.ndarray,
 @_kernel
 def _footprint_bboxes_unc(
     res_m: float, poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
-    rmax: np.ndarray, unc: np.ndarray, params: np.ndarray,
+    rmin: np.ndarray, rmax: np.ndarray, unc: np.ndarray, params: np.ndarray,
 ) -> np.ndarray:  # fmt: skip
     """(n, 5) int64 boxes of the expanded footprints, in the layout of kernels._footprint_bboxes."""
     n = poses.shape[0]
     out = np.zeros((n, 5), dtype=np.int64)
     rad, hh = np.empty(_MAX_RINGS), np.empty(_MAX_RINGS)
     for k in range(n):
-        reach = _reach_unc(ranges[k], echo[k] != 0, rmax[k], res_m, unc[k, U_V0], unc[k, U_LAM], params)
+        reach, ext2, cap = _reach_unc(ranges[k], echo[k] != 0, rmin[k], rmax[k], res_m, unc[k, U_V0],
+                                      unc[k, U_LAM], unc[k, U_STT], params)  # fmt: skip
         if reach >= 0.0:
             nr = _rings(0.5 * beam_width_rad[k], reach, poses[k, 2], unc[k, U_SXX], unc[k, U_SXY], unc[k, U_SYY],
-                        unc[k, U_STT], rad, hh)
+                        unc[k, U_STT], ext2, cap, rad, hh)  # fmt: skip
             box = _rings_box(poses[k, 0], poses[k, 1], poses[k, 2], rad, hh, nr, res_m)
             out[k, 0], out[k, 1], out[k, 2], out[k, 3] = box
             out[k, 4] = 1
@@ -224,32 +240,45 @@ def _footprint_bboxes_unc(
 def _cell_class(
     dx: float, dy: float, r2: float, r: float, phi: float, half: float, rin2: float, rng: float,
     rcoll2: float, free2: float, has_echo: bool, sxx: float, sxy: float, syy: float, stt: float, v0: float,
-    sig_r2: float, ws2: float,
-) -> tuple[float, float, float]:  # fmt: skip
-    """(class, tau^2, sigma_k^2) of one cell; see ``_seg_expanded``."""
+    sig_r2: float, ws2: float, half_cell: float, cap: float,
+) -> tuple[float, float, float, float]:  # fmt: skip
+    """(class, tau^2, sigma_k^2, e) of one cell; see ``_seg_expanded``."""
     ir2 = 1.0 / max(r2, 1e-300)
     xx, xy, yy = dx * dx, dx * dy, dy * dy
     var_r = max((sxx * xx + 2.0 * sxy * xy + syy * yy) * ir2, 0.0) + v0
     lat = max((sxx * yy - 2.0 * sxy * xy + syy * xx) * ir2, 0.0)
     tau2 = stt + lat * min(ir2, 1.0 / (_R_FLOOR * _R_FLOOR))
     sig2 = sig_r2 + var_r
-    d = r - rng
-    okr = ((d <= 0.0) | (d * d <= ws2 * sig2)) if has_echo else (r2 < free2)
+    e = bm.cell_extent(dx, dy, r, half_cell)
+    near = r2 >= rin2
     dphi = phi - half
-    foot = ((dphi <= 0.0) | (dphi * dphi <= 4.0 * tau2)) & (r2 >= rin2) & okr
-    return (1.0 if r2 < rcoll2 else 2.0) if foot else 0.0, tau2, sig2
+    cone = ((dphi <= 0.0) | (dphi * dphi <= 4.0 * tau2)) & near
+    if not has_echo:
+        return (1.0 if (cone & (r + e < free2)) else 0.0), tau2, sig2, e
+    wk2 = ws2 * sig2
+    lo, hi = r - e - rng, r + e - rng  # the cell's range extent relative to R
+    empty = cone & (hi < 0.0) & (hi * hi > wk2)
+    sd2 = tau2 + e * e * ir2 * (1.0 / 3.0)
+    meets = ((lo <= 0.0) | (lo * lo <= wk2)) & ((hi >= 0.0) | (hi * hi <= wk2))
+    band = near & (phi <= cap) & ((dphi <= 0.0) | (dphi * dphi <= 4.0 * sd2)) & meets & (not empty)
+    # Empty cells nearer than r_coll precede every w > 0 cell by more than the soft band: shortcut. The
+    # others are evaluated with the band and carry no weight (marked by a negative sigma^2).
+    cls = 1.0 if (empty & (r2 < rcoll2)) else (2.0 if (band | empty) else 0.0)
+    return cls, tau2, (sig2 if band else -1.0), e
 
 
 @_vec_kernel
 def _seg_expanded(
-    n: int, cls: np.ndarray, rr: np.ndarray, pp: np.ndarray, tt: np.ndarray, vv: np.ndarray, dx0: float,
-    res_m: float, dy: float, c: float, s: float, wide: bool, half: float, rin2: float, rng: float,
+    n: int, cls: np.ndarray, rr: np.ndarray, pp: np.ndarray, tt: np.ndarray, vv: np.ndarray, ee: np.ndarray,
+    dx0: float, res_m: float, dy: float, c: float, s: float, wide: bool, half: float, rin2: float, rng: float,
     rcoll2: float, free2: float, has_echo: bool, sxx: float, sxy: float, syy: float, stt: float, v0: float,
-    sig_r2: float, ws2: float,
+    sig_r2: float, ws2: float, cap: float,
 ) -> None:  # fmt: skip
     """Membership of option B on a row slice: cls 0 outside F', 1 shortcut cell, 2 cell to evaluate;
-    rr = r, pp = |phi|, tt = tau^2, vv = sigma_k^2. Unless ``wide`` (a cell of the slice may lie in F'
-    beyond |phi| = 66.8 deg) phi is clamped there, which saves the arctangent's range reduction."""
+    rr = r, pp = |phi|, tt = tau^2, vv = sigma_k^2 (negative: no weight), ee = the cell's half extent.
+    Unless ``wide`` (a cell of the slice may lie in F' beyond |phi| = 66.8 deg) phi is clamped there,
+    which saves the arctangent's range reduction. ``free2`` is the no-echo free radius (extent-based)."""
+    half_cell = 0.5 * res_m
     if wide:
         for k in range(n):
             dx = dx0 + k * res_m
@@ -259,8 +288,9 @@ def _seg_expanded(
             r = math.sqrt(r2)
             den = r + dot
             phi = 2.0 * _atan_pos(abs(crs) / den if den > 0.0 else 1e300)
-            cls[k], tt[k], vv[k] = _cell_class(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2, has_echo,
-                                               sxx, sxy, syy, stt, v0, sig_r2, ws2)  # fmt: skip
+            cls[k], tt[k], vv[k], ee[k] = _cell_class(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2,
+                                                      has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2, half_cell,
+                                                      cap)  # fmt: skip
             rr[k] = r
             pp[k] = phi
     else:
@@ -272,43 +302,44 @@ def _seg_expanded(
             r = math.sqrt(r2)
             den = r + dot
             phi = 2.0 * _atan_small(min(abs(crs) / den if den > 0.0 else 1.0, _ATAN_T_MAX))
-            cls[k], tt[k], vv[k] = _cell_class(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2, has_echo,
-                                               sxx, sxy, syy, stt, v0, sig_r2, ws2)  # fmt: skip
+            cls[k], tt[k], vv[k], ee[k] = _cell_class(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2,
+                                                      has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2, half_cell,
+                                                      cap)  # fmt: skip
             rr[k] = r
             pp[k] = phi
 
 
 @njit(inline="always")
-def _a_of(phi: float, tau2: float, sp2: float, a0: float) -> float:
-    """P(H | o) of the Gaussian angular profile convolved with N(0, tau^2) (3.4)."""
-    ig2 = 1.0 / (sp2 + tau2)
-    return a0 * math.sqrt(sp2 * ig2) * _exp_neg(-0.5 * phi * phi * ig2)
+def _a_of(phi: float, half: float, tau2: float, e: float, r: float, a0: float) -> float:
+    """P(H | o): a0 times the share of the cell inside the beam, its bearing spread by tau^2 (3.4) and by
+    its own extent (beam_model)."""
+    return a0 * bm.angular_factor(phi, half, bm.angular_sd(e, r, tau2))
 
 
 @_vec_kernel
-def _empty_terms(phi: np.ndarray, tau2: np.ndarray, ev: np.ndarray, sp2: float, a0: float, log1mb: float) -> None:
-    """ev = ln((1 - a) / (1 - b)) of shortcut cells."""
+def _empty_terms(r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, e: np.ndarray, ev: np.ndarray, half: float,
+                 a0: float, log1mb: float, weight: float, free_full: float, free_zero: float) -> None:  # fmt: skip
+    """ev = weight x free weight x ln((1 - a) / (1 - b)) of shortcut cells."""
     for j in range(phi.shape[0]):
-        ev[j] = _log_unit(1.0 - _a_of(phi[j], tau2[j], sp2, a0)) - log1mb
+        a = _a_of(phi[j], half, tau2[j], e[j], r[j], a0)
+        ev[j] = weight * bm.free_weight(r[j], free_full, free_zero) * (_log_unit(max(1.0 - a, 1e-9)) - log1mb)
 
 
 @_vec_kernel
 def _band_terms_unc(
-    r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, v: np.ndarray, lv: np.ndarray, a: np.ndarray,
-    q: np.ndarray, w: np.ndarray, rng: float, ws2: float, sp2: float, a0: float, b: float, qmax: float,
+    r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, v: np.ndarray, e: np.ndarray, lv: np.ndarray,
+    a: np.ndarray, q: np.ndarray, w: np.ndarray, rng: float, half: float, a0: float, b: float, qmax: float,
+    l0: float,
 ) -> None:  # fmt: skip
-    """a, q = P(H | A) from the map's log-odds lv, and w = N(r - R; 0, v) inside the window (else 0)."""
+    """a, q = P(H | A) from the map's evidence lv under the sparse prior, and w = the reading's density
+    for a halt at the cell with sigma^2 = v (0 where v < 0: an empty cell evaluated with the band)."""
     for j in range(r.shape[0]):
-        aj = _a_of(phi[j], tau2[j], sp2, a0)
-        e = _exp_neg(-abs(lv[j]))
-        x = 1.0 / ((1.0 + e) * v[j])  # one division for 1 / (1 + e) and 1 / v
-        p = x * v[j] if lv[j] >= 0.0 else e * x * v[j]
+        aj = _a_of(phi[j], half, tau2[j], e[j], r[j], a0)
         a[j] = aj
-        q[j] = min(b + (aj - b) * p, qmax)
-        d = r[j] - rng
-        iv = x * (1.0 + e)
-        g = _exp_neg(-0.5 * d * d * iv) * math.sqrt(iv)
-        w[j] = g if d * d <= ws2 * v[j] else 0.0
+        q[j] = min(b + (aj - b) * bm.occupancy(lv[j], l0), qmax)
+        vj = v[j]
+        wj = bm.range_weight(r[j], e[j], rng, 1.0 / math.sqrt(max(vj, 1e-300)))
+        w[j] = wj if vj > 0.0 else 0.0
 
 
 @_kernel
@@ -430,17 +461,20 @@ def _update_uncertain(
     ws = params[P_WINDOW_SIGMAS]
     ws2 = ws * ws
     log1mb = math.log1p(-b)
+    l0 = bm.prior_logit(params[P_SURFACE_PER_M], res_m)
+    free_full, free_zero = params[P_FREE_FULL_M], params[P_FREE_ZERO_M]
+    e_max = res_m * _SQRT1_2
     order = int(opts[O_ORDER])
     k_ord = opts[O_K]
     inv_diag = 1.0 / (res_m * math.sqrt(2.0))
     band = opts[O_BAND] * res_m * math.sqrt(2.0) if order != ORDER_HARD else 0.0
     near = opts[O_NEAR] if order == ORDER_SOFT_PBLK else -1.0
-    cls, rr, pp, tt, vv = np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc)
+    cls, rr, pp, tt, vv, ee_ = np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc)
     rad, hh = np.empty(_MAX_RINGS), np.empty(_MAX_RINGS)
     ee = np.zeros((_MAX_RINGS, 2), dtype=np.int64)
     kk = np.zeros((_MAX_RINGS, 2))
     cap = 0
-    br = bp = bt = bv = bl = ba = bq = bw = bx = by = ep = et = ev = np.empty(0)
+    br = bp = bt = bv = be = bl = ba = bq = bw = bx = by = er = ep = et = e_e = ev = np.empty(0)
     sr = sa = sq = sw = sx_ = sy_ = lam = np.empty(0)
     work = np.empty((4, 1))
     boff = eoff = perm = cnt = np.empty(0, dtype=np.int64)
@@ -451,12 +485,12 @@ def _update_uncertain(
         rng = ranges[k]
         v0, lam_s, stt = unc[k, U_V0], unc[k, U_LAM], unc[k, U_STT]
         sxx, sxy, syy = unc[k, U_SXX], unc[k, U_SXY], unc[k, U_SYY]
-        reach = _reach_unc(rng, echo[k] != 0, rmax[k], res_m, v0, lam_s, params)
+        reach, ext2, hcap = _reach_unc(rng, echo[k] != 0, rmin[k], rmax[k], res_m, v0, lam_s, stt, params)
         if reach < 0.0:
             continue
         has_echo = echo[k] != 0 and rng < rmax[k]
         c, s = math.cos(th), math.sin(th)
-        nr = _rings(half, reach, th, sxx, sxy, syy, stt, rad, hh)
+        nr = _rings(half, reach, th, sxx, sxy, syy, stt, ext2, hcap, rad, hh)
         for j in range(nr):
             hj = hh[j] + _MARGIN
             if hj < 0.5 * math.pi:
@@ -465,14 +499,13 @@ def _update_uncertain(
             else:
                 ee[j, 0] = ee[j, 1] = 0
         rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
-        sp = params[P_SIGMA_PHI_FRAC] * beam_width_rad[k]
         _, by0, _, by1 = _rings_box(sx, sy, th, rad, hh, nr, res_m)
         sig_r2 = 0.0
         r_coll = 0.0
         if has_echo:
-            sig = _sigma_r(rng, res_m, params)
+            sig = _sigma_r(rng, params)
             sig_r2 = sig * sig
-            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + lam_s)
+            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + lam_s) - e_max
             # Every w > 0 cell lies at r >= r_coll, on a ring no wider than r_coll's: bound its u^T S u
             # over that ring's directions, not over all of them.
             j = 0
@@ -483,13 +516,14 @@ def _update_uncertain(
                 hw = max(hw, hh[i])
             var_max = _quad_max(0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy),
                                 2.0 * th - math.atan2(sxy, 0.5 * (sxx - syy)), 2.0 * hw)  # fmt: skip
-            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + min(var_max, lam_s)) - band
-            rcoll2 = r_coll * r_coll if r_coll > 0.0 else -1.0
+            r_coll = rng - ws * math.sqrt(sig_r2 + v0 + min(var_max, lam_s)) - e_max - band
+            # Hard order: every empty cell takes (1 - a) / (1 - b), as in the conventional kernel.
+            rcoll2 = np.inf if order == ORDER_HARD else (r_coll * r_coll if r_coll > 0.0 else -1.0)
             free2 = -1.0
             weight = 1.0
         else:
             rcoll2 = np.inf
-            free2 = reach * reach
+            free2 = reach  # no echo: cells whose extent ends within the free range
             weight = params[P_FREE_WEIGHT]
         # Scratch bound: area + perimeter of the rings' sectors, doubled (the whole footprint).
         area = 0.0
@@ -502,6 +536,7 @@ def _update_uncertain(
         if need > cap:
             cap = max(need, 2 * cap)
             br, bp, bt, bv, bl = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
+            be, er, e_e = np.empty(cap), np.empty(cap), np.empty(cap)
             ba, bq, bw, bx, by = np.empty(cap), np.empty(cap), np.empty(cap), np.zeros(cap), np.zeros(cap)
             ep, et, ev = np.empty(cap), np.empty(cap), np.empty(cap)
             sr, sa, sq, sw = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
@@ -531,36 +566,37 @@ def _update_uncertain(
                     dx0 = (tx * tc + pa + 0.5) * res_m - sx
                     # The slice's nearest cell to the sensor bounds its tau, hence its half-angle.
                     xn = min(max(0.0, dx0), dx0 + (pb - pa) * res_m)
-                    wide = half + 2.0 * math.sqrt(stt + lam_s / max(xn * xn + dy * dy, _R_FLOOR**2)) > _PHI_NARROW
-                    _seg_expanded(pb - pa + 1, cls, rr, pp, tt, vv, dx0, res_m, dy, c, s, wide, half, rin2, rng,
-                                  rcoll2, free2, has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2)  # fmt: skip
+                    r_n2 = max(xn * xn + dy * dy, _R_FLOOR**2)
+                    wide = half + 2.0 * math.sqrt(stt + ext2 + lam_s / r_n2) > _PHI_NARROW
+                    _seg_expanded(pb - pa + 1, cls, rr, pp, tt, vv, ee_, dx0, res_m, dy, c, s, wide, half, rin2,
+                                  rng, rcoll2, free2, has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2,
+                                  hcap)  # fmt: skip
                     base = (slot * tc + ly) * tc + pa
                     for j in range(pb - pa + 1):
                         cl = cls[j]
                         if cl == 1.0:
                             if ne < cap:
-                                eoff[ne], ep[ne], et[ne] = base + j, pp[j], tt[j]
+                                eoff[ne], ep[ne], et[ne], er[ne], e_e[ne] = base + j, pp[j], tt[j], rr[j], ee_[j]
                                 ne += 1
                         elif cl == 2.0 and nb < cap:
-                            br[nb], bp[nb], bt[nb], bv[nb] = rr[j], pp[j], tt[j], vv[j]
+                            br[nb], bp[nb], bt[nb], bv[nb], be[nb] = rr[j], pp[j], tt[j], vv[j], ee_[j]
                             bl[nb] = flat[base + j]
                             if near > 0.0:  # unit vectors only for the probit Pblk (else bx, by stay 0)
                                 inv_r = 1.0 / rr[j]
                                 bx[nb], by[nb] = (dx0 + j * res_m) * inv_r, dy * inv_r
                             boff[nb] = base + j
-                            d = rr[j] - rng
-                            nw += 1 if d * d <= ws2 * vv[j] else 0
+                            nw += 1 if vv[j] > 0.0 else 0
                             nb += 1
                 ix = end + 1
         if has_echo and nw == 0:
             continue
         total += ne + nb
-        _empty_terms(ep[:ne], et[:ne], ev, sp * sp, a0, log1mb)
+        _empty_terms(er[:ne], ep[:ne], et[:ne], e_e[:ne], ev, half, a0, log1mb, weight, free_full, free_zero)
         for j in range(ne):
-            flat[eoff[j]] = min(max(flat[eoff[j]] + weight * ev[j], -lmax), lmax)
+            flat[eoff[j]] = min(max(flat[eoff[j]] + ev[j], -lmax), lmax)
         if nb == 0:
             continue
-        _band_terms_unc(br[:nb], bp[:nb], bt[:nb], bv[:nb], bl[:nb], ba, bq, bw, rng, ws2, sp * sp, a0, b, qmax)
+        _band_terms_unc(br[:nb], bp[:nb], bt[:nb], bv[:nb], be[:nb], bl[:nb], ba, bq, bw, rng, half, a0, b, qmax, l0)
         _sort_band(br, bp, nb, max(r_coll, 0.0), reach, cnt, perm)
         if order == ORDER_HARD:
             _halting_lambda_perm(bq, ba, bw, b, perm, nb, lam)

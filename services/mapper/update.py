@@ -148,7 +148,7 @@ def integrate_readings(  # noqa: PLR0917 (the mapper calls it positionally)
     poses, ranges, echo_u8, beam, rmin, rmax = rd.poses, rd.ranges, rd.echo_u8, rd.beam, rd.rmin, rd.rmax
     packed = packed_params(params)
     code = _MODELS[model]
-    boxes = kernels._footprint_bboxes(code, res, poses, ranges, echo_u8, beam, rmax, packed)
+    boxes = kernels._footprint_bboxes(code, res, poses, ranges, echo_u8, beam, rmin, rmax, packed)
     kernel = kernels._update_halting if code == kernels.MODEL_HALTING else kernels._update_simplified
     tc = tilemap.tile_cells
     total = 0

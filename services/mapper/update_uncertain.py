@@ -124,8 +124,9 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
     unc = uncertainty_terms(model, covs, float(kappa))
     # An echo at or beyond r_max is no echo (its reach is not checked); clipping keeps a huge one finite.
     near = np.minimum(ranges, rmax)
-    sig_r = np.hypot(params.sigma_r_rel * near + params.sigma_r_abs_m, res / np.sqrt(12.0))
-    reach = near + params.window_sigmas * np.sqrt(sig_r**2 + unc[:, ku.U_V0] + unc[:, ku.U_LAM])
+    sig_r = params.sigma_r_rel * near + params.sigma_r_abs_m
+    reach = near + params.window_sigmas * np.sqrt(sig_r**2 + unc[:, ku.U_V0] + unc[:, ku.U_LAM]) + res
+
     if (reach[(echo_u8 != 0) & (ranges < rmax)] > MAX_REACH_CELLS * res).any():
         msg = f"sensor_covs too large: an expanded footprint reaches more than {MAX_REACH_CELLS} cells"
         raise BadRequestError(msg)
@@ -133,7 +134,7 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
     opts = np.zeros(ku.N_OPTS)
     opts[ku.O_ORDER], opts[ku.O_K] = _ORDERINGS[ordering], float(k_ord)
     opts[ku.O_BAND], opts[ku.O_NEAR] = BAND_DIAGONALS, PBLK_NEAR_M
-    boxes = ku._footprint_bboxes_unc(res, poses, ranges, echo_u8, beam, rmax, unc, packed)
+    boxes = ku._footprint_bboxes_unc(res, poses, ranges, echo_u8, beam, rmin, rmax, unc, packed)
     tc = tilemap.tile_cells
     total = 0
     for lo, hi in _groups(boxes, tc):

@@ -41,6 +41,7 @@ from services.mapper.kernels_ir import IRModelParams, integrate_cleared, integra
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings
+from tests.unit.test_kernels import twin_cell_terms, twin_free_weight, twin_range_weight
 
 RES = 0.05
 BOX = (-64, -64, 128, 128)  # ox, oy, width, height of the compared region (cells)
@@ -383,12 +384,15 @@ def _twin_fused(  # noqa: PLR0917
 ) -> int:  # fmt: skip
     ox, oy = BOX[0], BOX[1]
     count = 0
+    e_max = RES / math.sqrt(2.0)
+    l0 = math.log(p.prior(RES) / (1.0 - p.prior(RES)))
     for k in range(poses.shape[0]):
         sx, sy, th = poses[k]
         rng_m, sig = float(ranges[k]), float(sigmas[k])
-        sig_r = math.sqrt(sig * sig + RES * RES / 12.0)
-        win = p.window_sigmas * sig_r
-        reach = rng_m + win
+        win = p.window_sigmas * sig
+        reach = rng_m + win + e_max
+        half = 0.5 * beam[k]
+        hw = min(half + 2.0 / math.sqrt(3.0) * e_max / max(rng_m - win - e_max, rmin[k], 0.5 * RES), 1.16)
         if clear[k] >= 0:
             beam_w = _twin_beam(sx, sy, th, min(clear[k], reach), ir_beam[k], 0.0, 0.0)
         else:
@@ -403,27 +407,35 @@ def _twin_fused(  # noqa: PLR0917
         r = np.sqrt(dx * dx + dy * dy)
         c, s = math.cos(th), math.sin(th)
         phi = np.abs([math.atan2(b * c - a * s, a * c + b * s) for a, b in zip(dx, dy, strict=True)])
+        _, _, e, sd, f = twin_cell_terms(dx, dy, RES, th, half)
         listed = np.array([(a, b) in beam_w for a, b in zip(ix, iy, strict=True)])
         wl = np.array([beam_w.get((a, b), 0.0) for a, b in zip(ix, iy, strict=True)])
-        cone = (r > 0) & (r >= rmin[k]) & (phi <= 0.5 * beam[k]) & (r <= reach)
-        d = r - rng_m
+        near = (r > 0) & (r >= rmin[k]) & (r <= reach) & (phi <= hw)
+        empty = near & (phi <= half) & (r + e < rng_m - win)
+        band = near & (phi <= half + 2.0 * sd) & ~empty & (r + e >= rng_m - win) & (r - e <= rng_m + win)
         if clear[k] >= 0:
-            foot = cone
-            w = np.where(listed | (np.abs(d) > win), 0.0, np.exp(-0.5 * d * d / sig_r**2))
+            w = np.where(listed | ~band, 0.0, twin_range_weight(r, e, rng_m, sig))
         else:
-            foot = cone | (wl > 0)
+            r_w = r[wl > 0].min() if (wl > 0).any() else np.inf
+            empty &= ~listed & (r < r_w)
+            band |= wl > 0
             w = wl
-        if w[foot].sum() <= 0.0:
+        band &= ~empty
+        if w[band].sum() <= 0.0:
             continue
-        order = np.lexsort((ix[foot], iy[foot], phi[foot], r[foot]))
-        cx, cy, pf, wf = ix[foot][order], iy[foot][order], phi[foot][order], w[foot][order]
+        a = p.a0 * f
+        ce = np.flatnonzero(empty)
+        old_e = dense[iy[ce] - oy, ix[ce] - ox].astype(np.float64)
+        ev = twin_free_weight(r[ce], p) * np.log((1.0 - a[ce]) / (1.0 - p.b))
+        dense[iy[ce] - oy, ix[ce] - ox] = np.clip(old_e + ev, -p.l_max, p.l_max).astype(np.float32)
+        order = np.lexsort((ix[band], iy[band], phi[band], r[band]))
+        cx, cy, af, wf = ix[band][order], iy[band][order], a[band][order], w[band][order]
         old = dense[cy - oy, cx - ox].astype(np.float64)
-        occ = 1.0 / (1.0 + np.exp(-old))
-        a = p.a0 * np.exp(-0.5 * (pf / (p.sigma_phi_frac * beam[k])) ** 2)
-        q = np.minimum(a * occ + p.b * (1.0 - occ), p.q_max)
-        lam = _twin_recursion(q, a, np.full_like(a, p.b), wf / wf.sum())
+        occ = 1.0 / (1.0 + np.exp(-(old + l0)))
+        q = np.minimum(af * occ + p.b * (1.0 - occ), p.q_max)
+        lam = _twin_recursion(q, af, np.full_like(af, p.b), wf / wf.sum())
         dense[cy - oy, cx - ox] = np.clip(old + np.log(lam), -p.l_max, p.l_max).astype(np.float32)
-        count += cx.size
+        count += cx.size + ce.size
     return count
 
 

@@ -1,8 +1,8 @@
 """The update kernels against slow, obviously correct twins written here in plain Python/numpy.
 
-The twins enumerate every cell of a square box around the sensor, test the cone with atan2, sort the whole
-footprint by (r, |phi|, iy, ix) and run the full S/E/U recursion of ALGORITHMS.md 2.4 over all of it (no
-shortcut), then apply the clamped update to a dense float32 array.
+The twins enumerate every cell of a square box around the sensor, compute each cell's terms with libm
+(math.erfc, arctan2), sort the whole occupied region by (r, |phi|, iy, ix) and run the full S/E/U recursion
+of docs/sensor_model.md over it (no shortcut), then apply the clamped update to a dense float32 array.
 """
 
 from __future__ import annotations
@@ -14,15 +14,8 @@ import numpy as np
 import pytest
 
 from services.errors import BadRequestError
-from services.mapper import kernels
-from services.mapper.sensor_model import (
-    P_HEADER,
-    P_TABLE_INV_H,
-    TABLE_INTERVALS,
-    SonarModelParams,
-    empty_evidence,
-    pack_params,
-)
+from services.mapper import beam_model, kernels
+from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import Model, integrate_readings, sensor_world_poses
 
@@ -30,7 +23,7 @@ from services.mapper.update import Model, integrate_readings, sensor_world_poses
 
 
 def _twin_recursion(q: np.ndarray, a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
-    """2.4 verbatim: S, E forward, U backward, lambda = num / den (0/0 -> 1). Also returns min S."""
+    """S, E forward, U backward, lambda = num / den (0/0 -> 1). Also returns min S."""
     n = q.shape[0]
     s = np.ones(n + 1)
     e = np.zeros(n + 1)
@@ -48,12 +41,45 @@ def _twin_recursion(q: np.ndarray, a: np.ndarray, b: np.ndarray, w: np.ndarray) 
     return lam, float(s[:n].min()) if n else 1.0
 
 
+def twin_phi_cdf(x: np.ndarray) -> np.ndarray:
+    return np.asarray(0.5 * np.vectorize(math.erfc)(-np.asarray(x, dtype=np.float64) / math.sqrt(2.0)))
+
+
+def twin_cell_terms(  # noqa: PLR0917
+    dx: np.ndarray, dy: np.ndarray, res: float, th: float, half: float, tau2: float | np.ndarray = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(r, |phi|, e, sd, f) of cells at offsets (dx, dy) from a sensor looking along th (beam_model)."""
+    r = np.hypot(dx, dy)
+    bearing = np.arctan2(dy, dx)
+    phi = np.abs(np.arctan2(np.sin(bearing - th), np.cos(bearing - th)))
+    e = 0.5 * res * (np.abs(dx) + np.abs(dy)) / np.maximum(r, 1e-300)
+    sd = np.maximum(np.sqrt(tau2 + (e / np.maximum(r, 1e-300)) ** 2 / 3.0), 1e-300)
+    f = np.maximum(twin_phi_cdf((half - phi) / sd) - twin_phi_cdf((-half - phi) / sd), 0.0)
+    return r, phi, e, sd, f
+
+
+def twin_range_weight(r: np.ndarray, e: np.ndarray, rng: float, sig: float | np.ndarray) -> np.ndarray:
+    m = twin_phi_cdf((r + e - rng) / sig) - twin_phi_cdf((r - e - rng) / sig)
+    return np.asarray(np.maximum(m, 0.0) / (2.0 * e))
+
+
+def twin_free_weight(r: np.ndarray, p: SonarModelParams) -> np.ndarray:
+    return np.asarray(np.clip((p.free_zero_m - r) / (p.free_zero_m - p.free_full_m), 0.0, 1.0))
+
+
 class DenseMap:
     """float32 cells [ox, ox + W) x [oy, oy + H), indexed [iy - oy, ix - ox]."""
 
     def __init__(self, values: np.ndarray, ox: int, oy: int) -> None:
         self.L = values.astype(np.float32).copy()
         self.ox, self.oy = ox, oy
+
+
+def _box(dm: DenseMap, sx: float, sy: float, reach: float, res: float) -> tuple[np.ndarray, ...]:
+    ixs = np.arange(math.floor((sx - reach) / res) - 2, math.ceil((sx + reach) / res) + 2)
+    iys = np.arange(math.floor((sy - reach) / res) - 2, math.ceil((sy + reach) / res) + 2)
+    ix, iy = np.meshgrid(ixs, iys)
+    return ix, iy, (ix + 0.5) * res - sx, (iy + 0.5) * res - sy
 
 
 def twin_integrate(  # noqa: PLR0917
@@ -69,61 +95,67 @@ def twin_integrate(  # noqa: PLR0917
     p: SonarModelParams,
 ) -> int:
     count = 0
+    e_max = res / math.sqrt(2.0)
+    l0 = math.log(p.prior(res) / (1.0 - p.prior(res)))
     for k in range(poses.shape[0]):
         sx, sy, th = poses[k]
         rng, half = float(ranges[k]), 0.5 * float(beam[k])
         has_echo = bool(echo[k]) and rng < rmax[k]
         if not has_echo and p.no_echo == "skip":
             continue
-        if has_echo:
-            sig_r = p.sigma_r_m(rng, res)
-            win = p.window_sigmas * sig_r
-            if model == "simplified":
-                win = max(p.eps_r_cells * res, win)
-            reach = rng + win
+        sig = p.sigma_r_m(rng)
+        win = p.window_sigmas * sig
+        if not has_echo:
+            reach, hw = p.free_range_frac * rmax[k], half
+        elif model == "simplified":
+            reach, hw = rng + e_max, half
         else:
-            reach = p.free_range_frac * rmax[k]
-        ixs = np.arange(math.floor((sx - reach) / res) - 2, math.ceil((sx + reach) / res) + 2)
-        iys = np.arange(math.floor((sy - reach) / res) - 2, math.ceil((sy + reach) / res) + 2)
-        ix, iy = np.meshgrid(ixs, iys)
-        dx = (ix + 0.5) * res - sx
-        dy = (iy + 0.5) * res - sy
-        r = np.hypot(dx, dy)
-        phi = np.abs(np.arctan2(np.sin(np.arctan2(dy, dx) - th), np.cos(np.arctan2(dy, dx) - th)))
-        cone = (phi <= half) & (r >= rmin[k]) & (r > 0.0)
-        foot = cone & ((r - rng <= win) if has_echo else (r < reach))
-        ix, iy, r, phi = ix[foot], iy[foot], r[foot], phi[foot]
-        if ix.size == 0:
+            reach = rng + win + e_max
+            hw = min(half + 2.0 / math.sqrt(3.0) * e_max / max(rng - win - e_max, rmin[k], 0.5 * res), 1.16)
+        ix, iy, dx, dy = _box(dm, sx, sy, reach, res)
+        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half)
+        # The footprint: centres within the wedge hw about the axis and the outer radius, beyond r_min.
+        near = (r <= reach) & (phi <= hw) & (r >= rmin[k]) & (r > 0.0)
+        cone = near & (phi <= half)
+        if model == "simplified":
+            r_free = rng - sig if has_echo else reach
+            free = cone & (r + e < r_free)
+            arc = cone & ~free & (r - e <= (rng if has_echo else -np.inf))
+            g = np.maximum(0.0, 1.0 - (phi / half) ** 2)
+            h = 1.0 - p.h_slope * r / rmax[k]
+            l_free = p.l_free * (1.0 if has_echo else p.free_weight)
+            delta = np.where(free, l_free * twin_free_weight(r, p), np.where(arc, p.l_occ, 0.0)) * g * h
+            foot = free | arc
+        else:
+            r_empty = rng - win if has_echo else reach
+            empty = cone & (r + e < r_empty)
+            band = near & (phi <= half + 2.0 * sd) & (r + e >= r_empty) & (r - e <= rng + win) & has_echo
+            if has_echo and not band.any():
+                continue
+            weight = 1.0 if has_echo else p.free_weight
+            delta = np.zeros_like(r)
+            delta[empty] = (weight * twin_free_weight(r, p) * np.log((1.0 - p.a0 * f) / (1.0 - p.b)))[empty]
+            if band.any():
+                rows, cols = iy[band] - dm.oy, ix[band] - dm.ox
+                old = dm.L[rows, cols].astype(np.float64)
+                order = np.lexsort((ix[band], iy[band], phi[band], r[band]))
+                a = p.a0 * f[band][order]
+                occ = 1.0 / (1.0 + np.exp(-(old[order] + l0)))
+                q = np.minimum(a * occ + p.b * (1.0 - occ), p.q_max)
+                w = twin_range_weight(r[band][order], e[band][order], rng, sig)
+                lam, s_min = _twin_recursion(q, a, np.full_like(a, p.b), w / w.sum())
+                assert s_min > 1e-280, "twin S underflows: the scenario cannot check the kernel"
+                band_delta = np.empty_like(lam)
+                band_delta[order] = np.log(np.clip(lam, 2.0**-30, 2.0**30))
+                delta[band] = band_delta
+            foot = empty | band
+        if not foot.any():
             continue
-        rows, cols = iy - dm.oy, ix - dm.ox
+        rows, cols = iy[foot] - dm.oy, ix[foot] - dm.ox
         assert rows.min() >= 0 and cols.min() >= 0, "dense twin map too small"
         assert rows.max() < dm.L.shape[0] and cols.max() < dm.L.shape[1], "dense twin map too small"
         old = dm.L[rows, cols].astype(np.float64)
-        g = np.maximum(0.0, 1.0 - (phi / half) ** 2)
-        h = 1.0 - p.h_slope * r / rmax[k]
-        if model == "simplified":
-            if has_echo:
-                d = r - rng
-                delta = np.where(d < -win, p.l_free, np.where(np.abs(d) <= win, p.l_occ, 0.0)) * g * h
-            else:
-                delta = p.free_weight * p.l_free * g * h
-        else:
-            a = p.a0 * np.exp(-(phi**2) / (2.0 * (p.sigma_phi_frac * beam[k]) ** 2))
-            if not has_echo:
-                delta = p.free_weight * np.log((1.0 - a) / (1.0 - p.b))
-            else:
-                order = np.lexsort((ix, iy, phi, r))
-                rows, cols, old, r, a = rows[order], cols[order], old[order], r[order], a[order]
-                occ = 1.0 / (1.0 + np.exp(-old))
-                q = np.minimum(a * occ + p.b * (1.0 - occ), p.q_max)
-                d = r - rng
-                w = np.where(np.abs(d) <= win, np.exp(-(d**2) / (2.0 * sig_r**2)), 0.0)
-                if w.sum() == 0.0:
-                    continue
-                lam, s_min = _twin_recursion(q, a, np.full_like(a, p.b), w / w.sum())
-                assert s_min > 1e-280, "twin S underflows: the scenario cannot check the kernel"
-                delta = np.log(lam)
-        dm.L[rows, cols] = np.clip(old + delta, -p.l_max, p.l_max).astype(np.float32)
+        dm.L[rows, cols] = np.clip(old + delta[foot], -p.l_max, p.l_max).astype(np.float32)
         count += rows.shape[0]
     return count
 
@@ -244,15 +276,16 @@ def test_symmetric_poses_with_range_ties(model: Model) -> None:
 
 
 def test_short_readings_with_empty_occupied_regions() -> None:
-    """Ranges near r_min and narrow cones: some occupied regions hold no cell centre (skipped beams)."""
+    """Ranges near r_min and narrow cones: some occupied regions hold no cell (skipped beams), others take
+    the deferred path (no cell guaranteed in advance)."""
     tm, dm = _maps(6)
     rng = np.random.default_rng(6)
     n = 60
     case = {
         "poses": np.c_[rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(-4, 4, n)],
-        "ranges": rng.uniform(0.1, 0.6, n),
+        "ranges": rng.uniform(0.02, 0.6, n),
         "echo": np.ones(n, dtype=bool),
-        "beam": np.radians(rng.choice([5.0, 15.0, 30.0], n)),
+        "beam": np.radians(rng.choice([2.0, 5.0, 15.0, 30.0], n)),
         "rmin": np.full(n, 0.15),
         "rmax": np.full(n, 3.0),
     }
@@ -306,7 +339,9 @@ def test_clamped_at_l_max(model: Model) -> None:
         tm, model, poses, np.full(n, 2.0), np.ones(n, bool), math.radians(30), 0.15, 4.0, SonarModelParams()
     )
     cells = tm.read_cells(-40, -40, 80, 80)
-    assert cells.max() == np.float32(7.0)
+    # The same echo 200 times: the occupied region's evidence settles where its cells explain each other
+    # (halting) or clamps (simplified); the empty region clamps.
+    assert cells.max() == np.float32(7.0) or (model == "halting" and cells.max() > 5.0)
     assert cells.min() == np.float32(-7.0)
     assert np.abs(cells).max() <= 7.0
 
@@ -413,16 +448,48 @@ def test_math_helpers_are_accurate() -> None:
     assert np.abs(np.vectorize(kernels._log_pos)(x) - np.log(x)).max() < 2e-15
 
 
-def test_packed_table_matches_empty_evidence() -> None:
+def test_beam_terms_are_accurate() -> None:
+    """beam_model's polynomial Phi, the angular factor and the range weight against libm and quadrature."""
+    x = np.linspace(-9.0, 9.0, 4001)
+    got = np.vectorize(beam_model.norm_cdf)(x)
+    assert np.abs(got - twin_phi_cdf(x)).max() < 1e-7
+    # The range weight is the density of R for a surface uniform over [r - e, r + e] plus N(0, sig^2) noise.
+    for r, e, rng, sig in ((2.0, 0.03, 2.01, 0.015), (1.0, 0.05, 1.08, 0.01), (3.0, 0.07, 2.9, 0.02)):
+        u = np.linspace(r - e, r + e, 20001)
+        dens = np.exp(-0.5 * ((rng - u) / sig) ** 2) / (sig * math.sqrt(2.0 * math.pi))
+        quad = float(np.trapezoid(dens, u)) / (2.0 * e)
+        assert beam_model.range_weight(r, e, rng, 1.0 / sig) == pytest.approx(quad, rel=1e-5)
+    # The angular factor is P(|phi + x| <= half), x ~ N(0, sd^2).
+    for phi, half, sd in ((0.0, 0.26, 0.01), (0.25, 0.26, 0.02), (0.3, 0.26, 0.03), (0.1, 0.01, 0.05)):
+        xs = np.linspace(-10 * sd, 10 * sd, 40001)
+        dens = np.exp(-0.5 * (xs / sd) ** 2) / (sd * math.sqrt(2.0 * math.pi))
+        quad = float(np.trapezoid(dens * (np.abs(phi + xs) <= half), xs))
+        assert beam_model.angular_factor(phi, half, sd) == pytest.approx(quad, abs=2e-4)
+
+
+def test_cell_extent_is_the_squares_range_extent() -> None:
+    """e = (s/2)(|dx| + |dy|) / r bounds the ranges of a far cell's points (brute force over the square)."""
+    rng = np.random.default_rng(3)
+    res = 0.05
+    for _ in range(50):
+        dx, dy = rng.uniform(-3.0, 3.0, 2)
+        r = math.hypot(dx, dy)
+        if r < 1.0:
+            continue
+        u = rng.uniform(-0.5 * res, 0.5 * res, (20000, 2))
+        ranges = np.hypot(dx + u[:, 0], dy + u[:, 1])
+        e = beam_model.cell_extent(dx, dy, r, 0.5 * res)
+        assert ranges.max() - r == pytest.approx(e, abs=res * res / r)
+        assert r - ranges.min() == pytest.approx(e, abs=res * res / r)
+
+
+def test_sparse_prior_scales_with_cell_size() -> None:
     p = SonarModelParams()
-    packed = pack_params(p)
-    x = np.linspace(0.0, 0.5 / p.sigma_phi_frac, 10007)
-    u = np.minimum(x * packed[P_TABLE_INV_H], TABLE_INTERVALS - 1e-9)
-    i = u.astype(np.int64)
-    f = u - i
-    c = packed[P_HEADER:].reshape(-1, 4)[i]
-    approx = c[:, 0] + f * (c[:, 1] + f * (c[:, 2] + f * c[:, 3]))
-    assert np.abs(approx - empty_evidence(x, p)).max() < 1e-10
+    assert p.prior(0.05) == pytest.approx(0.05)
+    assert p.prior(0.10) == pytest.approx(0.10)
+    assert p.prior(0.25) == pytest.approx(0.25)
+    assert p.prior(2.0) == beam_model.PRIOR_MAX
+    assert beam_model.prior_logit(1.0, 0.05) == pytest.approx(math.log(0.05 / 0.95))
 
 
 # --- the public wrapper ---------------------------------------------------------------------------
@@ -470,7 +537,7 @@ def test_wrapper_rejects_bad_model_and_params() -> None:
     with pytest.raises(BadRequestError, match="params must be"):
         integrate_readings(TileMap(RES), "halting", params={"a0": 0.9}, **_ok_args())  # type: ignore[arg-type]
     with pytest.raises(BadRequestError, match="b < a0"):
-        SonarModelParams(a0=0.01)
+        SonarModelParams(a0=0.001)
     with pytest.raises(BadRequestError, match="finite"):
         SonarModelParams(b=math.nan)
 

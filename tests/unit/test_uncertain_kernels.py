@@ -1,9 +1,9 @@
-"""The position-uncertainty kernels (ALGORITHMS.md 3) against slow, obviously correct twins written here.
+"""The position-uncertainty kernels (docs/sensor_model.md) against slow, obviously correct twins written here.
 
 Twins: brute-force enumeration of all 2^N occupancy configurations; Eq. 20 evaluated literally; the
-O(|F|M) incremental form of 3.6 steps 5-6 with a full B matrix; a dense-grid twin of the whole update that
-enumerates a square box around the sensor, tests option B of 3.4 per cell with atan2, and evaluates the
-whole expanded footprint without any shortcut (S/E/U for the hard order, the O(|F|M) form for soft).
+O(|F|M) incremental form of Eq. 20 with a full B matrix; a dense-grid twin of the whole update that
+enumerates a square box around the sensor, computes each cell's terms with libm, and evaluates the
+occupied region (and, under a soft order, the whole footprint) without any shortcut.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from services.mapper.update_uncertain import (
     UncertainModel,
     integrate_readings_uncertain,
 )
+from tests.unit.test_kernels import twin_cell_terms, twin_free_weight, twin_range_weight
 
 K = 5.091
 
@@ -269,8 +270,17 @@ def twin_uncertain(  # noqa: PLR0917
     dense: np.ndarray, origin: tuple[int, int], model: UncertainModel, ordering: Ordering, res: float,
     case: dict[str, np.ndarray], p: SonarModelParams, kappa: float = 2.146,
 ) -> int:  # fmt: skip
+    """The expanded-footprint update as docs/sensor_model.md defines it, cell by cell over a square box.
+
+    Empty cells (centre within half + 2 tau of the axis, range extent ending before R - W_k) take
+    (1 - a) / (1 - b) under the hard order; the occupied region (extent meeting [R - W_k, R + W_k],
+    bearing within 2 sd) runs through the S/E/U recursion. Under a soft order every footprint cell runs
+    through Eq. 20 (empty ones with w = 0), with the full B matrix.
+    """
     ox, oy = origin
     count = 0
+    e_max = res / math.sqrt(2.0)
+    l0 = math.log(p.prior(res) / (1.0 - p.prior(res)))
     for k in range(case["poses"].shape[0]):
         sx, sy, th = case["poses"][k]
         cov = case["covs"][k]
@@ -284,50 +294,65 @@ def twin_uncertain(  # noqa: PLR0917
             v0 = K2_90 * np.linalg.eigvalsh(cov[:2, :2]).max()
         else:
             s_xy, s_tt, v0 = kappa**2 * cov[:2, :2], kappa**2 * cov[2, 2], 0.0
-        sig_r2 = p.sigma_r_m(rng, res) ** 2
+        sig_r2 = p.sigma_r_m(rng) ** 2
         lam_max = max(np.linalg.eigvalsh(s_xy).max(), 0.0)
-        reach = rng + p.window_sigmas * math.sqrt(sig_r2 + v0 + lam_max) if has_echo else p.free_range_frac * rmax
+        win_max = p.window_sigmas * math.sqrt(sig_r2 + v0 + lam_max)
+        reach = rng + win_max + e_max if has_echo else p.free_range_frac * rmax
+        cap = 1.16 if (s_tt <= 0.0 and lam_max <= 0.0) else math.pi
         ix, iy = np.meshgrid(np.arange(math.floor((sx - reach) / res) - 2, math.ceil((sx + reach) / res) + 2),
                              np.arange(math.floor((sy - reach) / res) - 2, math.ceil((sy + reach) / res) + 2))
         dx, dy = (ix + 0.5) * res - sx, (iy + 0.5) * res - sy
         r = np.hypot(dx, dy)
-        phi = np.abs(np.arctan2(np.sin(np.arctan2(dy, dx) - th), np.cos(np.arctan2(dy, dx) - th)))
         with np.errstate(invalid="ignore", divide="ignore"):
             ux, uy = dx / r, dy / r
         var_r = s_xy[0, 0] * ux**2 + 2 * s_xy[0, 1] * ux * uy + s_xy[1, 1] * uy**2 + v0
         tau2 = s_tt + (s_xy[0, 0] * uy**2 - 2 * s_xy[0, 1] * ux * uy + s_xy[1, 1] * ux**2) / np.maximum(r, 0.3) ** 2
+        tau2 = np.nan_to_num(tau2)
+        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, tau2)
         sig2 = sig_r2 + var_r
-        d = r - rng
-        in_range = d <= p.window_sigmas * np.sqrt(sig2) if has_echo else r < reach
-        foot = (phi <= half + 2.0 * np.sqrt(tau2)) & (r >= rmin) & (r > 0.0) & in_range
-        ix, iy, r, phi, ux, uy, tau2, sig2, d = (v[foot] for v in (ix, iy, r, phi, ux, uy, tau2, sig2, d))
-        if ix.size == 0:
-            continue
-        rows, cols = iy - oy, ix - ox
-        assert rows.min() >= 0 and cols.min() >= 0 and rows.max() < dense.shape[0] and cols.max() < dense.shape[1]
-        sp2 = (p.sigma_phi_frac * case["beam"][k]) ** 2
-        a = p.a0 * np.sqrt(sp2 / (sp2 + tau2)) * np.exp(-(phi**2) / (2.0 * (sp2 + tau2)))
-        old = dense[rows, cols].astype(np.float64)
-        if not has_echo:
-            delta = p.free_weight * np.log((1.0 - a) / (1.0 - p.b))
+        wk = p.window_sigmas * np.sqrt(np.nan_to_num(sig2))
+        near = (r >= rmin) & (r > 0.0) & (r <= reach)
+        cone = near & (phi <= half + 2.0 * np.sqrt(tau2))
+        if has_echo:
+            empty = cone & (r + e < rng - wk)
+            band = near & (phi <= cap) & (phi <= half + 2.0 * sd) & ~empty & (r + e >= rng - wk) & (r - e <= rng + wk)
         else:
-            w = np.where(d * d <= p.window_sigmas**2 * sig2, np.exp(-(d**2) / (2 * sig2)) / np.sqrt(sig2), 0.0)
-            if w.sum() == 0.0:
-                continue
-            order = np.lexsort((ix, iy, phi, r))
-            rows, cols, old, r, a, w, ux, uy = (v[order] for v in (rows, cols, old, r, a, w, ux, uy))
-            occ = 1.0 / (1.0 + np.exp(-old))
-            q = np.minimum(a * occ + p.b * (1.0 - occ), p.q_max)
-            b = np.full_like(a, p.b)
+            empty, band = cone & (r + e < reach), np.zeros_like(cone)
+        if has_echo and not band.any():
+            continue
+        foot = empty | band
+        if not foot.any():
+            continue
+        a = p.a0 * f
+        delta = np.zeros_like(r)
+        weight = 1.0 if has_echo else p.free_weight
+        free_w = weight * twin_free_weight(r, p)
+        evaluate = band | (empty & (ordering != "hard"))
+        delta[empty] = (free_w * np.log((1.0 - a) / (1.0 - p.b)))[empty]
+        if has_echo:
+            sel = np.flatnonzero(evaluate.ravel())
+            order = np.lexsort((ix.flat[sel], iy.flat[sel], phi.flat[sel], r.flat[sel]))
+            sel = sel[order]
+            rows, cols = iy.flat[sel] - oy, ix.flat[sel] - ox
+            old = dense[rows, cols].astype(np.float64)
+            occ = 1.0 / (1.0 + np.exp(-(old + l0)))
+            aa = a.flat[sel]
+            q = np.minimum(aa * occ + p.b * (1.0 - occ), p.q_max)
+            w = np.where(band.flat[sel], twin_range_weight(r.flat[sel], e.flat[sel], rng, np.sqrt(sig2.flat[sel])), 0.0)
+            b = np.full_like(aa, p.b)
             if ordering == "hard":
-                lam = _twin_recursion(q, a, b, w / w.sum())
+                lam = _twin_recursion(q, aa, b, w / w.sum())
             else:
-                near = PBLK_NEAR_M if ordering == "soft_pblk" else -1.0
+                near_m = PBLK_NEAR_M if ordering == "soft_pblk" else -1.0
                 diag = res * math.sqrt(2.0)
-                blk = _probit_blocks(r, ux, uy, diag, BAND_DIAGONALS * diag, cov[:2, :2], near)
-                lam = _incremental(q, a, b, w, blk)
-            delta = np.log(lam)
-        dense[rows, cols] = np.clip(old + delta, -p.l_max, p.l_max).astype(np.float32)
+                blk = _probit_blocks(r.flat[sel], ux.flat[sel], uy.flat[sel], diag, BAND_DIAGONALS * diag,
+                                     cov[:2, :2], near_m)  # fmt: skip
+                lam = _incremental(q, aa, b, w, blk)
+            delta.flat[sel] = np.log(np.clip(lam, 2.0**-30, 2.0**30))
+        rows, cols = iy[foot] - oy, ix[foot] - ox
+        assert rows.min() >= 0 and cols.min() >= 0 and rows.max() < dense.shape[0] and cols.max() < dense.shape[1]
+        old = dense[rows, cols].astype(np.float64)
+        dense[rows, cols] = np.clip(old + delta[foot], -p.l_max, p.l_max).astype(np.float32)
         count += rows.shape[0]
     return count
 
