@@ -8,6 +8,9 @@ it. Each commanded segment draws its error once, at its start:
   interpolate linearly (fraction f of the segment's time gives f of the true displacement);
 - turn of Phi: true rotation ``Phi + e_t``, ``e_t ~ N(0, (0.02 Phi / 1.96)^2)``.
 
+``CovarianceMotionError`` replaces these by full 3 x 3 unit covariances (the correlated errors of the
+real robot, [S1] Table 3: a heading error on straight moves, a position error on turns).
+
 With ``error_on="true"`` (the default, [S1]'s simulation) the odometry is the commanded motion: the
 robot believes it follows the route exactly, while the true pose drifts and is never corrected.
 ``error_on="odom"`` swaps the roles: the robot really follows the route (as if it steered with a
@@ -71,6 +74,63 @@ class MotionError:
         return self.x_frac95 == 0.0 and self.y_frac95 == 0.0 and self.turn_frac95 == 0.0
 
 
+def _unit_cov(sigmas: tuple[float, float, float], corr: tuple[float, float, float]) -> tuple[tuple[float, ...], ...]:
+    """3 x 3 covariance from standard deviations (x, y, theta) and corr(x, y), corr(x, t), corr(y, t)."""
+    r = np.array([[1.0, corr[0], corr[1]], [corr[0], 1.0, corr[2]], [corr[1], corr[2], 1.0]])
+    c = r * np.outer(sigmas, sigmas)
+    return tuple(tuple(float(v) for v in row) for row in c)
+
+
+@dataclass(frozen=True)
+class CovarianceMotionError:
+    """Full 3 x 3 covariances of one unit motion (1 m straight, 1 rad turn) in the robot frame at its
+    start, applied once per commanded segment with the amount squared (ALGORITHMS.md 1.4, Eq. 10-12):
+    a move of D draws ``(D + e_x, e_y, e_t) ~ N((D, 0, 0), D^2 C_move)``, a turn of Phi draws
+    ``(e_x, e_y, Phi + e_t) ~ N((0, 0, Phi), Phi^2 C_turn)``. A clockwise turn is the mirror image of a
+    counter-clockwise one (e_y and e_t change sign). Three standard normals per segment.
+
+    ``table3()``: [S1]'s Table 3, measured on AMROYS-II (services/mapper/pose.py's ``table3_measured``
+    preset; a test checks they agree). Split long straight runs into short moves where the robot really
+    stops (the variance grows with the square of each move).
+    """
+
+    move_cov: tuple[tuple[float, ...], ...]
+    turn_cov: tuple[tuple[float, ...], ...]
+
+    def __post_init__(self) -> None:
+        for name in ("move_cov", "turn_cov"):
+            c = np.asarray(getattr(self, name), dtype=np.float64)
+            ok = c.shape == (3, 3) and np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() >= -1e-15
+            if not ok:
+                msg = f"CovarianceMotionError.{name} must be a symmetric positive semi-definite 3 x 3"
+                raise ValueError(msg)
+
+    @classmethod
+    def table3(cls) -> CovarianceMotionError:
+        return cls(
+            move_cov=_unit_cov((0.0423, 0.0202, 0.0437), (0.2343, 0.1640, 0.0272)),
+            turn_cov=_unit_cov((0.0186, 0.0173, 0.0220), (-0.1427, 0.1569, -0.1719)),
+        )
+
+    @staticmethod
+    def _draw(cov: tuple[tuple[float, ...], ...], amount: float, z: np.ndarray) -> np.ndarray:
+        # Cholesky of a semi-definite matrix may fail; the eigen-decomposition square root never does.
+        w, v = np.linalg.eigh(np.asarray(cov, dtype=np.float64))
+        e: np.ndarray = abs(amount) * (v * np.sqrt(np.clip(w, 0.0, None))) @ z
+        return e
+
+    def move_delta(self, d_m: float, z: np.ndarray) -> np.ndarray:
+        """True displacement ``(3,)`` of a commanded move of ``d_m`` from three standard normals ``z``."""
+        e = self._draw(self.move_cov, d_m, z)
+        return np.array([d_m + e[0], e[1], e[2]])
+
+    def turn_delta(self, phi_rad: float, z: np.ndarray) -> np.ndarray:
+        """True displacement ``(3,)`` of a commanded turn of ``phi_rad`` from three standard normals ``z``."""
+        e = self._draw(self.turn_cov, phi_rad, z)
+        sign = 1.0 if phi_rad >= 0.0 else -1.0
+        return np.array([e[0], sign * e[1], phi_rad + sign * e[2]])
+
+
 @dataclass
 class _Action:
     kind: str  # "turn" or "move"
@@ -96,7 +156,7 @@ class RouteFollower:
         *,
         speed_m_s: float = 0.4,
         turn_rate_rad_s: float = math.radians(60.0),
-        error: MotionError | None = None,
+        error: MotionError | CovarianceMotionError | None = None,
         rng: np.random.Generator | None = None,
         world: World | None = None,
         collision_radius_m: float = 0.0,
@@ -235,20 +295,20 @@ class RouteFollower:
         # A repeated waypoint is a zero-length move, not a turn toward an undefined bearing.
         phi = wrap(math.atan2(dy, dx) - self._steer[2]) if d > 1e-9 else 0.0
         self.segments_started += 1
+        err = self.error
         if abs(phi) > 1e-9:
-            (z,) = self._normals(1)
-            e_t = z * self.error.turn_frac95 * abs(phi) / _Z95
-            act = _Action(
-                "turn", self._steer.copy(), self._drift.copy(), phi,
-                np.array([0.0, 0.0, phi + e_t]), abs(phi) / self.turn_rate_rad_s,
-            )  # fmt: skip
+            if isinstance(err, CovarianceMotionError):
+                delta = err.turn_delta(phi, self._normals(3))
+            else:
+                (z,) = self._normals(1)
+                delta = np.array([0.0, 0.0, phi + z * err.turn_frac95 * abs(phi) / _Z95])
+            act = _Action("turn", self._steer.copy(), self._drift.copy(), phi, delta, abs(phi) / self.turn_rate_rad_s)
         else:
-            zx, zy = self._normals(2)
-            e_x = zx * self.error.x_frac95 * d / _Z95
-            e_y = zy * self.error.y_frac95 * d / _Z95
-            act = _Action(
-                "move", self._steer.copy(), self._drift.copy(), d,
-                np.array([d + e_x, e_y, 0.0]), max(d / self.speed_m_s, 1e-12),
-            )  # fmt: skip
+            if isinstance(err, CovarianceMotionError):
+                delta = err.move_delta(d, self._normals(3))
+            else:
+                zx, zy = self._normals(2)
+                delta = np.array([d + zx * err.x_frac95 * d / _Z95, zy * err.y_frac95 * d / _Z95, 0.0])
+            act = _Action("move", self._steer.copy(), self._drift.copy(), d, delta, max(d / self.speed_m_s, 1e-12))
         self._action = act
         return act

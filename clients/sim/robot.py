@@ -4,8 +4,13 @@ Firing: every ``1 / rate_hz`` s of simulated time (seq 0 at t = 0), or, with ``f
 every ``fire_every_m`` metres of commanded travel as in [S1] (seq 0 at the start, then only while
 translating). ``odom`` is the dead-reckoned (commanded) pose; ``true_pose`` is what the sonars see.
 
-Randomness: ``seed`` spawns two independent streams, one for motion error and one for sonar noise,
-so the same seed gives the same true path whatever the sensors or the sonar model.
+Randomness: ``seed`` spawns independent streams: motion error, sonar noise, localiser noise, spurious
+sonar echoes, and the robot's speed-of-sound error (one draw, used by ``RangerNoise``), so the same seed
+gives the same true path whatever the sensors or the sonar model, and switching spurious echoes on
+changes no other reading.
+
+Stop-and-go (a robot that fires only where it stops): ``drive(distance_m, wait_s)`` then ``fire()``;
+do not mix these with ``step``/``next_scan`` on one robot.
 
 A robot that has stopped (collision, or the end of ``laps``) keeps firing from where it stands in
 time mode; in distance mode ``next_scan`` raises ``SimStoppedError``.
@@ -22,7 +27,7 @@ from typing import Literal
 
 import numpy as np
 
-from clients.sim.motion import MotionError, RouteFollower
+from clients.sim.motion import CovarianceMotionError, MotionError, RouteFollower
 from clients.sim.sonar import SonarModel, SonarRing
 from clients.sim.world import Route, World
 from clients.sim.worlds import get_world
@@ -60,10 +65,11 @@ class SimRobot:
 
     ``route`` is a list of waypoints or an index into ``world.routes``; ``start_index`` rotates the
     loop so robots sharing a route start apart. ``motion_error`` is True (Table 1), False (perfect
-    motion) or a MotionError; ``error_on`` picks whether it moves the true pose ("true", [S1]) or
-    the odometry ("odom"; see clients/sim/motion.py). ``localiser_sigma`` = (sigma_xy_m, sigma_yaw_rad)
-    makes the robot report a localised pose instead of its odometry: the true pose plus independent
-    Gaussian noise of those sigmas, with the matching ``pose_covariance`` (a robot with a localiser).
+    motion), a MotionError or a CovarianceMotionError; ``error_on`` picks whether it moves the true
+    pose ("true", [S1]) or the odometry ("odom"; see clients/sim/motion.py). ``localiser_sigma`` =
+    (sigma_xy_m, sigma_yaw_rad) makes the robot report a localised pose instead of its odometry: the
+    true pose plus independent Gaussian noise of those sigmas, with the matching ``pose_covariance``
+    (a robot with a localiser).
     """
 
     def __init__(  # noqa: PLR0917 (the documented positional order of the brief)
@@ -80,7 +86,7 @@ class SimRobot:
         *,
         start_stamp_ns: int = 0,
         turn_rate_deg_s: float = 60.0,
-        motion_error: MotionError | bool = True,
+        motion_error: MotionError | CovarianceMotionError | bool = True,
         sonar_model: SonarModel | None = None,
         laps: float | None = None,
         fire_every_m: float | None = None,
@@ -118,9 +124,12 @@ class SimRobot:
             err = MotionError.none()
         else:
             err = motion_error
-        motion_ss, sonar_ss, loc_ss = np.random.SeedSequence(self.seed).spawn(3)
+        # spawn(5) keeps the first three children of the former spawn(3), so old seeds give old runs.
+        motion_ss, sonar_ss, loc_ss, aux_ss, sound_ss = np.random.SeedSequence(self.seed).spawn(5)
         self._sonar_rng = np.random.Generator(np.random.PCG64(sonar_ss))
         self._loc_rng = np.random.Generator(np.random.PCG64(loc_ss))
+        self._aux_rng = np.random.Generator(np.random.PCG64(aux_ss))
+        sound_z = float(np.random.Generator(np.random.PCG64(sound_ss)).standard_normal())
         self.localiser_sigma = localiser_sigma
         self.follower = RouteFollower(
             self.route,
@@ -133,10 +142,14 @@ class SimRobot:
             laps=laps,
             error_on=error_on,
         )
-        self.ring = SonarRing(self.world.segments, self.sensors, sonar_model, self.world.vertices)
+        ranger = (sonar_model or SonarModel()).ranger
+        scale = 1.0 if ranger is None else 1.0 + ranger.sound_speed_sigma * sound_z
+        self.ring = SonarRing(self.world.segments, self.sensors, sonar_model, self.world.vertices, scale)
         self._seq = 0
         self._t_ns = 0  # simulated time since the start
         self.last_scan_true_pose: np.ndarray | None = None
+        # What produced each reading of the last firing ((k,) int8, clients.sim.sonar_kernels SOURCE_*).
+        self.last_sources: np.ndarray | None = None
 
     # -- state -----------------------------------------------------------------------------------
     def config(self) -> RobotConfig:
@@ -190,7 +203,9 @@ class SimRobot:
 
     def _fire_raw(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
         true = self.follower.true_pose
-        ranges = self.ring.ranges(true, self._sonar_rng)
+        echoes = self.ring.fire(true, self._sonar_rng, self._aux_rng)
+        ranges = echoes.ranges_m
+        self.last_sources = echoes.source
         self.last_scan_true_pose = true
         out = (self.stamp_ns, self.follower.odom, true, ranges)
         self._seq += 1
@@ -223,6 +238,20 @@ class SimRobot:
             where = f"{self.follower.distance_m:.3f} m"
             msg = f"robot {self.robot_id} stopped at {where} (collided={self.collided})"
             raise SimStoppedError(msg)
+
+    def fire(self) -> Scan:
+        """Fire now, where the robot stands, at the current clock (stop-and-go; module docstring)."""
+        return self._fire()
+
+    def drive(self, distance_m: float, wait_s: float = 0.0) -> None:
+        """Stop-and-go: drive until ``distance_m`` more metres are commanded (turns on the way take their
+        time) or the robot stops, then stand still for ``wait_s``. Fires nothing."""
+        if not (distance_m >= 0.0 and wait_s >= 0.0):
+            msg = f"distance_m and wait_s must be >= 0, got {distance_m}, {wait_s}"
+            raise ValueError(msg)
+        t0 = self.follower.time_s
+        self.follower.advance(math.inf, float(distance_m))
+        self._t_ns += round((self.follower.time_s - t0) * 1e9) + round(wait_s * 1e9)
 
     def next_scan(self) -> Scan:
         """Advance the simulation to the next firing and return its scan."""

@@ -7,7 +7,7 @@ exact distance to the first surface it meets, or nothing when:
 - it meets no surface, or
 - specular miss: the first surface is met at an angle of incidence (to the surface normal) above
   ``max_incidence_deg``. The sound is reflected away, so that ray hears no echo at all; it does not
-  see through to a surface behind.
+  see through to a surface behind (unless multipath is on, below).
 
 Corners and edges (Kuc & Siegel 1987; Leonard & Durrant-Whyte 1992, "Directed sonar sensing": planes,
 corners and edges are the three kinds of sonar target). Off by default; ``SonarModel.corner_echo`` and
@@ -22,18 +22,46 @@ A vertex counts if it lies inside the beam's aperture and in line of sight (no s
 line to it). So a beam wider than a doorway hears the nearer jamb rather than the room beyond, which is
 why sonar maps narrow doorways.
 
-The beam's range is the minimum over its rays and its audible vertices. Then:
+Specular multipath (``multipath=True``; off by default). A ray whose first surface is a specular miss is
+mirrored at the hit point and traced on (``multipath_bounces`` reflections, 1 by default, 2 at most). If
+it then meets a surface within the specular limit, the sonar hears a long echo from there: the sound
+comes back the same way, so the reported range is the route's total length d1 + d2 (+ d3). The point
+targets are heard through the mirror too (one reflection): a corner or edge whose image in the line of
+a surface that one of the beam's rays met beyond the specular limit lies in the beam's aperture and
+reach, the path to the image meeting that surface first and beyond the limit, and the vertex in sight
+from the reflection point: the range is the distance to the image, d1 + d2. (A concave corner returns a
+ray twice reflected antiparallel but displaced; only the ray aimed at the corner comes back to the
+transducer, which is the corner's own echo: a ray-level retro test would hear corners outside the beam.)
+One bounce covers the classic errors of real logs (a sonar looking obliquely at a wall hears the wall,
+cabinet or corner it mirrors onto, through the wall that other beams see); a second bounce between
+parallel walls adds little but path length. The return path is not traced again (nothing blocks it, as
+for every echo here).
+
+The beam's range is the minimum over its rays and its audible vertices, so a multipath ray only matters
+when no direct ray returned nearer. Then ``finish_echoes``:
 
 - no echo (NaN) if no ray returned;
 - range noise ``N(0, (0.01 r + 0.005)^2)`` is added (one draw per sensor per firing, drawn for every
-  sensor whether it echoed or not, so the noise stream does not depend on the geometry);
+  sensor whether it echoed or not, so the noise stream does not depend on the geometry); or, with
+  ``ranger=RangerNoise(...)``, the noise of a real time-of-flight ranger (RangerNoise documents its
+  figures): the range scaled by the robot's speed-of-sound error, a late-detection bias for weak
+  echoes, Gaussian jitter from the same standard normals, 1 mm quantisation;
+- crosstalk and ghost echoes (``spurious_rate`` > 0): with that probability per reading, the reading is
+  replaced by a short echo uniform in ``[min_range, r)``, r the reading's range if it has one within the
+  maximum range, else the maximum range. It stands for the ping of another transducer of the ring (the
+  P3-DX fires its two banks of 8 together, one transducer per 40 ms, so a neighbour's echo can land in the
+  listening window) and for the late echo of an earlier ping; both arrive before the true echo, so they
+  are short. Two uniforms per sensor per firing, drawn from ``aux_rng`` when given (the robots pass their
+  own stream, so switching it on changes no other reading);
 - no echo if the noisy range exceeds the sensor's maximum range (so no reading sits at exactly
   ``max_range``, which many mappers read as "nothing seen");
 - below the minimum range the default ``below_min="clamp"`` reports ``min_range`` (there is
   something at most that close); ``below_min="none"`` reports no echo instead (the Polaroid blanking
   interval swallows it).
 
-The ray casting is a numba kernel over rays x segments; ``tests/unit/test_sim.py`` has its slow twin.
+Every option is off by default, so the existing worlds, tests and figures do not change. The ray casting
+is a numba kernel over rays x segments (clients/sim/sonar_kernels.py); ``tests/unit/test_sim.py`` has its
+slow twins.
 """
 
 from __future__ import annotations
@@ -43,138 +71,48 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-import numba
 import numpy as np
 
+from clients.sim.sonar_kernels import (
+    SOURCE_NONE,
+    SOURCE_SPURIOUS,
+    _beam_echoes,
+    _cast_rays,
+)
 from schemas.wire import SensorSpec
 
-_T_MIN = 1e-9  # a ray starting on a surface does not hit that surface at t = 0
+_MAX_BOUNCES = 2
 
 
-@numba.njit(cache=True, nogil=True)
-def _nearest(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray) -> tuple[float, float]:
-    """(distance along the unit ray to the first surface, |cos| of its angle of incidence); (inf, 1) if none."""
-    best = np.inf
-    best_cos = 1.0
-    for k in range(seg.shape[0]):
-        ax = seg[k, 0]
-        ay = seg[k, 1]
-        ex = seg[k, 2] - ax
-        ey = seg[k, 3] - ay
-        denom = dx * ey - dy * ex
-        if denom == 0.0:
-            continue
-        wx = ax - ox
-        wy = ay - oy
-        t = (wx * ey - wy * ex) / denom
-        if t <= _T_MIN or t >= best:
-            continue
-        s = (wx * dy - wy * dx) / denom
-        if s < 0.0 or s > 1.0:
-            continue
-        best = t
-        # |cos(incidence)| = |d x e| / |e| for a unit ray direction d.
-        best_cos = abs(denom) / math.sqrt(ex * ex + ey * ey)
-    return best, best_cos
+@dataclass(frozen=True)
+class RangerNoise:
+    """Range errors of a real time-of-flight sonar (Polaroid 6500 ranging module, as on the P3-DX).
 
-
-@numba.njit(cache=True, nogil=True)
-def _ray_hit(ox: float, oy: float, dx: float, dy: float, seg: np.ndarray, cos_min: float) -> float:  # noqa: PLR0917
-    """Distance along the unit ray to the first surface, inf if none or a specular miss."""
-    best, best_cos = _nearest(ox, oy, dx, dy, seg)
-    if best_cos < cos_min:
-        return np.inf
-    return best
-
-
-@numba.njit(cache=True, nogil=True)
-def _vertex_echo(  # noqa: PLR0917
-    ox: float, oy: float, axis: float, half_width: float, verts: np.ndarray, seg: np.ndarray,
-    edge_range: float, corner_range: float,
-) -> float:  # fmt: skip
-    """Distance to the nearest audible vertex (module docstring) of a beam at (ox, oy) along ``axis``."""
-    best = np.inf
-    for k in range(verts.shape[0]):
-        limit = edge_range if verts[k, 2] == 1.0 else corner_range  # kind 1: EDGE (clients/sim/world.py)
-        vx = verts[k, 0] - ox
-        vy = verts[k, 1] - oy
-        d = math.sqrt(vx * vx + vy * vy)
-        if d > limit or d >= best or d <= _T_MIN:
-            continue
-        off = math.atan2(vy, vx) - axis
-        off = abs(math.atan2(math.sin(off), math.cos(off)))
-        if off > half_width:
-            continue
-        # In line of sight: nothing before the vertex itself (its own surfaces meet the line at d).
-        if _nearest(ox, oy, vx / d, vy / d, seg)[0] < d * (1.0 - 1e-7) - 1e-9:
-            continue
-        best = d
-    return best
-
-
-@numba.njit(cache=True, nogil=True)
-def _cast_rays(origins: np.ndarray, angles: np.ndarray, seg: np.ndarray, cos_min: float) -> np.ndarray:
-    """``(n, 2)`` origins and ``(n,)`` angles against ``(m, 4)`` segments: ``(n,)`` distances, inf = none."""
-    n = angles.shape[0]
-    out = np.empty(n, dtype=np.float64)
-    for i in range(n):
-        out[i] = _ray_hit(
-            origins[i, 0], origins[i, 1], math.cos(angles[i]), math.sin(angles[i]), seg, cos_min
-        )
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _beam_ranges(  # noqa: PLR0917
-    poses: np.ndarray, half_width: np.ndarray, n_rays: np.ndarray, seg: np.ndarray, cos_min: float,
-    verts: np.ndarray, edge_range: float, corner_range: np.ndarray,
-) -> np.ndarray:  # fmt: skip
-    """Minimum ray distance per beam: ``(n, 3)`` sensor poses, ``(n,)`` half widths and ray counts; with
-    the audible vertices of ``verts`` ``(k, 3)`` (edges to ``edge_range``, corners to ``corner_range[i]``,
-    0 rows or negative ranges for none)."""
-    n = poses.shape[0]
-    out = np.empty(n, dtype=np.float64)
-    for i in range(n):
-        best = np.inf
-        k = n_rays[i]
-        for j in range(k):
-            off = 0.0 if k == 1 else -half_width[i] + 2.0 * half_width[i] * j / (k - 1)
-            a = poses[i, 2] + off
-            r = _ray_hit(poses[i, 0], poses[i, 1], math.cos(a), math.sin(a), seg, cos_min)
-            best = min(best, r)
-        if verts.shape[0] > 0:
-            best = min(best, _vertex_echo(poses[i, 0], poses[i, 1], poses[i, 2], half_width[i], verts, seg,
-                                          edge_range, corner_range[i]))  # fmt: skip
-        out[i] = best
-    return out
-
-
-def _as_segments(segments: np.ndarray) -> np.ndarray:
-    seg = np.ascontiguousarray(segments, dtype=np.float64)
-    if seg.ndim != 2 or seg.shape[1] != 4:
-        msg = f"segments must be (m, 4), got {seg.shape}"
-        raise ValueError(msg)
-    return seg
-
-
-def _cos_min(max_incidence_deg: float | None) -> float:
-    # -1 accepts every hit; the kernel skips exactly parallel rays anyway.
-    return -1.0 if max_incidence_deg is None else math.cos(math.radians(max_incidence_deg))
-
-
-def cast_rays(
-    origins: np.ndarray, angles_rad: np.ndarray, segments: np.ndarray, max_incidence_deg: float | None = None
-) -> np.ndarray:
-    """Exact distance along each ray to the first surface: ``(n,) float64``, ``inf`` for no return.
-
-    ``origins`` ``(n, 2)``, ``angles_rad`` ``(n,)``, ``segments`` ``(m, 4)`` [x1, y1, x2, y2].
+    - ``jitter_m`` = 3 mm: Gaussian jitter of the threshold crossing, about one cycle of the 49.4 kHz
+      carrier (a period of 20 us is 3.5 mm of range at 343 m/s, the round trip halved).
+    - ``late_max_m`` = 3 cm: late detection of weak echoes. The receiver fires when the rising echo
+      envelope crosses a threshold; a weak echo (off the beam axis, or a surface met near the specular
+      limit, or any echo after a bounce or from an edge) crosses it one or more cycles late, up to about
+      nine cycles here. The bias is ``late_max_m * w**2``, w the echo's weakness in [0, 1] (the kernel's:
+      the larger of the off-axis fraction and the incidence over the specular limit): the beam pattern
+      falls like a Gaussian in the off-axis angle, and the delay like the log of the amplitude, so like
+      its square. Always >= 0: sonar never hears an echo early.
+    - ``sound_speed_sigma`` = 0.5 %: the firmware converts time to range with a fixed speed of sound,
+      which changes by 0.17 %/K (c ~ sqrt(T)), so a room 3 K off the assumed temperature scales every
+      range of that robot by 0.5 %. Drawn once per robot (``SimRobot``), ``N(0, sigma^2)``.
+    - ``quantum_m`` = 1 mm: the P3-DX reports integer millimetres.
     """
-    o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 2)
-    a = np.ascontiguousarray(angles_rad, dtype=np.float64).reshape(-1)
-    if o.shape[0] != a.shape[0]:
-        msg = f"{o.shape[0]} origins but {a.shape[0]} angles"
-        raise ValueError(msg)
-    return _cast_rays(o, a, _as_segments(segments), _cos_min(max_incidence_deg))
+
+    jitter_m: float = 0.003
+    late_max_m: float = 0.03
+    sound_speed_sigma: float = 0.005
+    quantum_m: float = 0.001
+
+    def __post_init__(self) -> None:
+        values = (self.jitter_m, self.late_max_m, self.sound_speed_sigma, self.quantum_m)
+        if not all(math.isfinite(v) and v >= 0.0 for v in values):
+            msg = f"RangerNoise figures must be finite and >= 0, got {values}"
+            raise ValueError(msg)
 
 
 @dataclass(frozen=True)
@@ -196,18 +134,113 @@ class SonarModel:
     # edge_range_m. Off by default; the fusion scenarios turn them on (clients/sim/fusion_world.py).
     corner_echo: bool = False
     edge_range_m: float | None = None
+    # Real-like physics (module docstring), all off by default; clients/sim/reallike.py turns them on.
+    multipath: bool = False
+    multipath_bounces: int = 1
+    spurious_rate: float = 0.0
+    ranger: RangerNoise | None = None
 
     def __post_init__(self) -> None:
         if self.edge_range_m is not None and not (math.isfinite(self.edge_range_m) and self.edge_range_m > 0.0):
             msg = f"edge_range_m must be a finite range > 0 or None, got {self.edge_range_m!r}"
+            raise ValueError(msg)
+        if self.multipath_bounces not in range(1, _MAX_BOUNCES + 1):
+            msg = f"multipath_bounces must be 1 or 2, got {self.multipath_bounces!r}"
+            raise ValueError(msg)
+        if not 0.0 <= self.spurious_rate <= 1.0:
+            msg = f"spurious_rate must be a probability, got {self.spurious_rate!r}"
             raise ValueError(msg)
 
     @property
     def hears_vertices(self) -> bool:
         return self.corner_echo or self.edge_range_m is not None
 
+    @property
+    def bounces(self) -> int:
+        """Specular reflections a ray is traced through (0 without multipath)."""
+        return self.multipath_bounces if self.multipath else 0
+
     def n_rays(self, beam_width_deg: float) -> int:
         return max(1, round(beam_width_deg / self.ray_spacing_deg) + 1)
+
+
+@dataclass(frozen=True)
+class Echoes:
+    """One firing of ``n`` sonars: ``ranges_m`` ``(n,) float64`` (NaN = no echo) and ``source`` ``(n,) int8``,
+    what produced each reading (clients.sim.sonar_kernels SOURCE_*; SOURCE_NONE where NaN)."""
+
+    ranges_m: np.ndarray
+    source: np.ndarray
+
+
+def _as_segments(segments: np.ndarray) -> np.ndarray:
+    seg = np.ascontiguousarray(segments, dtype=np.float64)
+    if seg.ndim != 2 or seg.shape[1] != 4:
+        msg = f"segments must be (m, 4), got {seg.shape}"
+        raise ValueError(msg)
+    return seg
+
+
+def _cos_min(max_incidence_deg: float | None) -> float:
+    # -1 accepts every hit; the kernel skips exactly parallel rays anyway.
+    return -1.0 if max_incidence_deg is None else math.cos(math.radians(max_incidence_deg))
+
+
+def cast_rays(
+    origins: np.ndarray, angles_rad: np.ndarray, segments: np.ndarray, max_incidence_deg: float | None = None,
+    bounces: int = 0,
+) -> np.ndarray:  # fmt: skip
+    """Exact range along each ray: ``(n,) float64``, ``inf`` for no return.
+
+    ``origins`` ``(n, 2)``, ``angles_rad`` ``(n,)``, ``segments`` ``(m, 4)`` [x1, y1, x2, y2]. With
+    ``bounces`` = 0 the distance to the first surface (inf for a specular miss); with 1 or 2, a specular
+    miss is traced on as multipath (module docstring) and the range is that of its echo.
+    """
+    o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 2)
+    a = np.ascontiguousarray(angles_rad, dtype=np.float64).reshape(-1)
+    if o.shape[0] != a.shape[0]:
+        msg = f"{o.shape[0]} origins but {a.shape[0]} angles"
+        raise ValueError(msg)
+    if bounces not in range(_MAX_BOUNCES + 1):
+        msg = f"bounces must be 0, 1 or 2, got {bounces!r}"
+        raise ValueError(msg)
+    return _cast_rays(o, a, _as_segments(segments), _cos_min(max_incidence_deg), int(bounces))
+
+
+def simulate_echoes(
+    sensor_poses: np.ndarray,
+    segments: np.ndarray,
+    beam_width_rad: np.ndarray,
+    min_range_m: np.ndarray,
+    max_range_m: np.ndarray,
+    *,
+    model: SonarModel | None = None,
+    rng: np.random.Generator | None = None,
+    vertices: np.ndarray | None = None,
+    aux_rng: np.random.Generator | None = None,
+    sound_speed_scale: float = 1.0,
+) -> Echoes:
+    """Readings of ``n`` sonars at world poses ``(n, 3)`` [x, y, yaw] and what produced them.
+
+    ``beam_width_rad``, ``min_range_m``, ``max_range_m`` broadcast to ``(n,)``. Noise is drawn from
+    ``rng`` if ``model.noise`` and an ``rng`` is given, else the ranges are exact; spurious echoes from
+    ``aux_rng`` (else ``rng``; none without either). ``vertices`` (``World.vertices``) are heard as the
+    model says; without them, or with the model's point targets off, only the surfaces.
+    ``sound_speed_scale`` multiplies the ranges of a model with ``ranger`` noise (the robot's
+    speed-of-sound error).
+    """
+    m = model or SonarModel()
+    poses = np.ascontiguousarray(sensor_poses, dtype=np.float64).reshape(-1, 3)
+    n = poses.shape[0]
+    width = np.broadcast_to(np.asarray(beam_width_rad, dtype=np.float64), (n,))
+    r_min = np.broadcast_to(np.asarray(min_range_m, dtype=np.float64), (n,))
+    r_max = np.broadcast_to(np.asarray(max_range_m, dtype=np.float64), (n,))
+    n_rays = np.array([m.n_rays(math.degrees(w)) for w in width], dtype=np.int64)
+    half = np.ascontiguousarray(0.5 * width)
+    verts, edge, corner = _point_targets(m, vertices, r_max)
+    r, source, weak = _beam_echoes(poses, half, n_rays, _as_segments(segments), _cos_min(m.max_incidence_deg),
+                                   verts, edge, corner, m.bounces)  # fmt: skip
+    return finish_echoes(r, source, weak, r_min, r_max, m, rng, aux_rng=aux_rng, sound_speed_scale=sound_speed_scale)
 
 
 def simulate_ranges(
@@ -220,25 +253,11 @@ def simulate_ranges(
     model: SonarModel | None = None,
     rng: np.random.Generator | None = None,
     vertices: np.ndarray | None = None,
+    aux_rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """Ranges of ``n`` sonars at world poses ``(n, 3)`` [x, y, yaw]: ``(n,) float64``, NaN = no echo.
-
-    ``beam_width_rad``, ``min_range_m``, ``max_range_m`` broadcast to ``(n,)``. Noise is drawn from
-    ``rng`` if ``model.noise`` and an ``rng`` is given, else the ranges are exact. ``vertices``
-    (``World.vertices``) are heard as the model says; without them, or with the model's point targets
-    off, only the surfaces.
-    """
-    m = model or SonarModel()
-    poses = np.ascontiguousarray(sensor_poses, dtype=np.float64).reshape(-1, 3)
-    n = poses.shape[0]
-    width = np.broadcast_to(np.asarray(beam_width_rad, dtype=np.float64), (n,))
-    r_min = np.broadcast_to(np.asarray(min_range_m, dtype=np.float64), (n,))
-    r_max = np.broadcast_to(np.asarray(max_range_m, dtype=np.float64), (n,))
-    n_rays = np.array([m.n_rays(math.degrees(w)) for w in width], dtype=np.int64)
-    half = np.ascontiguousarray(0.5 * width)
-    verts, edge, corner = _point_targets(m, vertices, r_max)
-    r = _beam_ranges(poses, half, n_rays, _as_segments(segments), _cos_min(m.max_incidence_deg), verts, edge, corner)
-    return finish_ranges(r, r_min, r_max, m, rng)
+    """Ranges ``(n,) float64`` of ``simulate_echoes`` (NaN = no echo)."""
+    return simulate_echoes(sensor_poses, segments, beam_width_rad, min_range_m, max_range_m, model=model, rng=rng,
+                           vertices=vertices, aux_rng=aux_rng).ranges_m  # fmt: skip
 
 
 _NO_VERTICES = np.empty((0, 3), dtype=np.float64)
@@ -257,20 +276,52 @@ def _point_targets(
     return v, edge, corner
 
 
-def finish_ranges(
-    r: np.ndarray, r_min: np.ndarray, r_max: np.ndarray, model: SonarModel, rng: np.random.Generator | None
-) -> np.ndarray:
-    """Exact beam minima ``(n,)`` (inf = none) to reported ranges: noise, cut-off, minimum range."""
+def finish_echoes(  # noqa: PLR0917
+    r: np.ndarray, source: np.ndarray, weakness: np.ndarray, r_min: np.ndarray, r_max: np.ndarray,
+    model: SonarModel, rng: np.random.Generator | None, *, aux_rng: np.random.Generator | None = None,
+    sound_speed_scale: float = 1.0,
+) -> Echoes:  # fmt: skip
+    """Exact beam minima ``(n,)`` (inf = none), their sources and weaknesses ``(n,)`` to reported readings:
+    noise, spurious echoes, cut-off, minimum range (module docstring)."""
     out = np.where(np.isfinite(r), r, np.nan)
-    if model.noise and rng is not None:
-        z = rng.standard_normal(out.shape[0])
-        out = out + z * (model.noise_frac * out + model.noise_floor_m)
+    src = np.asarray(source, dtype=np.int8).copy()
+    # The standard normals are drawn for every sensor, whatever the noise model, so switching between the
+    # plain and the ranger noise, or any other option, leaves the stream where it was.
+    z = rng.standard_normal(out.shape[0]) if model.noise and rng is not None else None
+    g = model.ranger
+    if g is None:
+        if z is not None:
+            out = out + z * (model.noise_frac * out + model.noise_floor_m)
+    else:
+        out = out * sound_speed_scale + g.late_max_m * np.square(weakness)
+        if z is not None:
+            out = out + z * g.jitter_m
+    gen = aux_rng if aux_rng is not None else rng
+    if model.spurious_rate > 0.0 and gen is not None:  # like the noise: exact readings without a generator
+        u = gen.random((2, out.shape[0]))
+        upper = np.where(out <= r_max, out, r_max)  # NaN compares False: no echo -> up to max range
+        hit = (u[0] < model.spurious_rate) & (upper > r_min)
+        out = np.where(hit, r_min + u[1] * (upper - r_min), out)
+        src[hit] = SOURCE_SPURIOUS
+    if g is not None and g.quantum_m > 0.0:
+        steps = 1.0 / g.quantum_m
+        # k / 1000 is the double nearest k mm (k * 0.001 may be one ulp off), so a reading prints as 1.234.
+        out = np.round(out * steps) / steps if steps == round(steps) else np.round(out / g.quantum_m) * g.quantum_m
     # The cut-off applies to the measured (noisy) range, so no reading piles up at exactly max_range.
     out = np.where(out <= r_max, out, np.nan)
     low = out < r_min
     out = np.where(low, r_min if model.below_min == "clamp" else np.nan, out)
-    result: np.ndarray = out
-    return result
+    src[np.isnan(out)] = SOURCE_NONE
+    return Echoes(out, src)
+
+
+def finish_ranges(
+    r: np.ndarray, r_min: np.ndarray, r_max: np.ndarray, model: SonarModel, rng: np.random.Generator | None
+) -> np.ndarray:
+    """Exact beam minima ``(n,)`` (inf = none) to reported ranges: ``finish_echoes`` for direct echoes."""
+    n = np.shape(r)[0]
+    source = np.ones(n, dtype=np.int8)
+    return finish_echoes(r, source, np.zeros(n), r_min, r_max, model, rng).ranges_m
 
 
 def mount_array(sensors: Sequence[SensorSpec]) -> np.ndarray:
@@ -292,11 +343,15 @@ def sensor_world_poses(robot_pose: np.ndarray, mounts: np.ndarray) -> np.ndarray
 
 
 class SonarRing:
-    """The sensors of one robot against one world's surfaces; ``ranges(pose, rng)`` per firing."""
+    """The sensors of one robot against one world's surfaces; ``ranges(pose, rng)`` per firing.
+
+    ``sound_speed_scale``: this robot's speed-of-sound error, applied with ``ranger`` noise (SimRobot
+    draws it once per robot from its seed).
+    """
 
     def __init__(
         self, segments: np.ndarray, sensors: Sequence[SensorSpec], model: SonarModel | None = None,
-        vertices: np.ndarray | None = None,
+        vertices: np.ndarray | None = None, sound_speed_scale: float = 1.0,
     ):  # fmt: skip
         if not sensors:
             msg = "a sonar ring needs at least one sensor"
@@ -309,6 +364,7 @@ class SonarRing:
         self._n_rays = np.array([self.model.n_rays(s.beam_width_deg) for s in sensors], dtype=np.int64)
         self.min_range_m = np.array([s.min_range_m for s in sensors], dtype=np.float64)
         self.max_range_m = np.array([s.max_range_m for s in sensors], dtype=np.float64)
+        self.sound_speed_scale = float(sound_speed_scale)
         self._cos_min = _cos_min(self.model.max_incidence_deg)
         self._verts, self._edge_range, self._corner_range = _point_targets(self.model, vertices, self.max_range_m)
 
@@ -316,9 +372,18 @@ class SonarRing:
     def rays_per_firing(self) -> int:
         return int(self._n_rays.sum())
 
+    def fire(
+        self, robot_pose: np.ndarray, rng: np.random.Generator | None = None,
+        aux_rng: np.random.Generator | None = None,
+    ) -> Echoes:  # fmt: skip
+        """Readings and their sources for a robot at ``robot_pose`` (x, y, yaw); spurious echoes drawn from
+        ``aux_rng`` (else ``rng``)."""
+        poses = sensor_world_poses(robot_pose, self.mounts)
+        r, source, weak = _beam_echoes(poses, self._half, self._n_rays, self.segments, self._cos_min, self._verts,
+                                       self._edge_range, self._corner_range, self.model.bounces)  # fmt: skip
+        return finish_echoes(r, source, weak, self.min_range_m, self.max_range_m, self.model, rng, aux_rng=aux_rng,
+                             sound_speed_scale=self.sound_speed_scale)  # fmt: skip
+
     def ranges(self, robot_pose: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """``(n,) float64`` ranges for a robot at ``robot_pose`` (x, y, yaw); NaN = no echo."""
-        poses = sensor_world_poses(robot_pose, self.mounts)
-        r = _beam_ranges(poses, self._half, self._n_rays, self.segments, self._cos_min, self._verts,
-                         self._edge_range, self._corner_range)  # fmt: skip
-        return finish_ranges(r, self.min_range_m, self.max_range_m, self.model, rng)
+        return self.fire(robot_pose, rng).ranges_m
