@@ -67,7 +67,10 @@ def as_logged(scan: Scan) -> Scan:
     """
     o = scan.odom
     yaw = _quantise(o.yaw_rad, ODOM_YAW_QUANTUM_RAD)
-    yaw = yaw - 2.0 * math.pi if yaw > math.pi else yaw
+    if yaw > math.pi:
+        yaw -= 2.0 * math.pi
+    elif yaw <= -math.pi:  # the wire's odometry stays in (-pi, pi], as the simulator's
+        yaw += 2.0 * math.pi
     odom = Pose2D(x_m=round(o.x_m * 1000.0) / 1000.0, y_m=round(o.y_m * 1000.0) / 1000.0, yaw_rad=yaw)
     ranges = [None if r is None else round(r * 1000.0) / 1000.0 for r in scan.ranges_m]
     return Scan(robot_id=scan.robot_id, epoch=scan.epoch, seq=scan.seq, stamp_ns=scan.stamp_ns, odom=odom,
