@@ -207,6 +207,7 @@ class MapperService:
         self._poses_lock = threading.Lock()
         # (robot, reason) already logged: each is logged once per process, not once per scan.
         self._told: set[tuple[str, str]] = set()
+        self._localiser_timeout_ns = round(self.settings.localiser_timeout_s * 1e9)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -424,7 +425,12 @@ class MapperService:
                             grid.stats.dropped_cells - dropped, extra={"robot_id": obs.robot_id})
         no_echo_free = self.settings.params.no_echo == "free"
         # Sonar no-echo readings the model skips carry nothing, whatever the rate limit says.
-        n_no_echo = 0 if no_echo_free else int((table.is_sonar & np.isnan(ranges)).sum())
+        if no_echo_free:
+            n_no_echo = 0
+        elif table.has_ir:
+            n_no_echo = int((table.is_sonar & np.isnan(ranges)).sum())
+        else:
+            n_no_echo = scan.ranges_m.count(None)  # all sonars: a list count costs less than numpy here
         if not uncertain and (table.has_ir or state.dynamic is not None):
             # The per-scan fusion path: everything before it first, then this scan alone.
             self._flush_group(state, grid, g)
@@ -444,20 +450,21 @@ class MapperService:
         # since its last used reading), last_pose updated, in one jitted call.
         poses, use, ir, echo = prepare_scan(pose, table.mounts, table.last_pose, ranges, table.is_sonar, min_move,
                                             min_turn, no_echo_free, not uncertain)  # fmt: skip
-        n_stale = len(ranges) - int(use.sum()) - int(ir.sum()) - n_no_echo
+        n_use, n_ir = int(np.count_nonzero(use)), int(np.count_nonzero(ir))
+        n_stale = len(ranges) - n_use - n_ir - n_no_echo
         self.readings_skipped += n_stale + n_no_echo
         self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
         self._skipped(acc, obs.robot_id, stale_reason, n_stale)
         covs = None
-        if uncertain and use.any():
+        if uncertain and n_use:
             # Too uncertain in position or heading: the expanded footprint would cover everything.
             major_m = ellipse90(cov[:2, :2])[0]
             heading_var, cfg = cov[2, 2], self.settings
             if major_m > cfg.max_position_ellipse_m or not heading_var <= cfg.max_heading_sigma_rad**2:
-                self.readings_too_uncertain += int(use.sum())
-                self._skipped(acc, obs.robot_id, "too_uncertain", int(use.sum()), major_m,
-                              math.sqrt(max(heading_var, 0.0)))
+                self.readings_too_uncertain += n_use
+                self._skipped(acc, obs.robot_id, "too_uncertain", n_use, major_m, math.sqrt(max(heading_var, 0.0)))
                 use[:] = False
+                n_use = 0
             else:
                 covs = sensor_covariances(pose, cov, poses[use])
         if uncertain:  # the readings dropped as too uncertain do not count for the rate limit
@@ -471,15 +478,15 @@ class MapperService:
             # Per-scan semantics: the certain scans before this one are fused before its evidence,
             # which is then held (10.4); a run of uncertain scans is integrated together and held.
             self._flush_group(state, grid, g)
-        self._decided(state, acc, obs.robot_id, int(use.sum()) + int(ir.sum()), residual, anchor_certain, hold)
-        if use.any():
+        self._decided(state, acc, obs.robot_id, n_use + n_ir, residual, anchor_certain, hold)
+        if n_use:
             g.add((poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
                    table.rmin[use], table.rmax[use], covs))
-        if ir.any():
+        if n_ir:
             # On an uncertainty-aware map IR readings enter independently, with the IR ray model, in
             # the robot's order: its sonar readings so far go first.
             self._integrate_group(state, grid, g)
-            state.readings_integrated += int(ir.sum())
+            state.readings_integrated += n_ir
             integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
         g.anchor, g.residual, g.pending, g.certain, g.hold = pose, residual, True, certain, hold
 
@@ -494,8 +501,8 @@ class MapperService:
         """
         scan = obs.scan
         had = acc.localiser
-        timeout_ns = round(self.settings.localiser_timeout_s * 1e9)
-        localiser = acc.note_localiser(scan.epoch, scan.stamp_ns, scan.pose_covariance is not None, timeout_ns)
+        localiser = acc.note_localiser(scan.epoch, scan.stamp_ns, scan.pose_covariance is not None,
+                                       self._localiser_timeout_ns)
         if state.anchor_policy == "auto":
             if had and not localiser and acc.held and self._once(obs.robot_id, "localiser_lost"):
                 log.info("robot %s: no pose_covariance for %.0f s of its clock (or a new boot epoch): its evidence is "
