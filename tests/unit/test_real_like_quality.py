@@ -1,0 +1,93 @@
+"""Issue 13's targets on real-like runs: the real mapper with its default settings against the naive
+axis-only baseline of the same scans (clients/sim/scoring.py, clients/sim/naive.py; the full table is
+bench/bench_real_like.py).
+
+Seed 0 of ``multipath`` (perfect odometry: the sonar's own errors) and ``office_patrol`` (one P3-DX, 900
+scans at 10 Hz, Table 3 odometry drift), at the default 0.05 m cells: F1 at least ``F1_RATIO_TARGET``
+(1.5) times the naive map's, and at most ``FALSE_FREE_TARGET`` (0.03) of the observable walls read free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from clients.sim.groundtruth import ground_truth
+from clients.sim.naive import naive_map
+from clients.sim.reallike import ScenarioRun, scenario
+from clients.sim.scoring import F1_RATIO_TARGET, FALSE_FREE_TARGET, MapScores, Scorer
+from services.api.render import probabilities
+from services.mapper.service import MapperService, MapperSettings
+from services.observation import Observation
+from services.quality import align_to_truth
+
+pytestmark = pytest.mark.slow
+
+SCENARIOS, SEED = ("multipath", "office_patrol"), 0
+BATCH = 64
+
+
+def mapped(run: ScenarioRun, settings: MapperSettings, scorer: Scorer) -> np.ndarray:
+    """The run through MapperService.apply in batches of 64, arrival order; the global map as the API reads
+    it, as probabilities on the truth grid."""
+    service = MapperService(settings)
+    obs = [Observation(k + 1, rid, run.configs[rid].map_id, run.configs[rid], scan)
+           for k, (rid, scan) in enumerate(run.scans)]  # fmt: skip
+    for k in range(0, len(obs), BATCH):
+        service.apply(obs[k : k + BATCH])
+    (map_id,) = {c.map_id for c in run.configs.values()}
+    truth = scorer.truth
+    data, ox, oy, _ = service.get_map(map_id).read_region(None, 1 << 26)
+    return align_to_truth(probabilities(data), ox, oy, truth.resolution_m, truth_shape=truth.grid.shape,
+                          truth_origin_x_m=truth.origin_x_m, truth_origin_y_m=truth.origin_y_m,
+                          truth_resolution_m=truth.resolution_m)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Scored:
+    naive: MapScores
+    default: MapScores
+
+
+def score(name: str, settings: MapperSettings) -> Scored:
+    run = scenario(name, SEED)
+    truth = ground_truth(run.world, settings.resolution_m, origin_xy_m=(0.0, 0.0))
+    scorer = Scorer.for_run(truth, run.world, run.true_poses, run.configs)
+    return Scored(scorer.score(naive_map(truth, run.scans, run.configs)), scorer.score(mapped(run, settings, scorer)))
+
+
+@pytest.fixture(scope="module", params=SCENARIOS)
+def scored(request: pytest.FixtureRequest) -> Scored:
+    return score(request.param, MapperSettings())  # as shipped
+
+
+def test_the_maps_are_aligned_with_the_truth() -> None:
+    """The mapper's grid read as the API reads it lands on the truth grid: with perfect odometry
+    (multipath) and all its evidence fused ("insert"), the textbook model's occupied cells lie nearer the
+    walls than the same map moved 0.5 m any way; and the naive map is a map (the yardstick is worth
+    beating). Guards the alignment, which a misplaced map would fail silently."""
+    run = scenario("multipath", SEED)
+    settings = MapperSettings(model="simplified", anchor_policy="insert")
+    truth = ground_truth(run.world, settings.resolution_m, origin_xy_m=(0.0, 0.0))
+    scorer = Scorer.for_run(truth, run.world, run.true_poses, run.configs)
+    p = mapped(run, settings, scorer)
+    here = scorer.score(p)
+    assert here.n_occupied > 1000, here
+    shift = round(0.5 / settings.resolution_m)
+    for d in ((shift, 0), (-shift, 0), (0, shift), (0, -shift)):
+        moved = np.full_like(p, 0.5)
+        src = p[max(0, -d[0]) : p.shape[0] - max(0, d[0]), max(0, -d[1]) : p.shape[1] - max(0, d[1])]
+        moved[max(0, d[0]) : max(0, d[0]) + src.shape[0], max(0, d[1]) : max(0, d[1]) + src.shape[1]] = src
+        assert scorer.score(moved).precision < here.precision - 0.05, d
+    naive = scorer.score(naive_map(truth, run.scans, run.configs))
+    assert naive.n_walls > 500 and naive.f1 > 0.5, naive
+
+
+@pytest.mark.xfail(strict=False, reason="issue 13: the current sonar model's maps of real-like data do not "
+                                        "reach the targets yet (the sensor-model work removes this marker)")
+def test_default_settings_meet_issue_13_targets(scored: Scored) -> None:
+    d, n = scored.default, scored.naive
+    assert d.f1 >= F1_RATIO_TARGET * n.f1, f"F1 {d.f1:.3f} vs naive {n.f1:.3f} ({d.f1 / max(n.f1, 1e-9):.2f}x)"
+    assert d.false_free <= FALSE_FREE_TARGET, f"false-free {d.false_free:.3f}"
