@@ -49,7 +49,7 @@ def summary(url: str, previous: dict[str, tuple[float, int]] | None = None) -> t
         lines.append(f"{m['map_id']:<16} {m['version']:>8} {m['tiles']:>6} {m['scans_integrated']:>8} "
                      f"{m['resolution_m']:>7.3f}  {', '.join(m['robots'])}")
     lines += ["", f"{'robot':<12} {'map':<12} {'accepted':>9} {'scans/s':>8} {'refused':>8} {'dups':>6} "
-                  f"{'seen s ago':>10} {'90% m':>6}"]
+                  f"{'seen s ago':>10} {'90% m':>6} {'mapped %':>8} {'held':>7}"]
     seen_now: dict[str, tuple[float, int]] = {}
     wall = time.time()
     for r in robots:
@@ -63,8 +63,14 @@ def summary(url: str, previous: dict[str, tuple[float, int]] | None = None) -> t
         ellipse = r.get("ellipse_90")
         spread = f"{ellipse['semi_major_m']:.2f}" if ellipse else "-"
         refused = sum(r["counts"]["refused"].values())
+        # Readings that reached the map, of those decided; held ones still waiting in its local grid.
+        not_mapped = r.get("readings_not_mapped") or {}
+        mapped, fused_late = int(r.get("readings_mapped", 0)), int(r.get("readings_held_then_fused", 0))
+        decided = mapped + sum(not_mapped.values()) - fused_late
+        share = f"{100.0 * mapped / decided:.0f}" if decided else "-"
+        held = int(not_mapped.get("held", 0)) - fused_late
         lines.append(f"{r['robot_id']:<12} {r['map_id'] or '-':<12} {accepted:>9} {rate:>8} {refused:>8} "
-                     f"{r['counts']['duplicates']:>6} {ago:>10} {spread:>6}")
+                     f"{r['counts']['duplicates']:>6} {ago:>10} {spread:>6} {share:>8} {held:>7}")
     return "\n".join(lines), seen_now
 
 
