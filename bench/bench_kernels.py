@@ -148,7 +148,7 @@ def numpy_simplified(grid: np.ndarray, poses: np.ndarray, ranges: np.ndarray) ->
         rows, cols, r, phi, free = rows[keep], cols[keep], r[keep], phi[keep], free[keep]
         g = np.maximum(0.0, 1.0 - (2.0 * phi / BEAM) ** 2)
         h = 1.0 - p.h_slope * r / RMAX
-        delta = np.where(free, p.l_free * _free_weight(r), p.l_occ) * g * h
+        delta = np.where(free, p.l_free * _free_weight(np.array(rng)), p.l_occ) * g * h
         grid[rows, cols] = np.clip(grid[rows, cols] + delta, -p.l_max, p.l_max)
         total += rows.size
     return total
@@ -165,12 +165,13 @@ def numpy_halting(grid: np.ndarray, poses: np.ndarray, ranges: np.ndarray) -> in
         rows, cols, r, phi, e = _cells(sx, sy, th, rng + win + _E_MAX, hw)
         sd = e / r / math.sqrt(3.0)
         f = np.maximum(_phi((half - phi) / sd) - _phi((-half - phi) / sd), 0.0)
-        a = p.a0 * f
+        a = p.b + (p.a0 - p.b) * f
         empty = (phi <= half) & (r + e < rng - win)
         band = ~empty & (phi <= np.minimum(half + 2.0 * sd, hw)) & (r + e >= rng - win) & (r - e <= rng + win)
         if not band.any():
             continue
-        delta = np.where(empty, _free_weight(r) * np.log((1.0 - a) / (1.0 - p.b)), 0.0)
+        a_centre = p.b + (p.a0 - p.b) * np.exp(-0.5 * phi**2 * p.inv_sigma_phi2(BEAM))
+        delta = np.where(empty, _free_weight(np.array(rng)) * np.log((1.0 - a_centre) / (1.0 - p.b)), 0.0)
         bi = np.nonzero(band)[0]
         bi = bi[np.lexsort((cols[bi], rows[bi], phi[bi], r[bi]))]
         ab = a[bi]

@@ -57,10 +57,11 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def add_mapping_flags(p: argparse.ArgumentParser) -> None:
     """The mapper's flags, shared by ``serve`` and ``mapper``."""
     p.add_argument("--resolution", type=float, default=0.05, help="cell size of new maps in metres (default 0.05)")
-    p.add_argument("--model", choices=MODELS, default="halting",
-                   help="sensor model of new maps: halting (the conventional Bayesian update, exact O(N) per "
-                   "beam), simplified (log-odds baseline), uncertainty (Min et al. 1997: position-uncertainty "
-                   "aware), case4 (the paper's widened baseline) (default halting)")
+    p.add_argument("--model", choices=MODELS, default="uncertainty",
+                   help="sensor model of new maps: uncertainty (Min et al. 1997: the halting model spread over "
+                   "each reading's pose error; equal to halting at zero covariance), halting (the conventional "
+                   "Bayesian update, exact O(N) per beam), simplified (log-odds baseline), case4 (the paper's "
+                   "widened baseline); docs/sensor_model.md (default uncertainty)")
     p.add_argument("--map-model", action="append", default=[], metavar="MAP_ID=MODEL",
                    help="model of one map, overriding --model, repeatable (e.g. lab=uncertainty)")
     p.add_argument("--fusion", choices=FUSIONS, default="independent",

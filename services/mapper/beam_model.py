@@ -6,10 +6,10 @@ a cell whose centre is at range r and offset (dx, dy) covers the ranges [r - e, 
 [phi - e / r, phi + e / r] to first order, with e = (s / 2) (|dx| + |dy|) / r (the square's support in the
 direction of the line of sight, which equals its support across it). So:
 
-- ``angular_factor``: the probability that a surface in the cell lies inside the beam, P(|phi + x| <= half)
-  with x ~ N(0, tau^2 + delta^2 / 3): the cell's angular extent delta = e / r as a uniform of equal
-  variance, and tau^2 the bearing uncertainty of the sensor (0 for the conventional update). P(H | o) of
-  the cell is a0 times it (a flat beam profile within the nominal aperture).
+- ``angular_factor``: the beam's sensitivity g over the cell: E[g(phi + x)] with x ~ N(0, tau^2 + delta^2 /
+  3), the cell's angular extent delta = e / r as a uniform of equal variance, and tau^2 the bearing
+  uncertainty of the sensor (0 for the conventional update); g is 1 on the axis, Gaussian with
+  sigma_phi, and 0 outside the nominal aperture. P(H | o) of the cell is a0 times it.
 - ``range_weight``: the density of the reading R if the beam halts at the cell: the surface's range is
   uniform on [r - e, r + e], the reading adds N(0, sigma^2) (sigma^2 the sensor's noise plus the range
   variance of the sensor position): (Phi((r + e - R) / sigma) - Phi((r - e - R) / sigma)) / (2 e).
@@ -80,10 +80,16 @@ def angular_sd(e: float, r: float, tau2: float) -> float:
 
 
 @_inline
-def angular_factor(phi: float, half: float, sd: float) -> float:
-    """P(|phi + x| <= half), x ~ N(0, sd^2), phi >= 0: the share of the cell's surface inside the beam."""
-    isd = 1.0 / max(sd, 1e-300)
-    return max(norm_cdf((half - phi) * isd) - norm_cdf((-half - phi) * isd), 0.0)
+def angular_factor(phi: float, half: float, sd: float, isp2: float) -> float:
+    """E[g(phi + x)], x ~ N(0, sd^2), phi >= 0, for the beam profile g(y) = exp(-y^2 isp2 / 2) on |y| <= half
+    (0 outside; isp2 = 1 / sigma_phi^2, 0 for a flat profile): the cell's surface inside the beam, weighted
+    by the beam's sensitivity. The Gaussian product rule gives it in closed form."""
+    t = max(sd, 1e-300)
+    k = 1.0 / (1.0 + t * t * isp2)
+    mu = phi * k
+    ist = 1.0 / (t * math.sqrt(k))
+    inside = norm_cdf((half - mu) * ist) - norm_cdf((-half - mu) * ist)
+    return max(math.sqrt(k) * exp_neg(-0.5 * phi * phi * k * isp2) * inside, 0.0)
 
 
 @_inline

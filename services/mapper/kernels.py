@@ -39,15 +39,19 @@ from services.mapper.sensor_model import (
     P_FREE_WEIGHT,
     P_FREE_ZERO_M,
     P_H_SLOPE,
+    P_HEADER,
     P_L_FREE,
     P_L_MAX,
     P_L_OCC,
     P_NO_ECHO_FREE,
     P_Q_MAX,
+    P_SIGMA_PHI_FRAC,
     P_SIGMA_R_ABS,
     P_SIGMA_R_REL,
     P_SURFACE_PER_M,
+    P_TABLE_INV_H,
     P_WINDOW_SIGMAS,
+    TABLE_INTERVALS,
 )
 
 MODEL_HALTING = 0
@@ -132,6 +136,13 @@ def _log_pos(x: float) -> float:
 def _sigma_r(range_m: float, params: np.ndarray) -> float:
     """sigma_n(R): the reading's range noise (the cell's own extent is modelled by beam_model)."""
     return float(params[P_SIGMA_R_REL] * range_m + params[P_SIGMA_R_ABS])
+
+
+@_kernel
+def _inv_sigma_phi2(params: np.ndarray, beam_width_rad: float) -> float:
+    """1 / sigma_phi^2 of the beam profile (0: flat), as SonarModelParams.inv_sigma_phi2."""
+    f = params[P_SIGMA_PHI_FRAC]
+    return 0.0 if f == 0.0 else 1.0 / (f * beam_width_rad) ** 2
 
 
 @_kernel
@@ -295,11 +306,11 @@ def _padded(a: int, b: int, tc: int) -> tuple[int, int]:
 def _seg_classify(
     n: int, ev: np.ndarray, rr: np.ndarray, pp: np.ndarray, ee: np.ndarray, dx0: float, res_m: float,
     dy: float, c: float, s: float, cosh: float, half: float, hw: float, rin2: float, r_empty: float,
-    r_band: float, a0: float, log1mb: float, weight: float, free_full: float, free_zero: float,
+    r_band: float, u_scale: float, umax: float,
 ) -> None:  # fmt: skip
-    """Vector part of a halting-model row segment. Per cell: ev = its empty-region evidence if it is an
-    empty-region cell (centre in the cone, range extent ending before ``r_empty``), -2e300 for an
-    occupied-region cell (bearing within 2 sd of the cone, extent meeting [r_empty, r_band]), -1e300
+    """Vector part of a halting-model row segment. Per cell: ev = the table coordinate u of its empty-region
+    evidence if it is an empty-region cell (centre in the cone, range extent ending before ``r_empty``), -2
+    for an occupied-region cell (bearing within 2 sd of the cone, extent meeting [r_empty, r_band]), -1
     outside (the wedge hw bounds the bearing of every footprint cell); rr = r, pp = |phi|, ee = the cell's
     half extent e."""
     half_cell = 0.5 * res_m
@@ -314,14 +325,11 @@ def _seg_classify(
         phi = 2.0 * _atan_small(t)
         e = bm.cell_extent(dx, dy, r, half_cell)
         sd = bm.angular_sd(e, r, 0.0)
-        f = bm.angular_factor(phi, half, sd)
         near = r2 >= rin2
         cone = (dot >= r * cosh) & near
         empty = cone & (r + e < r_empty)
         band = near & (phi <= min(half + 2.0 * sd, hw)) & (r + e >= r_empty) & (r - e <= r_band)
-        g = weight * bm.free_weight(r, free_full, free_zero)
-        lev = g * (_log_pos(max(1.0 - a0 * f, 1e-9)) - log1mb)
-        ev[k] = lev if empty else (-2e300 if band else -1e300)
+        ev[k] = min(phi * u_scale, umax) if empty else (-2.0 if band else -1.0)
         rr[k] = r
         pp[k] = phi
         ee[k] = e
@@ -331,10 +339,9 @@ def _seg_classify(
 def _seg_simplified(
     seg: np.ndarray, dx0: float, res_m: float, dy: float, c: float, s: float, cosh: float, rin2: float,
     r_free: float, rng: float, inv_half2: float, h_k: float, l_empty: float, l_arc: float, lmax: float,
-    free_full: float, free_zero: float,
 ) -> int:  # fmt: skip
     """Simplified model on a row slice (cells with their centre in the cone): L += l g(phi) h(r), with
-    l = l_empty (times the free weight) if the cell's range extent ends before ``r_free``, else l_arc if
+    l = l_empty if the cell's range extent ends before ``r_free``, else l_arc if
     it begins at or before ``rng``, else nothing."""
     cnt = 0
     half_cell = 0.5 * res_m
@@ -351,7 +358,7 @@ def _seg_simplified(
         g = max(1.0 - phi * phi * inv_half2, 0.0)
         free = r + e < r_free
         arc = (not free) & (r - e <= rng)
-        lev = l_empty * bm.free_weight(r, free_full, free_zero) if free else l_arc
+        lev = l_empty if free else l_arc
         inside = (dot >= r * cosh) & (r2 >= rin2) & (free | arc)
         old = seg[k]
         new = min(max(old + lev * g * (1.0 - h_k * r), -lmax), lmax)
@@ -386,6 +393,22 @@ def _halting_lambda_into(
             lam[k] = np.inf if num > 0.0 else 1.0
         e_k += w[k] * s_k * q[k]
         s_k *= 1.0 - q[k]
+
+
+@_vec_kernel
+def _empty_evidence_into(a: np.ndarray, out: np.ndarray, log1mb: float, weight: float) -> None:
+    """Empty-region evidence weight x ln((1 - a) / (1 - b)) of the cells with P(H | o) = a."""
+    for k in range(a.shape[0]):
+        out[k] = weight * (_log_pos(max(1.0 - a[k], 1e-9)) - log1mb)
+
+
+@_kernel
+def _empty_evidence(params: np.ndarray, u: float) -> float:
+    """ln((1 - a) / (1 - b)) at table coordinate u, by cubic interpolation of the packed table."""
+    i = min(int(u), TABLE_INTERVALS - 1)
+    f = u - i
+    base = P_HEADER + 4 * i
+    return float(params[base] + f * (params[base + 1] + f * (params[base + 2] + f * params[base + 3])))
 
 
 @_kernel
@@ -426,11 +449,12 @@ def _sort_band(
 def _band_terms(
     r: np.ndarray, phi: np.ndarray, e: np.ndarray, lv: np.ndarray, q: np.ndarray, a: np.ndarray,
     w: np.ndarray, rng: float, isig: float, half: float, a0: float, b: float, qmax: float, l0: float,
+    isp2: float,
 ) -> None:  # fmt: skip
     """Per occupied-region cell: a = P(H | o), q = P(H | A) from the map's evidence lv under the sparse
     prior (logit l0), w = density of the reading if the beam halts there (beam_model)."""
     for j in range(r.shape[0]):
-        aj = a0 * bm.angular_factor(phi[j], half, bm.angular_sd(e[j], r[j], 0.0))
+        aj = b + (a0 - b) * bm.angular_factor(phi[j], half, bm.angular_sd(e[j], r[j], 0.0), isp2)
         a[j] = aj
         q[j] = min(b + (aj - b) * bm.occupancy(lv[j], l0), qmax)
         w[j] = bm.range_weight(r[j], e[j], rng, isig)
@@ -474,13 +498,13 @@ def _update_halting(
     inv_res = 1.0 / res_m
     flat = pool.reshape(pool.size)
     lmax, a0, b, qmax = params[P_L_MAX], params[P_A0], params[P_B], params[P_Q_MAX]
-    log1mb = math.log1p(-b)
     l0 = bm.prior_logit(params[P_SURFACE_PER_M], res_m)
     free_full, free_zero = params[P_FREE_FULL_M], params[P_FREE_ZERO_M]
+    umax = TABLE_INTERVALS - 1e-9
     e_max = res_m * _SQRT1_2
     sev, srr, spp, see = np.empty(tc), np.empty(tc), np.empty(tc), np.empty(tc)
     cap = 0
-    br = bt = be = sr = sp = se = sl = sq = sa = sb = sw = lam = eu = np.empty(0, dtype=np.float64)
+    br = bt = be = sr = sp = se = sl = sq = sa = sb = sw = lam = ev = np.empty(0, dtype=np.float64)
     boff = perm = cnt = so = eoff = np.empty(0, dtype=np.int64)
     total = 0
     for k in range(poses.shape[0]):
@@ -492,6 +516,7 @@ def _update_halting(
             continue
         has_echo = echo[k] != 0 and rng < rmax[k]
         c, s, cosh = math.cos(th), math.sin(th), math.cos(half)
+        isp2 = _inv_sigma_phi2(params, beam_width_rad[k])
         e1, k1, e2, k2 = _wedge(th, hw)
         rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
         _, by0, _, by1 = _sector_cells(sx, sy, th, hw, reach, res_m)
@@ -510,6 +535,10 @@ def _update_halting(
             r_empty, r_band, r_lo = reach, -np.inf, reach
             weight = params[P_FREE_WEIGHT]
             defer = False
+        # Long echoes are often multipath: their free evidence falls with the echo's range.
+        g_read = weight * bm.free_weight(rng if has_echo else reach, free_full, free_zero)
+        sigf = params[P_SIGMA_PHI_FRAC]
+        u_scale = params[P_TABLE_INV_H] / (sigf * beam_width_rad[k]) if sigf > 0.0 else 0.0
         # Bound on the cells to collect (area + perimeter of the annular sector they lie in, doubled) for
         # the scratch buffers: the occupied region, or the whole sector when empty cells wait too.
         r_in = 0.0 if defer else min(r_lo, reach)
@@ -520,7 +549,7 @@ def _update_halting(
             br, bt, be = np.empty(cap), np.empty(cap), np.empty(cap)
             sr, sp, se = np.empty(cap), np.empty(cap), np.empty(cap)
             sl, sq, sa, sw, lam = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
-            sb, eu = np.full(cap, params[P_B]), np.empty(cap)
+            sb, ev = np.full(cap, params[P_B]), np.empty(cap)
             boff, perm, so, eoff = (
                 np.empty(cap, np.int64),
                 np.empty(cap, np.int64),
@@ -546,22 +575,21 @@ def _update_halting(
                 if slot >= 0:
                     a, bb = _padded(ix - tx * tc, end - tx * tc, tc)
                     _seg_classify(bb - a + 1, sev, srr, spp, see, (tx * tc + a + 0.5) * res_m - sx, res_m, dy, c,
-                                  s, cosh, half, hw, rin2, r_empty, r_band, a0, log1mb, weight, free_full,
-                                  free_zero)  # fmt: skip
+                                  s, cosh, half, hw, rin2, r_empty, r_band, u_scale, umax)  # fmt: skip
                     base = (slot * tc + ly) * tc + a
                     for j in range(bb - a + 1):
-                        evj = sev[j]
-                        if evj > -1e299:
+                        uj = sev[j]
+                        if uj >= 0.0:
                             if defer:
                                 if ne < cap:
                                     eoff[ne] = base + j
-                                    eu[ne] = evj
+                                    ev[ne] = uj
                                     ne += 1
                             else:
                                 off = base + j
-                                flat[off] = min(max(flat[off] + evj, -lmax), lmax)
+                                flat[off] = min(max(flat[off] + g_read * _empty_evidence(params, uj), -lmax), lmax)
                                 cells += 1
-                        elif evj < -1.5e300 and nb < cap:
+                        elif uj == -2.0 and nb < cap:
                             br[nb] = srr[j]
                             bt[nb] = spp[j]
                             be[nb] = see[j]
@@ -571,7 +599,7 @@ def _update_halting(
         if has_echo and nb == 0:
             continue
         for j in range(ne):
-            flat[eoff[j]] = min(max(flat[eoff[j]] + eu[j], -lmax), lmax)
+            flat[eoff[j]] = min(max(flat[eoff[j]] + g_read * _empty_evidence(params, ev[j]), -lmax), lmax)
         total += cells + ne + nb
         if nb == 0:
             continue
@@ -580,7 +608,8 @@ def _update_halting(
             i = perm[j]
             sr[j], sp[j], se[j], so[j] = br[i], bt[i], be[i], boff[i]
             sl[j] = flat[boff[i]]
-        _band_terms(sr[:nb], sp[:nb], se[:nb], sl[:nb], sq, sa, sw, rng, 1.0 / sig_r, half, a0, b, qmax, l0)
+        _band_terms(sr[:nb], sp[:nb], se[:nb], sl[:nb], sq, sa, sw, rng, 1.0 / sig_r, half, a0, b, qmax, l0,
+                    isp2)  # fmt: skip
         _halting_lambda_into(sq, sa, sb, sw, nb, lam)
         _log_lambda(lam[:nb])
         for j in range(nb):
@@ -612,11 +641,12 @@ def _update_simplified(
             continue
         if echo[k] != 0 and rng < rmax[k]:
             r_free = rng - _sigma_r(rng, params)
-            l_empty, l_arc = params[P_L_FREE], params[P_L_OCC]
+            # Long echoes are often multipath: their free evidence falls with the echo's range.
+            l_empty, l_arc = params[P_L_FREE] * bm.free_weight(rng, free_full, free_zero), params[P_L_OCC]
         else:
             # No echo, free mode: the empty evidence only, scaled, for cells within free_range_frac r_max.
             r_free, rng = reach, -np.inf
-            l_empty, l_arc = params[P_FREE_WEIGHT] * params[P_L_FREE], 0.0
+            l_empty, l_arc = params[P_FREE_WEIGHT] * params[P_L_FREE] * bm.free_weight(reach, free_full, free_zero), 0.0
         c, s, cosh = math.cos(th), math.sin(th), math.cos(half)
         e1, k1, e2, k2 = _wedge(th, half)
         inv_half2 = 1.0 / (half * half)
@@ -640,7 +670,7 @@ def _update_simplified(
                     total += _seg_simplified(
                         pool[slot, ly, a : b + 1], (tx * tc + a + 0.5) * res_m - sx, res_m, dy, c, s, cosh,
                         rin2, r_free, rng, inv_half2, h_k, l_empty,
-                        l_arc, lmax, free_full, free_zero,
+                        l_arc, lmax,
                     )  # fmt: skip
                 ix = end + 1
     return total

@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from schemas.grid import L_MAX
 from services.errors import BadRequestError
 from services.mapper import beam_model as bm
-from services.mapper.kernels import _HALF_MAX, _halting_lambda_into
+from services.mapper.kernels import _HALF_MAX, _halting_lambda_into, _inv_sigma_phi2
 from services.mapper.sensor_model import (
     MAX_BEAM_WIDTH_RAD,
     P_A0,
@@ -231,6 +231,7 @@ def _update_fused(
         win = ws * sig
         reach = rng + win + e_max
         half = 0.5 * sonar_beam[k]
+        isp2 = _inv_sigma_phi2(params, sonar_beam[k])
         hw = min(half + 2.0 * _INV_SQRT3 * e_max / max(rng - win - e_max, rmin[k], 0.5 * res_m), _HALF_MAX)
         cleared = clear_m[k] >= 0.0
         if cleared:
@@ -250,7 +251,7 @@ def _update_fused(
             r_w = min(r_w, math.sqrt(ex * ex + ey * ey))
             r_hi = max(r_hi, math.sqrt(ex * ex + ey * ey))
         cap = (ix1 - ix0 + 1) * (iy1 - iy0 + 1)
-        e_off, e_lam = np.empty(cap, np.int64), np.empty(cap)
+        e_off, e_a, e_r, e_l = np.empty(cap, np.int64), np.empty(cap), np.empty(cap), np.empty(cap)
         b_off = np.empty(cap, np.int64)
         b_r, b_phi, b_a, b_w = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
         ne = nb = 0
@@ -284,19 +285,21 @@ def _update_fused(
                 off = _cell_offset(ix, iy, lut, tx0, ty0, tile_cells)
                 if off < 0:
                     continue
-                a = a0 * bm.angular_factor(phi, half, sd)
-                if empty:
-                    e_off[ne] = off
-                    e_lam[ne] = bm.free_weight(r, free_full, free_zero) * (math.log1p(-a) - math.log1p(-b))
+                if empty:  # the empty region's P(H | o): the profile at the centre (kernels._empty_evidence)
+                    a = b + (a0 - b) * math.exp(-0.5 * phi * phi * isp2)
+                    e_off[ne], e_a[ne], e_r[ne], e_l[ne] = off, a, r, flat[off]
                     ne += 1
                     continue
+                a = b + (a0 - b) * bm.angular_factor(phi, half, sd, isp2)
                 b_off[nb], b_r[nb], b_phi[nb], b_a[nb], b_w[nb] = off, r, phi, a, w
                 w_sum += w
                 nb += 1
         if w_sum <= 0.0:
             continue
+        g_read = bm.free_weight(rng, free_full, free_zero)
         for j in range(ne):
-            flat[e_off[j]] = min(max(flat[e_off[j]] + e_lam[j], -lmax), lmax)
+            ev = g_read * (math.log1p(-e_a[j]) - math.log1p(-b))
+            flat[e_off[j]] = min(max(e_l[j] + ev, -lmax), lmax)
         perm = _insertion_order(b_r, b_phi, nb)
         q, a_s, w_s, lam, old = np.empty(nb), np.empty(nb), np.empty(nb), np.empty(nb), np.empty(nb)
         b_s = np.full(nb, b)

@@ -43,7 +43,9 @@ from services.mapper.kernels import (
     _atan_small,
     _cols,
     _edge,
+    _empty_evidence_into,
     _exp_neg,
+    _inv_sigma_phi2,
     _log_lambda,
     _padded,
     _row_span,
@@ -310,34 +312,38 @@ def _seg_expanded(
 
 
 @njit(inline="always")
-def _a_of(phi: float, half: float, tau2: float, e: float, r: float, a0: float) -> float:
-    """P(H | o): a0 times the share of the cell inside the beam, its bearing spread by tau^2 (3.4) and by
-    its own extent (beam_model)."""
-    return a0 * bm.angular_factor(phi, half, bm.angular_sd(e, r, tau2))
+def _a_of(phi: float, half: float, tau2: float, e: float, r: float, a0: float, b: float, isp2: float) -> float:
+    """P(H | o) = b + (a0 - b) x the beam's sensitivity over the cell, its bearing spread by tau^2 (3.4) and
+    by its own extent (beam_model)."""
+    return b + (a0 - b) * bm.angular_factor(phi, half, bm.angular_sd(e, r, tau2), isp2)
 
 
 @_vec_kernel
-def _empty_terms(r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, e: np.ndarray, ev: np.ndarray, half: float,
-                 a0: float, log1mb: float, weight: float, free_full: float, free_zero: float) -> None:  # fmt: skip
-    """ev = weight x free weight x ln((1 - a) / (1 - b)) of shortcut cells."""
+def _empty_a(phi: np.ndarray, tau2: np.ndarray, a: np.ndarray, a0: float, b: float, isp2: float) -> None:
+    """a = P(H | o) of empty-region cells: the beam profile at the cell's centre bearing, convolved with
+    N(0, tau^2) (3.4; the profile's Gaussian, uncut, so the closed form needs no Phi). At tau = 0 this is
+    the conventional kernel's tabulated evidence."""
     for j in range(phi.shape[0]):
-        a = _a_of(phi[j], half, tau2[j], e[j], r[j], a0)
-        ev[j] = weight * bm.free_weight(r[j], free_full, free_zero) * (_log_unit(max(1.0 - a, 1e-9)) - log1mb)
+        k = 1.0 / (1.0 + tau2[j] * isp2)
+        a[j] = b + (a0 - b) * math.sqrt(k) * _exp_neg(-0.5 * phi[j] * phi[j] * k * isp2)
 
 
 @_vec_kernel
 def _band_terms_unc(
     r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, v: np.ndarray, e: np.ndarray, lv: np.ndarray,
     a: np.ndarray, q: np.ndarray, w: np.ndarray, rng: float, half: float, a0: float, b: float, qmax: float,
-    l0: float,
+    l0: float, isp2: float,
 ) -> None:  # fmt: skip
     """a, q = P(H | A) from the map's evidence lv under the sparse prior, and w = the reading's density
     for a halt at the cell with sigma^2 = v (0 where v < 0: an empty cell evaluated with the band)."""
     for j in range(r.shape[0]):
-        aj = _a_of(phi[j], half, tau2[j], e[j], r[j], a0)
+        vj = v[j]
+        k = 1.0 / (1.0 + tau2[j] * isp2)
+        a_centre = b + (a0 - b) * math.sqrt(k) * _exp_neg(-0.5 * phi[j] * phi[j] * k * isp2)
+        # An empty cell evaluated with the band (soft orders) keeps its empty-region P(H | o) (_empty_a).
+        aj = _a_of(phi[j], half, tau2[j], e[j], r[j], a0, b, isp2) if vj > 0.0 else a_centre
         a[j] = aj
         q[j] = min(b + (aj - b) * bm.occupancy(lv[j], l0), qmax)
-        vj = v[j]
         wj = bm.range_weight(r[j], e[j], rng, 1.0 / math.sqrt(max(vj, 1e-300)))
         w[j] = wj if vj > 0.0 else 0.0
 
@@ -475,6 +481,7 @@ def _update_uncertain(
     kk = np.zeros((_MAX_RINGS, 2))
     cap = 0
     br = bp = bt = bv = be = bl = ba = bq = bw = bx = by = er = ep = et = e_e = ev = np.empty(0)
+    ea = np.empty(0)
     sr = sa = sq = sw = sx_ = sy_ = lam = np.empty(0)
     work = np.empty((4, 1))
     boff = eoff = perm = cnt = np.empty(0, dtype=np.int64)
@@ -537,6 +544,7 @@ def _update_uncertain(
             cap = max(need, 2 * cap)
             br, bp, bt, bv, bl = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
             be, er, e_e = np.empty(cap), np.empty(cap), np.empty(cap)
+            ea = np.empty(cap)
             ba, bq, bw, bx, by = np.empty(cap), np.empty(cap), np.empty(cap), np.zeros(cap), np.zeros(cap)
             ep, et, ev = np.empty(cap), np.empty(cap), np.empty(cap)
             sr, sa, sq, sw = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
@@ -591,12 +599,17 @@ def _update_uncertain(
         if has_echo and nw == 0:
             continue
         total += ne + nb
-        _empty_terms(er[:ne], ep[:ne], et[:ne], e_e[:ne], ev, half, a0, log1mb, weight, free_full, free_zero)
+        isp2 = _inv_sigma_phi2(params, beam_width_rad[k])
+        _empty_a(ep[:ne], et[:ne], ea, a0, b, isp2)
+        # Long echoes are often multipath: their free evidence falls with the echo's range.
+        g_read = weight * bm.free_weight(rng if has_echo else reach, free_full, free_zero)
+        _empty_evidence_into(ea[:ne], ev, log1mb, g_read)
         for j in range(ne):
             flat[eoff[j]] = min(max(flat[eoff[j]] + ev[j], -lmax), lmax)
         if nb == 0:
             continue
-        _band_terms_unc(br[:nb], bp[:nb], bt[:nb], bv[:nb], be[:nb], bl[:nb], ba, bq, bw, rng, half, a0, b, qmax, l0)
+        _band_terms_unc(br[:nb], bp[:nb], bt[:nb], bv[:nb], be[:nb], bl[:nb], ba, bq, bw, rng, half, a0, b, qmax, l0,
+                        isp2)  # fmt: skip
         _sort_band(br, bp, nb, max(r_coll, 0.0), reach, cnt, perm)
         if order == ORDER_HARD:
             _halting_lambda_perm(bq, ba, bw, b, perm, nb, lam)
@@ -609,5 +622,7 @@ def _update_uncertain(
         _log_lambda(lam[:nb])
         for j in range(nb):
             i = perm[j]
-            flat[boff[i]] = min(max(bl[i] + lam[j], -lmax), lmax)
+            # Empty cells evaluated with the band (soft orders) carry the reading's free weight too.
+            lv = lam[j] * g_read if bv[i] < 0.0 else lam[j]
+            flat[boff[i]] = min(max(bl[i] + lv, -lmax), lmax)
     return total

@@ -44,14 +44,22 @@ P_FREE_WEIGHT = 12
 P_SURFACE_PER_M = 13
 P_FREE_FULL_M = 14
 P_FREE_ZERO_M = 15
-P_SIZE = 16
+P_SIGMA_PHI_FRAC = 16
+P_TABLE_INV_H = 17
+P_HEADER = 18
+# The packed array ends with a piecewise-cubic table of the empty-region evidence ln((1 - a) / (1 - b)) of
+# a cell at x = |phi| / sigma_phi, a = b + (a0 - b) exp(-x^2 / 2), over x in [0, X_MAX] (the aperture's
+# edge at the smallest sigma_phi_frac; beyond it the last value): 4 coefficients per interval.
+TABLE_INTERVALS = 1024
+
 
 
 @dataclass(frozen=True)
 class SonarModelParams:
     """Sensor-model constants; docs/sensor_model.md derives them and says which are engineering choices.
 
-    Halting model: P(H | o) = a0 times the share of the cell inside the beam (flat profile), b = P(H | not
+    Halting model: P(H | o) = a0 times the beam's sensitivity over the cell (1 on the axis, Gaussian with
+    sigma_phi = sigma_phi_frac x beam width, 0 outside the aperture; sigma_phi_frac 0: flat), b = P(H | not
     occupied); the reading's noise sigma_n(R) = sigma_r_rel R + sigma_r_abs_m; the occupied region holds
     the cells whose range extent comes within window_sigmas sigma_n of R; a cell's chance to stop the beam
     uses the sparse prior p0 = surface_per_m x cell size (at most 0.5); empty-region evidence has full
@@ -63,7 +71,7 @@ class SonarModelParams:
     free_weight, for cells up to free_range_frac * r_max.
     """
 
-    a0: float = 0.9
+    a0: float = 0.5
     b: float = 0.005
     sigma_r_rel: float = 0.005
     sigma_r_abs_m: float = 0.005
@@ -77,8 +85,9 @@ class SonarModelParams:
     free_range_frac: float = 0.8
     free_weight: float = 0.5
     surface_per_m: float = 1.0
-    free_full_m: float = 3.0
-    free_zero_m: float = 5.0
+    free_full_m: float = 1.5
+    free_zero_m: float = 3.0
+    sigma_phi_frac: float = 0.25
 
     def __post_init__(self) -> None:
         checks = (
@@ -95,6 +104,7 @@ class SonarModelParams:
             (0.0 <= self.free_weight <= 1.0, "free_weight must be in [0, 1]"),
             (0.0 < self.surface_per_m <= 1e3, "surface_per_m must be in (0, 1000]"),
             (0.0 < self.free_full_m < self.free_zero_m <= 1e3, "need 0 < free_full_m < free_zero_m <= 1000"),
+            (0.0 <= self.sigma_phi_frac <= 10.0, "sigma_phi_frac must be in [0, 10] (0: flat profile)"),
         )
         if not all(math.isfinite(v) for v in self._floats()):
             msg = "invalid SonarModelParams: every value must be finite"
@@ -107,20 +117,53 @@ class SonarModelParams:
     def _floats(self) -> tuple[float, ...]:
         return (self.a0, self.b, self.sigma_r_rel, self.sigma_r_abs_m, self.window_sigmas, self.l_max,
                 self.q_max, self.l_free, self.l_occ, self.h_slope, self.free_range_frac, self.free_weight,
-                self.surface_per_m, self.free_full_m, self.free_zero_m)  # fmt: skip
+                self.surface_per_m, self.free_full_m, self.free_zero_m, self.sigma_phi_frac)  # fmt: skip
 
     def sigma_r_m(self, range_m: float) -> float:
         """The reading's range noise sigma_n at ``range_m`` (the cell's extent is modelled separately)."""
         return self.sigma_r_rel * range_m + self.sigma_r_abs_m
+
+    def inv_sigma_phi2(self, beam_width_rad: float) -> float:
+        """1 / sigma_phi^2 of the beam profile (0: flat)."""
+        return 0.0 if self.sigma_phi_frac == 0.0 else 1.0 / (self.sigma_phi_frac * beam_width_rad) ** 2
 
     def prior(self, resolution_m: float) -> float:
         """p0, the prior occupancy the halting models assume for a cell of ``resolution_m``."""
         return prior_occupancy(self.surface_per_m, resolution_m)
 
 
+def empty_evidence(x: np.ndarray, params: SonarModelParams) -> np.ndarray:
+    """ln((1 - a) / (1 - b)) of an empty-region cell at x = |phi| / sigma_phi (exact; float64)."""
+    a = params.b + (params.a0 - params.b) * np.exp(-0.5 * x * x)
+    return np.asarray(np.log1p(-a) - math.log1p(-params.b), dtype=np.float64)
+
+
+def table_x_max(params: SonarModelParams) -> float:
+    """Largest x the table covers: the aperture's edge, x = (beta / 2) / sigma_phi (1 for a flat profile)."""
+    return 0.5 / params.sigma_phi_frac if params.sigma_phi_frac > 0.0 else 1.0
+
+
+def _empty_evidence_table(params: SonarModelParams) -> np.ndarray:
+    """Cubic Hermite pieces of ``empty_evidence`` as (TABLE_INTERVALS, 4) coefficients in the local t."""
+    x_max = table_x_max(params)
+    h = x_max / TABLE_INTERVALS
+    x = np.linspace(0.0, x_max, TABLE_INTERVALS + 1)
+    if params.sigma_phi_frac == 0.0:
+        x = np.zeros_like(x)  # flat: the same evidence everywhere in the beam
+    f = empty_evidence(x, params)
+    a = params.b + (params.a0 - params.b) * np.exp(-0.5 * x * x)
+    df = h * (a - params.b) * x / (1.0 - a)
+    f0, f1, d0, d1 = f[:-1], f[1:], df[:-1], df[1:]
+    c0 = f0
+    c1 = d0
+    c2 = 3.0 * (f1 - f0) - 2.0 * d0 - d1
+    c3 = 2.0 * (f0 - f1) + d0 + d1
+    return np.stack([c0, c1, c2, c3], axis=1)
+
+
 @lru_cache(maxsize=16)
 def _packed(params: SonarModelParams) -> np.ndarray:
-    head = np.zeros(P_SIZE, dtype=np.float64)
+    head = np.zeros(P_HEADER, dtype=np.float64)
     head[P_A0] = params.a0
     head[P_B] = params.b
     head[P_SIGMA_R_REL] = params.sigma_r_rel
@@ -137,12 +180,15 @@ def _packed(params: SonarModelParams) -> np.ndarray:
     head[P_SURFACE_PER_M] = params.surface_per_m
     head[P_FREE_FULL_M] = params.free_full_m
     head[P_FREE_ZERO_M] = params.free_zero_m
-    head.setflags(write=False)
-    return head
+    head[P_SIGMA_PHI_FRAC] = params.sigma_phi_frac
+    head[P_TABLE_INV_H] = TABLE_INTERVALS / table_x_max(params)
+    packed = np.concatenate([head, _empty_evidence_table(params).ravel()])
+    packed.setflags(write=False)
+    return packed
 
 
 def packed_params(params: SonarModelParams) -> np.ndarray:
-    """The read-only, cached float64 array the kernels read (layout: the P_* indices)."""
+    """The read-only, cached float64 array the kernels read (layout: the P_* indices, then the table)."""
     return _packed(params)
 
 

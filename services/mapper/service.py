@@ -63,7 +63,7 @@ UNCERTAIN_MODELS = ("uncertainty", "case4")
 @dataclass(frozen=True)
 class MapperSettings:
     resolution_m: float = 0.05
-    model: SensorModelName = "halting"
+    model: SensorModelName = "uncertainty"
     params: SonarModelParams = field(default_factory=SonarModelParams)
     # Rate limit of ALGORITHMS.md 2.6: readings of a sensor that has not moved a cell or turned 5 deg
     # since its last integrated reading are not independent evidence; skip them.
@@ -79,6 +79,12 @@ class MapperSettings:
     # information for its cost (the expanded footprint grows with it): skip it.
     max_position_ellipse_m: float = 1.0
     max_heading_sigma_rad: float = 0.5
+    # Odometry-only robots on uncertainty-aware maps: each reading is spread over the pose error
+    # accumulated since the robot's reference pose, which moves on once that error's 90% ellipse passes
+    # ref_ellipse_m or its heading sigma ref_heading_sigma_deg (docs/sensor_model.md: the error of the
+    # reference itself is common to all the readings taken from it, so it moves them together).
+    ref_ellipse_m: float = 0.15
+    ref_heading_sigma_deg: float = 3.0
     # Sonar + IR fusion of ALGORITHMS.md 8.4 (robots with IR sensors): independent evidence summed in
     # log-odds, or co-located pairs passing the gate fused first ("gated"; "ci": covariance intersection).
     fusion: FusionMode = "independent"
@@ -168,6 +174,9 @@ class _SensorTable:
     layout: SensorLayout
     has_ir: bool
     last_scan_pose: np.ndarray  # (3,) robot pose at the last scan taken by the per-scan path; NaN = never
+    # Reference pose and its covariance for the relative pose error (MapperSettings.ref_ellipse_m); None
+    # until the first odometry-only scan on an uncertainty-aware map.
+    ref: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class MapperService:
@@ -362,6 +371,26 @@ class MapperService:
             self._poses[obs.robot_id] = (np.array(odom), cov)
         return cov
 
+    def _relative_cov(self, table: _SensorTable, pose: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """The pose error accumulated since the robot's reference pose x_a: C - J C_a J^T with J the Jacobian
+        of x = x_a (+) u in x_a (ALGORITHMS 1.2), to first order; the reference moves on to this pose (and the
+        error restarts at 0) once it passes MapperSettings.ref_ellipse_m or ref_heading_sigma_deg."""
+        ref = getattr(table, "ref", None)  # tables from snapshots written before the reference existed
+        if ref is not None:
+            ref_pose, ref_cov = ref
+            j = np.eye(3)
+            j[0, 2], j[1, 2] = -(pose[1] - ref_pose[1]), pose[0] - ref_pose[0]
+            rel = cov - j @ ref_cov @ j.T
+            rel = 0.5 * (rel + rel.T)
+            w, v = np.linalg.eigh(rel)
+            rel = (v * np.maximum(w, 0.0)) @ v.T
+            cfg = self.settings
+            if (ellipse90(rel[:2, :2])[0] <= cfg.ref_ellipse_m
+                    and rel[2, 2] <= math.radians(cfg.ref_heading_sigma_deg) ** 2):
+                return rel
+        table.ref = (pose.copy(), cov.copy())
+        return np.zeros((3, 3))
+
     def _apply_map(self, state: MapState, group: list[Observation]) -> None:
         """Integrate one map's observations in order, each into its robot's local grid, then fuse it.
 
@@ -456,6 +485,8 @@ class MapperService:
         self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
         self._skipped(acc, obs.robot_id, stale_reason, n_stale)
         covs = None
+        if uncertain and scan.pose_covariance is None:
+            cov = self._relative_cov(table, pose, cov)
         if uncertain and n_use:
             # Too uncertain in position or heading: the expanded footprint would cover everything.
             major_m = ellipse90(cov[:2, :2])[0]

@@ -77,7 +77,9 @@ LAPS = 2.5
 FIRE_EVERY_M = 0.25
 SENSORS = "ring24"
 SONAR_MODEL = SonarModel(max_incidence_deg=None)  # ALGORITHMS.md 5.3: no specular misses
-PARAMS = SonarModelParams()
+# The simulated sonar of [S1] has neither specular misses nor multipath: every occupied cell in the beam
+# echoes (a0 = 0.9, ALGORITHMS 2.3) and its free evidence holds to the 4 m range. The rest are the defaults.
+PARAMS = SonarModelParams(a0=0.9, free_full_m=4.0, free_zero_m=4.5)
 
 
 # -- simulation (cached: common random numbers across the cases of one seed) ----------------------

@@ -407,7 +407,7 @@ def _twin_fused(  # noqa: PLR0917
         r = np.sqrt(dx * dx + dy * dy)
         c, s = math.cos(th), math.sin(th)
         phi = np.abs([math.atan2(b * c - a * s, a * c + b * s) for a, b in zip(dx, dy, strict=True)])
-        _, _, e, sd, f = twin_cell_terms(dx, dy, RES, th, half)
+        _, _, e, sd, f = twin_cell_terms(dx, dy, RES, th, half, isp2=p.inv_sigma_phi2(beam[k]))
         listed = np.array([(a, b) in beam_w for a, b in zip(ix, iy, strict=True)])
         wl = np.array([beam_w.get((a, b), 0.0) for a, b in zip(ix, iy, strict=True)])
         near = (r > 0) & (r >= rmin[k]) & (r <= reach) & (phi <= hw)
@@ -423,16 +423,17 @@ def _twin_fused(  # noqa: PLR0917
         band &= ~empty
         if w[band].sum() <= 0.0:
             continue
-        a = p.a0 * f
+        a = p.b + (p.a0 - p.b) * f
         ce = np.flatnonzero(empty)
         old_e = dense[iy[ce] - oy, ix[ce] - ox].astype(np.float64)
-        ev = twin_free_weight(r[ce], p) * np.log((1.0 - a[ce]) / (1.0 - p.b))
-        dense[iy[ce] - oy, ix[ce] - ox] = np.clip(old_e + ev, -p.l_max, p.l_max).astype(np.float32)
         order = np.lexsort((ix[band], iy[band], phi[band], r[band]))
         cx, cy, af, wf = ix[band][order], iy[band][order], a[band][order], w[band][order]
         old = dense[cy - oy, cx - ox].astype(np.float64)
         occ = 1.0 / (1.0 + np.exp(-(old + l0)))
         q = np.minimum(af * occ + p.b * (1.0 - occ), p.q_max)
+        a_centre = p.b + (p.a0 - p.b) * np.exp(-0.5 * phi[ce] ** 2 * p.inv_sigma_phi2(beam[k]))
+        ev = twin_free_weight(np.array(rng_m), p) * np.log((1.0 - a_centre) / (1.0 - p.b))
+        dense[iy[ce] - oy, ix[ce] - ox] = np.clip(old_e + ev, -p.l_max, p.l_max).astype(np.float32)
         lam = _twin_recursion(q, af, np.full_like(af, p.b), wf / wf.sum())
         dense[cy - oy, cx - ox] = np.clip(old + np.log(lam), -p.l_max, p.l_max).astype(np.float32)
         count += cx.size + ce.size

@@ -48,8 +48,8 @@ def test_graph_counts_are_pooled_and_probabilities_are_their_mle(mapped: MapperS
 def test_route_follows_observed_transitions(mapped: MapperService) -> None:
     graph = mapped.graph("m")
     edges = {(e["source"], e["action_deg"]): e for e in graph["edges"]}
-    # From the first edge's source to its target: a one-step route with that edge's probability or better.
-    e = graph["edges"][0]
+    # From the first edge's source to another place: a one-step route with that edge's probability or better.
+    e = next(e for e in graph["edges"] if e["source"] != e["target"])
     route = mapped.graph_route("m", {"state": e["source"]}, {"state": e["target"]})
     assert route["start"] == e["source"] and route["steps"][-1]["state"] == e["target"]
     here = route["start"]

@@ -46,15 +46,23 @@ def twin_phi_cdf(x: np.ndarray) -> np.ndarray:
 
 
 def twin_cell_terms(  # noqa: PLR0917
-    dx: np.ndarray, dy: np.ndarray, res: float, th: float, half: float, tau2: float | np.ndarray = 0.0
+    dx: np.ndarray, dy: np.ndarray, res: float, th: float, half: float, tau2: float | np.ndarray = 0.0,
+    isp2: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(r, |phi|, e, sd, f) of cells at offsets (dx, dy) from a sensor looking along th (beam_model)."""
+    """(r, |phi|, e, sd, f) of cells at offsets (dx, dy) from a sensor looking along th (beam_model): f is
+    E[g(phi + x)], x ~ N(0, sd^2), g = exp(-y^2 isp2 / 2) on |y| <= half (isp2 default: the defaults')."""
+    if isp2 is None:
+        isp2 = SonarModelParams().inv_sigma_phi2(2.0 * half)
     r = np.hypot(dx, dy)
     bearing = np.arctan2(dy, dx)
     phi = np.abs(np.arctan2(np.sin(bearing - th), np.cos(bearing - th)))
     e = 0.5 * res * (np.abs(dx) + np.abs(dy)) / np.maximum(r, 1e-300)
     sd = np.maximum(np.sqrt(tau2 + (e / np.maximum(r, 1e-300)) ** 2 / 3.0), 1e-300)
-    f = np.maximum(twin_phi_cdf((half - phi) / sd) - twin_phi_cdf((-half - phi) / sd), 0.0)
+    # The Gaussian product rule: g(y) N(y; phi, sd^2) = sqrt(k) exp(-phi^2 k isp2 / 2) N(y; phi k, k sd^2).
+    k = 1.0 / (1.0 + sd * sd * isp2)
+    s_post = sd * np.sqrt(k)
+    inside = twin_phi_cdf((half - phi * k) / s_post) - twin_phi_cdf((-half - phi * k) / s_post)
+    f = np.maximum(np.sqrt(k) * np.exp(-0.5 * phi * phi * k * isp2) * inside, 0.0)
     return r, phi, e, sd, f
 
 
@@ -113,7 +121,7 @@ def twin_integrate(  # noqa: PLR0917
             reach = rng + win + e_max
             hw = min(half + 2.0 / math.sqrt(3.0) * e_max / max(rng - win - e_max, rmin[k], 0.5 * res), 1.16)
         ix, iy, dx, dy = _box(dm, sx, sy, reach, res)
-        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half)
+        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, isp2=p.inv_sigma_phi2(beam[k]))
         # The footprint: centres within the wedge hw about the axis and the outer radius, beyond r_min.
         near = (r <= reach) & (phi <= hw) & (r >= rmin[k]) & (r > 0.0)
         cone = near & (phi <= half)
@@ -124,7 +132,8 @@ def twin_integrate(  # noqa: PLR0917
             g = np.maximum(0.0, 1.0 - (phi / half) ** 2)
             h = 1.0 - p.h_slope * r / rmax[k]
             l_free = p.l_free * (1.0 if has_echo else p.free_weight)
-            delta = np.where(free, l_free * twin_free_weight(r, p), np.where(arc, p.l_occ, 0.0)) * g * h
+            l_free *= twin_free_weight(np.array(rng if has_echo else reach), p)
+            delta = np.where(free, l_free, np.where(arc, p.l_occ, 0.0)) * g * h
             foot = free | arc
         else:
             r_empty = rng - win if has_echo else reach
@@ -134,12 +143,11 @@ def twin_integrate(  # noqa: PLR0917
                 continue
             weight = 1.0 if has_echo else p.free_weight
             delta = np.zeros_like(r)
-            delta[empty] = (weight * twin_free_weight(r, p) * np.log((1.0 - p.a0 * f) / (1.0 - p.b)))[empty]
             if band.any():
                 rows, cols = iy[band] - dm.oy, ix[band] - dm.ox
                 old = dm.L[rows, cols].astype(np.float64)
                 order = np.lexsort((ix[band], iy[band], phi[band], r[band]))
-                a = p.a0 * f[band][order]
+                a = p.b + (p.a0 - p.b) * f[band][order]
                 occ = 1.0 / (1.0 + np.exp(-(old[order] + l0)))
                 q = np.minimum(a * occ + p.b * (1.0 - occ), p.q_max)
                 w = twin_range_weight(r[band][order], e[band][order], rng, sig)
@@ -148,6 +156,10 @@ def twin_integrate(  # noqa: PLR0917
                 band_delta = np.empty_like(lam)
                 band_delta[order] = np.log(np.clip(lam, 2.0**-30, 2.0**30))
                 delta[band] = band_delta
+            # The empty region's P(H | o): the profile at the cell's centre.
+            a_centre = p.b + (p.a0 - p.b) * np.exp(-0.5 * phi[empty] ** 2 * p.inv_sigma_phi2(beam[k]))
+            ev = np.log((1.0 - a_centre) / (1.0 - p.b))
+            delta[empty] = weight * twin_free_weight(np.array(rng if has_echo else reach), p) * ev
             foot = empty | band
         if not foot.any():
             continue
@@ -459,12 +471,16 @@ def test_beam_terms_are_accurate() -> None:
         dens = np.exp(-0.5 * ((rng - u) / sig) ** 2) / (sig * math.sqrt(2.0 * math.pi))
         quad = float(np.trapezoid(dens, u)) / (2.0 * e)
         assert beam_model.range_weight(r, e, rng, 1.0 / sig) == pytest.approx(quad, rel=1e-5)
-    # The angular factor is P(|phi + x| <= half), x ~ N(0, sd^2).
-    for phi, half, sd in ((0.0, 0.26, 0.01), (0.25, 0.26, 0.02), (0.3, 0.26, 0.03), (0.1, 0.01, 0.05)):
+    # The angular factor is E[g(phi + x)], x ~ N(0, sd^2), for flat and Gaussian profiles g cut at the aperture.
+    cases = ((0.0, 0.26, 0.01, 0.0), (0.25, 0.26, 0.02, 0.0), (0.3, 0.26, 0.03, 0.26), (0.1, 0.01, 0.05, 0.0),
+             (0.1, 0.26, 0.05, 0.13), (0.2, 0.26, 0.01, 0.5))  # fmt: skip
+    for phi, half, sd, sig_phi in cases:
+        isp2 = 0.0 if sig_phi == 0.0 else 1.0 / sig_phi**2
         xs = np.linspace(-10 * sd, 10 * sd, 40001)
         dens = np.exp(-0.5 * (xs / sd) ** 2) / (sd * math.sqrt(2.0 * math.pi))
-        quad = float(np.trapezoid(dens * (np.abs(phi + xs) <= half), xs))
-        assert beam_model.angular_factor(phi, half, sd) == pytest.approx(quad, abs=2e-4)
+        g = np.exp(-0.5 * (phi + xs) ** 2 * isp2) * (np.abs(phi + xs) <= half)
+        quad = float(np.trapezoid(dens * g, xs))
+        assert beam_model.angular_factor(phi, half, sd, isp2) == pytest.approx(quad, abs=2e-4)
 
 
 def test_cell_extent_is_the_squares_range_extent() -> None:

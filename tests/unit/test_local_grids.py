@@ -114,11 +114,11 @@ def test_reduce_rule_max_positive_else_mean() -> None:
 def test_anchor_uncertainty_holds_evidence_until_the_pose_is_certain_again() -> None:
     # Dead reckoning: the covariance grows, so after a while increments are held, not fused.
     drifting = observations("r1", 400, 4, localised=False)
-    held = MapperService(MapperSettings(anchor_policy="hold"))
+    held = MapperService(MapperSettings(model="halting", anchor_policy="hold"))
     held.apply(drifting)
     grid = held.get_map("m").locals["r1"]
     assert grid.stats.held_fusions > 0 and grid.held is not None
-    inserted = MapperService(MapperSettings(anchor_policy="insert"))
+    inserted = MapperService(MapperSettings(model="halting", anchor_policy="insert"))
     inserted.apply(drifting)
     assert inserted.get_map("m").fusions_uncertain > 0
     assert np.abs(global_cells(inserted)).sum() > np.abs(global_cells(held)).sum()

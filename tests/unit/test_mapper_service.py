@@ -92,7 +92,8 @@ def test_pose_covariance_is_tracked_and_external_covariance_wins() -> None:
 
 def test_uncertainty_model_maps_differ_and_too_uncertain_readings_are_skipped() -> None:
     obs = observations("a", "r1", 80, 7)
-    halting, uncertain = MapperService(), MapperService(MapperSettings(model="uncertainty"))
+    halting = MapperService(MapperSettings(model="halting"))
+    uncertain = MapperService(MapperSettings(model="uncertainty"))
     halting.apply(obs)
     uncertain.apply(obs)
     assert uncertain.get_map("a").readings_integrated > 0
@@ -116,7 +117,9 @@ def test_robots_with_ir_take_the_fusion_path_and_feed_the_dynamic_layer() -> Non
     sonar_only = [Observation(o.jseq, o.robot_id, o.map_id,
                               o.config.model_copy(update={"sensors": o.config.sensors[:16]}),
                               o.scan.model_copy(update={"ranges_m": o.scan.ranges_m[:16]})) for o in obs]
-    independent, gated, plain = (MapperService(MapperSettings(resolution_m=0.05, fusion=f, dynamic_maps=d))
+    # The fusion modes apply to the conventional model (an uncertainty-aware map takes IR independently).
+    independent, gated, plain = (MapperService(MapperSettings(resolution_m=0.05, model="halting", fusion=f,
+                                                              dynamic_maps=d))
                                  for f, d in (("independent", ("f",)), ("gated", ()), ("independent", ())))
     independent.apply(obs)
     gated.apply(obs)
@@ -128,7 +131,8 @@ def test_robots_with_ir_take_the_fusion_path_and_feed_the_dynamic_layer() -> Non
     with pytest.raises(NotFoundError):
         gated.read_dynamic("f", None, 10**8)
     # Same inputs, same maps (the dynamic layer decays by scan stamps, not the wall clock).
-    again = MapperService(MapperSettings(resolution_m=0.05, fusion="independent", dynamic_maps=("f",)))
+    again = MapperService(MapperSettings(resolution_m=0.05, model="halting", fusion="independent",
+                                         dynamic_maps=("f",)))
     again.apply(obs)
     assert again.get_map("f").tiles.digest() == independent.get_map("f").tiles.digest()
     assert np.array_equal(again.read_dynamic("f", None, 10**8)[0], dyn)

@@ -273,7 +273,7 @@ def twin_uncertain(  # noqa: PLR0917
     """The expanded-footprint update as docs/sensor_model.md defines it, cell by cell over a square box.
 
     Empty cells (centre within half + 2 tau of the axis, range extent ending before R - W_k) take
-    (1 - a) / (1 - b) under the hard order; the occupied region (extent meeting [R - W_k, R + W_k],
+    (1 - a) / (1 - b) under the hard order, and the occupied region (extent meeting [R - W_k, R + W_k],
     bearing within 2 sd) runs through the S/E/U recursion. Under a soft order every footprint cell runs
     through Eq. 20 (empty ones with w = 0), with the full B matrix.
     """
@@ -308,7 +308,7 @@ def twin_uncertain(  # noqa: PLR0917
         var_r = s_xy[0, 0] * ux**2 + 2 * s_xy[0, 1] * ux * uy + s_xy[1, 1] * uy**2 + v0
         tau2 = s_tt + (s_xy[0, 0] * uy**2 - 2 * s_xy[0, 1] * ux * uy + s_xy[1, 1] * ux**2) / np.maximum(r, 0.3) ** 2
         tau2 = np.nan_to_num(tau2)
-        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, tau2)
+        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, tau2, isp2=p.inv_sigma_phi2(2.0 * half))
         sig2 = sig_r2 + var_r
         wk = p.window_sigmas * np.sqrt(np.nan_to_num(sig2))
         near = (r >= rmin) & (r > 0.0) & (r <= reach)
@@ -323,14 +323,19 @@ def twin_uncertain(  # noqa: PLR0917
         foot = empty | band
         if not foot.any():
             continue
-        a = p.a0 * f
+        a = p.b + (p.a0 - p.b) * f
+        # Empty cells: the profile at the centre bearing, convolved with N(0, tau^2), uncut.
+        isp2 = p.inv_sigma_phi2(2.0 * half)
+        kk = 1.0 / (1.0 + tau2 * isp2)
+        a_centre = p.b + (p.a0 - p.b) * np.sqrt(kk) * np.exp(-0.5 * phi**2 * kk * isp2)
         delta = np.zeros_like(r)
         weight = 1.0 if has_echo else p.free_weight
-        free_w = weight * twin_free_weight(r, p)
+        free_w = weight * twin_free_weight(np.full_like(r, rng if has_echo else reach), p)
         evaluate = band | (empty & (ordering != "hard"))
-        delta[empty] = (free_w * np.log((1.0 - a) / (1.0 - p.b)))[empty]
-        if has_echo:
-            sel = np.flatnonzero(evaluate.ravel())
+        shortcut = empty & ~evaluate
+        delta[shortcut] = (free_w * np.log((1.0 - a_centre) / (1.0 - p.b)))[shortcut]
+        if ordering == "hard":
+            sel = np.flatnonzero(band.ravel())
             order = np.lexsort((ix.flat[sel], iy.flat[sel], phi.flat[sel], r.flat[sel]))
             sel = sel[order]
             rows, cols = iy.flat[sel] - oy, ix.flat[sel] - ox
@@ -338,17 +343,27 @@ def twin_uncertain(  # noqa: PLR0917
             occ = 1.0 / (1.0 + np.exp(-(old + l0)))
             aa = a.flat[sel]
             q = np.minimum(aa * occ + p.b * (1.0 - occ), p.q_max)
+            if sel.size:
+                w = twin_range_weight(r.flat[sel], e.flat[sel], rng, np.sqrt(sig2.flat[sel]))
+                lam = _twin_recursion(q, aa, np.full_like(aa, p.b), w / w.sum())
+                delta.flat[sel] = np.log(np.clip(lam, 2.0**-30, 2.0**30))
+        else:
+            sel = np.flatnonzero(evaluate.ravel())
+            order = np.lexsort((ix.flat[sel], iy.flat[sel], phi.flat[sel], r.flat[sel]))
+            sel = sel[order]
+            rows, cols = iy.flat[sel] - oy, ix.flat[sel] - ox
+            old = dense[rows, cols].astype(np.float64)
+            occ = 1.0 / (1.0 + np.exp(-(old + l0)))
+            aa = np.where(band.flat[sel], a.flat[sel], a_centre.flat[sel])
+            q = np.minimum(aa * occ + p.b * (1.0 - occ), p.q_max)
             w = np.where(band.flat[sel], twin_range_weight(r.flat[sel], e.flat[sel], rng, np.sqrt(sig2.flat[sel])), 0.0)
             b = np.full_like(aa, p.b)
-            if ordering == "hard":
-                lam = _twin_recursion(q, aa, b, w / w.sum())
-            else:
-                near_m = PBLK_NEAR_M if ordering == "soft_pblk" else -1.0
-                diag = res * math.sqrt(2.0)
-                blk = _probit_blocks(r.flat[sel], ux.flat[sel], uy.flat[sel], diag, BAND_DIAGONALS * diag,
-                                     cov[:2, :2], near_m)  # fmt: skip
-                lam = _incremental(q, aa, b, w, blk)
-            delta.flat[sel] = np.log(np.clip(lam, 2.0**-30, 2.0**30))
+            near_m = PBLK_NEAR_M if ordering == "soft_pblk" else -1.0
+            diag = res * math.sqrt(2.0)
+            blk = _probit_blocks(r.flat[sel], ux.flat[sel], uy.flat[sel], diag, BAND_DIAGONALS * diag,
+                                 cov[:2, :2], near_m)  # fmt: skip
+            lam = _incremental(q, aa, b, w, blk)
+            delta.flat[sel] = np.log(np.clip(lam, 2.0**-30, 2.0**30)) * np.where(band.flat[sel], 1.0, free_w.flat[sel])
         rows, cols = iy[foot] - oy, ix[foot] - ox
         assert rows.min() >= 0 and cols.min() >= 0 and rows.max() < dense.shape[0] and cols.max() < dense.shape[1]
         old = dense[rows, cols].astype(np.float64)
