@@ -45,6 +45,7 @@ from services.mapper.sensor_model import (
     P_L_OCC,
     P_NO_ECHO_FREE,
     P_Q_MAX,
+    P_SIGMA_PHI_BAND_FRAC,
     P_SIGMA_PHI_FRAC,
     P_SIGMA_R_ABS,
     P_SIGMA_R_REL,
@@ -140,8 +141,15 @@ def _sigma_r(range_m: float, params: np.ndarray) -> float:
 
 @_kernel
 def _inv_sigma_phi2(params: np.ndarray, beam_width_rad: float) -> float:
-    """1 / sigma_phi^2 of the beam profile (0: flat), as SonarModelParams.inv_sigma_phi2."""
+    """1 / sigma_phi^2 of the empty region's beam profile (0: flat), as SonarModelParams.inv_sigma_phi2."""
     f = params[P_SIGMA_PHI_FRAC]
+    return 0.0 if f == 0.0 else 1.0 / (f * beam_width_rad) ** 2
+
+
+@_kernel
+def _inv_sigma_phi2_band(params: np.ndarray, beam_width_rad: float) -> float:
+    """1 / sigma_phi^2 of the occupied region's beam profile (0: flat)."""
+    f = params[P_SIGMA_PHI_BAND_FRAC]
     return 0.0 if f == 0.0 else 1.0 / (f * beam_width_rad) ** 2
 
 
@@ -516,7 +524,7 @@ def _update_halting(
             continue
         has_echo = echo[k] != 0 and rng < rmax[k]
         c, s, cosh = math.cos(th), math.sin(th), math.cos(half)
-        isp2 = _inv_sigma_phi2(params, beam_width_rad[k])
+        isp2 = _inv_sigma_phi2_band(params, beam_width_rad[k])
         e1, k1, e2, k2 = _wedge(th, hw)
         rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
         _, by0, _, by1 = _sector_cells(sx, sy, th, hw, reach, res_m)

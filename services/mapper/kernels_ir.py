@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from schemas.grid import L_MAX
 from services.errors import BadRequestError
 from services.mapper import beam_model as bm
-from services.mapper.kernels import _HALF_MAX, _halting_lambda_into, _inv_sigma_phi2
+from services.mapper.kernels import _HALF_MAX, _halting_lambda_into, _inv_sigma_phi2, _inv_sigma_phi2_band
 from services.mapper.sensor_model import (
     MAX_BEAM_WIDTH_RAD,
     P_A0,
@@ -231,7 +231,7 @@ def _update_fused(
         win = ws * sig
         reach = rng + win + e_max
         half = 0.5 * sonar_beam[k]
-        isp2 = _inv_sigma_phi2(params, sonar_beam[k])
+        isp2, isp2_band = _inv_sigma_phi2(params, sonar_beam[k]), _inv_sigma_phi2_band(params, sonar_beam[k])
         hw = min(half + 2.0 * _INV_SQRT3 * e_max / max(rng - win - e_max, rmin[k], 0.5 * res_m), _HALF_MAX)
         cleared = clear_m[k] >= 0.0
         if cleared:
@@ -290,7 +290,7 @@ def _update_fused(
                     e_off[ne], e_a[ne], e_r[ne], e_l[ne] = off, a, r, flat[off]
                     ne += 1
                     continue
-                a = b + (a0 - b) * bm.angular_factor(phi, half, sd, isp2)
+                a = b + (a0 - b) * bm.angular_factor(phi, half, sd, isp2_band)
                 b_off[nb], b_r[nb], b_phi[nb], b_a[nb], b_w[nb] = off, r, phi, a, w
                 w_sum += w
                 nb += 1

@@ -46,6 +46,7 @@ from services.mapper.kernels import (
     _empty_evidence_into,
     _exp_neg,
     _inv_sigma_phi2,
+    _inv_sigma_phi2_band,
     _log_lambda,
     _padded,
     _row_span,
@@ -332,7 +333,7 @@ def _empty_a(phi: np.ndarray, tau2: np.ndarray, a: np.ndarray, a0: float, b: flo
 def _band_terms_unc(
     r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, v: np.ndarray, e: np.ndarray, lv: np.ndarray,
     a: np.ndarray, q: np.ndarray, w: np.ndarray, rng: float, half: float, a0: float, b: float, qmax: float,
-    l0: float, isp2: float,
+    l0: float, isp2: float, isp2_band: float,
 ) -> None:  # fmt: skip
     """a, q = P(H | A) from the map's evidence lv under the sparse prior, and w = the reading's density
     for a halt at the cell with sigma^2 = v (0 where v < 0: an empty cell evaluated with the band)."""
@@ -341,7 +342,7 @@ def _band_terms_unc(
         k = 1.0 / (1.0 + tau2[j] * isp2)
         a_centre = b + (a0 - b) * math.sqrt(k) * _exp_neg(-0.5 * phi[j] * phi[j] * k * isp2)
         # An empty cell evaluated with the band (soft orders) keeps its empty-region P(H | o) (_empty_a).
-        aj = _a_of(phi[j], half, tau2[j], e[j], r[j], a0, b, isp2) if vj > 0.0 else a_centre
+        aj = _a_of(phi[j], half, tau2[j], e[j], r[j], a0, b, isp2_band) if vj > 0.0 else a_centre
         a[j] = aj
         q[j] = min(b + (aj - b) * bm.occupancy(lv[j], l0), qmax)
         wj = bm.range_weight(r[j], e[j], rng, 1.0 / math.sqrt(max(vj, 1e-300)))
@@ -609,7 +610,7 @@ def _update_uncertain(
         if nb == 0:
             continue
         _band_terms_unc(br[:nb], bp[:nb], bt[:nb], bv[:nb], be[:nb], bl[:nb], ba, bq, bw, rng, half, a0, b, qmax, l0,
-                        isp2)  # fmt: skip
+                        isp2, _inv_sigma_phi2_band(params, beam_width_rad[k]))  # fmt: skip
         _sort_band(br, bp, nb, max(r_coll, 0.0), reach, cnt, perm)
         if order == ORDER_HARD:
             _halting_lambda_perm(bq, ba, bw, b, perm, nb, lam)

@@ -45,8 +45,9 @@ P_SURFACE_PER_M = 13
 P_FREE_FULL_M = 14
 P_FREE_ZERO_M = 15
 P_SIGMA_PHI_FRAC = 16
-P_TABLE_INV_H = 17
-P_HEADER = 18
+P_SIGMA_PHI_BAND_FRAC = 17
+P_TABLE_INV_H = 18
+P_HEADER = 19
 # The packed array ends with a piecewise-cubic table of the empty-region evidence ln((1 - a) / (1 - b)) of
 # a cell at x = |phi| / sigma_phi, a = b + (a0 - b) exp(-x^2 / 2), over x in [0, X_MAX] (the aperture's
 # edge at the smallest sigma_phi_frac; beyond it the last value): 4 coefficients per interval.
@@ -88,6 +89,7 @@ class SonarModelParams:
     free_full_m: float = 1.5
     free_zero_m: float = 3.0
     sigma_phi_frac: float = 0.25
+    sigma_phi_band_frac: float = 0.25
 
     def __post_init__(self) -> None:
         checks = (
@@ -105,6 +107,7 @@ class SonarModelParams:
             (0.0 < self.surface_per_m <= 1e3, "surface_per_m must be in (0, 1000]"),
             (0.0 < self.free_full_m < self.free_zero_m <= 1e3, "need 0 < free_full_m < free_zero_m <= 1000"),
             (0.0 <= self.sigma_phi_frac <= 10.0, "sigma_phi_frac must be in [0, 10] (0: flat profile)"),
+            (0.0 <= self.sigma_phi_band_frac <= 10.0, "sigma_phi_band_frac must be in [0, 10] (0: flat profile)"),
         )
         if not all(math.isfinite(v) for v in self._floats()):
             msg = "invalid SonarModelParams: every value must be finite"
@@ -117,15 +120,17 @@ class SonarModelParams:
     def _floats(self) -> tuple[float, ...]:
         return (self.a0, self.b, self.sigma_r_rel, self.sigma_r_abs_m, self.window_sigmas, self.l_max,
                 self.q_max, self.l_free, self.l_occ, self.h_slope, self.free_range_frac, self.free_weight,
-                self.surface_per_m, self.free_full_m, self.free_zero_m, self.sigma_phi_frac)  # fmt: skip
+                self.surface_per_m, self.free_full_m, self.free_zero_m, self.sigma_phi_frac,
+                self.sigma_phi_band_frac)  # fmt: skip
 
     def sigma_r_m(self, range_m: float) -> float:
         """The reading's range noise sigma_n at ``range_m`` (the cell's extent is modelled separately)."""
         return self.sigma_r_rel * range_m + self.sigma_r_abs_m
 
-    def inv_sigma_phi2(self, beam_width_rad: float) -> float:
-        """1 / sigma_phi^2 of the beam profile (0: flat)."""
-        return 0.0 if self.sigma_phi_frac == 0.0 else 1.0 / (self.sigma_phi_frac * beam_width_rad) ** 2
+    def inv_sigma_phi2(self, beam_width_rad: float, *, band: bool = False) -> float:
+        """1 / sigma_phi^2 of the empty region's (or, ``band``, the occupied region's) beam profile (0: flat)."""
+        f = self.sigma_phi_band_frac if band else self.sigma_phi_frac
+        return 0.0 if f == 0.0 else 1.0 / (f * beam_width_rad) ** 2
 
     def prior(self, resolution_m: float) -> float:
         """p0, the prior occupancy the halting models assume for a cell of ``resolution_m``."""
@@ -181,6 +186,7 @@ def _packed(params: SonarModelParams) -> np.ndarray:
     head[P_FREE_FULL_M] = params.free_full_m
     head[P_FREE_ZERO_M] = params.free_zero_m
     head[P_SIGMA_PHI_FRAC] = params.sigma_phi_frac
+    head[P_SIGMA_PHI_BAND_FRAC] = params.sigma_phi_band_frac
     head[P_TABLE_INV_H] = TABLE_INTERVALS / table_x_max(params)
     packed = np.concatenate([head, _empty_evidence_table(params).ravel()])
     packed.setflags(write=False)

@@ -407,7 +407,7 @@ def _twin_fused(  # noqa: PLR0917
         r = np.sqrt(dx * dx + dy * dy)
         c, s = math.cos(th), math.sin(th)
         phi = np.abs([math.atan2(b * c - a * s, a * c + b * s) for a, b in zip(dx, dy, strict=True)])
-        _, _, e, sd, f = twin_cell_terms(dx, dy, RES, th, half, isp2=p.inv_sigma_phi2(beam[k]))
+        _, _, e, sd, f = twin_cell_terms(dx, dy, RES, th, half, isp2=p.inv_sigma_phi2(beam[k], band=True))
         listed = np.array([(a, b) in beam_w for a, b in zip(ix, iy, strict=True)])
         wl = np.array([beam_w.get((a, b), 0.0) for a, b in zip(ix, iy, strict=True)])
         near = (r > 0) & (r >= rmin[k]) & (r <= reach) & (phi <= hw)

@@ -121,7 +121,7 @@ def twin_integrate(  # noqa: PLR0917
             reach = rng + win + e_max
             hw = min(half + 2.0 / math.sqrt(3.0) * e_max / max(rng - win - e_max, rmin[k], 0.5 * res), 1.16)
         ix, iy, dx, dy = _box(dm, sx, sy, reach, res)
-        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, isp2=p.inv_sigma_phi2(beam[k]))
+        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, isp2=p.inv_sigma_phi2(beam[k], band=True))
         # The footprint: centres within the wedge hw about the axis and the outer radius, beyond r_min.
         near = (r <= reach) & (phi <= hw) & (r >= rmin[k]) & (r > 0.0)
         cone = near & (phi <= half)

@@ -308,7 +308,7 @@ def twin_uncertain(  # noqa: PLR0917
         var_r = s_xy[0, 0] * ux**2 + 2 * s_xy[0, 1] * ux * uy + s_xy[1, 1] * uy**2 + v0
         tau2 = s_tt + (s_xy[0, 0] * uy**2 - 2 * s_xy[0, 1] * ux * uy + s_xy[1, 1] * ux**2) / np.maximum(r, 0.3) ** 2
         tau2 = np.nan_to_num(tau2)
-        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, tau2, isp2=p.inv_sigma_phi2(2.0 * half))
+        r, phi, e, sd, f = twin_cell_terms(dx, dy, res, th, half, tau2, isp2=p.inv_sigma_phi2(2.0 * half, band=True))
         sig2 = sig_r2 + var_r
         wk = p.window_sigmas * np.sqrt(np.nan_to_num(sig2))
         near = (r >= rmin) & (r > 0.0) & (r <= reach)
