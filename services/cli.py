@@ -67,7 +67,8 @@ def add_mapping_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fusion", choices=FUSIONS, default="independent",
                    help="sonar + IR fusion of new maps: independent (evidence summed in log-odds), gated "
                    "(co-located readings passing the gate fused before one update), ci (covariance "
-                   "intersection) (default independent)")
+                   "intersection); gated and ci apply to halting and simplified maps, the uncertainty-aware "
+                   "ones take IR readings independently (default independent)")
     p.add_argument("--map-fusion", action="append", default=[], metavar="MAP_ID=MODE",
                    help="fusion mode of one map, repeatable")
     p.add_argument("--dynamic-map", action="append", default=[], metavar="MAP_ID",

@@ -169,9 +169,12 @@ def integrate_scan_layers(  # noqa: PLR0917 (the order of fusion.integrate_scan,
     ranges: ArrayLike | Sequence[float | None],
     mode: FusionMode,
     rules: FusionRules | None = None,
+    *,
+    static_update: bool = True,
 ) -> int:
     """One scan into the static map (``fusion.integrate_scan``, default models) and its novel evidence into
-    ``dynamic``; returns the static map's cell updates.
+    ``dynamic``; returns the static map's cell updates. ``static_update=False``: the dynamic layer only (a map
+    whose static evidence another model writes, e.g. the uncertainty-aware one); returns 0.
 
     The increments are those of the same update run on a scratch copy of the static map's footprint with
     the clamp lifted (l_max 50): a clamped map would pass an occupied increment on a saturated free cell but
@@ -194,6 +197,8 @@ def integrate_scan_layers(  # noqa: PLR0917 (the order of fusion.integrate_scan,
                    ir_params=_UNCLAMPED_IR)  # fmt: skip
     delta = scratch.read_cells(ix0, iy0, w, h).astype(np.float64) - before
     dynamic.add_increments(stamp_ns, ix0, iy0, delta, before)
+    if not static_update:
+        return 0
     return integrate_scan(static, layout, robot_pose, r, mode, rules=rules)
 
 

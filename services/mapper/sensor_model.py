@@ -72,7 +72,7 @@ class SonarModelParams:
     free_weight, for cells up to free_range_frac * r_max.
     """
 
-    a0: float = 0.5
+    a0: float = 0.7
     b: float = 0.005
     sigma_r_rel: float = 0.005
     sigma_r_abs_m: float = 0.005

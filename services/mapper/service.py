@@ -280,6 +280,10 @@ class MapperService:
                 )
                 log.info("map %s created (%.3f m cells, %s model)", map_id, self.settings.resolution_m,
                          model, extra={"map_id": map_id})
+                if model in UNCERTAIN_MODELS and cfg.fusion_for(map_id) != "independent":
+                    log.warning("map %s: fusion %s applies to the halting and simplified models; the %s model takes "
+                                "IR readings independently (--map-model %s=halting to fuse)", map_id,
+                                cfg.fusion_for(map_id), model, map_id, extra={"map_id": map_id})
             return state
 
     # ------------------------------------------------------------------ worker
@@ -475,6 +479,13 @@ class MapperService:
             self._decided(state, acc, obs.robot_id, n_used, residual, anchor_certain, hold)
             self._fuse(state, grid, pose, residual, hold)
             return
+        if uncertain and state.dynamic is not None:
+            # The dynamic layer (8.4; the conventional model on a scratch copy) of an uncertainty-aware map: it
+            # sees the static evidence up to this scan, so the group is flushed first (per-scan fusion points,
+            # which depend on the observation order only).
+            self._flush_group(state, grid, g)
+            integrate_scan_layers(grid.tiles, state.dynamic, scan.stamp_ns, table.layout, pose, ranges, state.fusion,
+                                  static_update=False)  # fmt: skip
         # Sensor poses and the rate limit per sensor (moved at least one cell or turned at least min_turn
         # since its last used reading), last_pose updated, in one jitted call.
         poses, use, ir, echo = prepare_scan(pose, table.mounts, table.last_pose, ranges, table.is_sonar, min_move,

@@ -32,7 +32,8 @@ BODIES: list[tuple[str, dict[str, Any]]] = [
     (f"/v1/maps/{MAP_ID}/steer", {"pose": {**START, "yaw_rad": 0.0}, "target": GOAL, "params": PARAMS,
                                   "window_m": 3.0}),
     (f"/v1/robots/{ROBOT_IDS[0]}/steer", {"target": GOAL, "params": PARAMS}),
-    (f"/v1/maps/{MAP_ID}/graph/route", {"start": START, "goal": {"x_m": 2.0, "y_m": 2.0}, "smoothing": 0.5}),
+    # A transition the two robots of the journal took (the state graph holds no other route from START).
+    (f"/v1/maps/{MAP_ID}/graph/route", {"start": START, "goal": {"x_m": 1.0, "y_m": 2.0}, "smoothing": 0.5}),
 ]
 
 

@@ -76,7 +76,9 @@ def wait_robot(srv: ServeProcess | RoleProcess) -> dict[str, Any]:
 
 
 def test_serve_maps_an_odometry_only_robot_and_counts_what_it_skips(tmp_path: Path) -> None:
-    with serving(tmp_path / "data") as srv:
+    # The conventional model, where the anchor policy decides (the uncertainty-aware default spreads each
+    # reading over the pose error instead and holds nothing).
+    with serving(tmp_path / "data", extra=["--model", "halting"]) as srv:
         run_odometry_robot(srv.zenoh_endpoint)
         robot = wait_robot(srv)
         assert_metrics_match(srv, robot)
@@ -93,7 +95,7 @@ def test_serve_maps_an_odometry_only_robot_and_counts_what_it_skips(tmp_path: Pa
 
 def test_topology_with_hold_shows_the_held_readings(tmp_path: Path) -> None:
     with Topology(tmp_path / "data", mappers={"m1": "default"}, apis=1,
-                  mapper_args=["--anchor-policy", "hold"]) as topo:
+                  mapper_args=["--model", "halting", "--anchor-policy", "hold"]) as topo:
         run_odometry_robot(topo.endpoint)
         api = topo.apis[0]
         robot = wait_robot(api)

@@ -72,7 +72,9 @@ def nearest_passable(cost: np.ndarray, origin: tuple[float, float], res: float, 
 
 
 def test_plans_on_a_fleet_map_are_collision_free_on_the_ground_truth(server: ServeProcess, truth: GroundTruth) -> None:
-    result = run_sim(server.zenoh_endpoint, "--robots", "3", "--world", "office", "--duration", "90",
+    # 150 s: long enough for each robot to drive through the rooms the plans start and end in (the sensor model
+    # does not trust the 4-5 m echoes that used to map a room from the corridor, docs/sensor_model.md).
+    result = run_sim(server.zenoh_endpoint, "--robots", "3", "--world", "office", "--duration", "150",
                      "--speedup", "6", "--seed", "3")
     assert result.returncode == 0, result.stderr[-2000:]
     assert wait_until(lambda: server.get_json("/healthz")["mapper_lag"] == 0, 60)
@@ -117,6 +119,9 @@ def test_plans_on_a_fleet_map_are_collision_free_on_the_ground_truth(server: Ser
 
 
 def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: GroundTruth) -> None:
+    """Plans through unknown space at a penalty (the navigator's default): the sensor model clears free space
+    out to 1.5-3 m of echo range (docs/sensor_model.md), so the goal lies in unknown space until the robot
+    is near it."""
     status, _, _ = server.get_bytes("/v1/maps/nav")
     assert status == 404  # the robots start with no map at all
     settings = NavSettings(connect=(server.zenoh_endpoint,), api_url=server.base_url, api_key=server.admin_key,

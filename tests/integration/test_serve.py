@@ -71,9 +71,12 @@ def test_simulated_fleet_maps_the_room(tmp_path: Path) -> None:
               f" recall {scores.recall:.3f}, mcc {scores.mcc:.3f}")
         # A mapper that writes nothing scores the blank map; one that inverts free and occupied
         # scores far below it. Thresholds measured with margin (see the issue note).
-        # Measured: WM -226 (blank -828), precision 0.79, recall 0.73.
+        # Measured with the issue-13 sensor model: WM -189 (blank -828), precision 0.56, recall 0.93, MCC 0.70
+        # (before it: WM -226, precision 0.79, recall 0.73: thinner, fainter walls); exact-cell precision
+        # counts a wall one cell thick at 0.1 m as half wrong.
         assert wm.value > 0.4 * blank
-        assert scores.precision > 0.6
+        assert scores.mcc > 0.6
+        assert scores.precision > 0.45
         assert scores.recall > 0.5
 
         status, _, png = srv.get_bytes("/v1/maps/default/grid?format=png")
@@ -186,7 +189,8 @@ def test_sonar_and_ir_robot_over_zenoh_with_fusion_and_dynamic_layer(tmp_path: P
     from clients.sim.fusion_world import FusionRobot, default_crowd, fusion_office
 
     sim = FusionRobot("ir1", fusion_office(), 0, crowd=default_crowd(0), seed=2, map_id="f")
-    extra = ["--map-fusion", "f=gated", "--dynamic-map", "f"]
+    # Fusion modes apply to the conventional models: this map uses halting (docs/sensor_model.md).
+    extra = ["--map-model", "f=halting", "--map-fusion", "f=gated", "--dynamic-map", "f"]
     with serving(tmp_path / "data", extra=extra) as srv, client_session(srv.zenoh_endpoint) as session:
         robot = RobotClient(session, sim.config(), epoch=1)
         for _ in range(200):
