@@ -136,3 +136,20 @@ def test_robots_with_ir_take_the_fusion_path_and_feed_the_dynamic_layer() -> Non
     again.apply(obs)
     assert again.get_map("f").tiles.digest() == independent.get_map("f").tiles.digest()
     assert np.array_equal(again.read_dynamic("f", None, 10**8)[0], dyn)
+
+
+def test_an_uncertainty_map_feeds_its_dynamic_layer_too() -> None:
+    """The dynamic layer does not depend on the map's model: on the default (uncertainty-aware) model the
+    walking people of the IR scenario show in it, and the static map is the uncertainty model's."""
+    obs = _ir_observations(150)
+    with_layer = MapperService(MapperSettings(resolution_m=0.05, dynamic_maps=("f",)))
+    without = MapperService(MapperSettings(resolution_m=0.05))
+    with_layer.apply(obs)
+    without.apply(obs)
+    assert with_layer.get_map("f").model == "uncertainty"
+    dyn, _, _, _ = with_layer.read_dynamic("f", None, 10**8)
+    assert dyn.shape[0] > 0 and np.abs(dyn).max() > 0
+    # The layer's per-scan fusion points change nothing in the static map's evidence per cell beyond rounding.
+    a = with_layer.get_map("f").read_region(None, 10**8)[0]
+    b = without.get_map("f").read_region(None, 10**8)[0]
+    assert a.shape == b.shape and np.abs(a - b).max() < 1e-3
