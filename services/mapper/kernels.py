@@ -99,17 +99,8 @@ def _atan_small(t: float) -> float:
     return t + t * z * p / q
 
 
-@_kernel
-def _exp_neg(y: float) -> float:
-    """e^y for -60 <= y <= 0 (clamped below) to 1e-13 relative: Taylor of e^(y/128), squared 7 times."""
-    r = max(y, -60.0) * (1.0 / 128.0)
-    p = 1.0 / 6227020800.0
-    for c in (479001600.0, 39916800.0, 3628800.0, 362880.0, 40320.0, 5040.0, 720.0, 120.0, 24.0, 6.0, 2.0):
-        p = p * r + 1.0 / c
-    p = (p * r + 1.0) * r + 1.0
-    for _ in range(7):
-        p = p * p
-    return p
+# e^y for y <= 0 (the polynomial of beam_model, shared by every kernel).
+_exp_neg = bm.exp_neg
 
 
 @_kernel
