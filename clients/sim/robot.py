@@ -118,6 +118,7 @@ class SimRobot:
         self.fire_every_m = fire_every_m
         self._period_ns = round(1e9 / self.rate_hz)
         self._start_ns = int(start_stamp_ns)
+        err: MotionError | CovarianceMotionError
         if motion_error is True:
             err = MotionError()
         elif motion_error is False:

@@ -110,7 +110,7 @@ def render_npy(region: Region) -> bytes:
 
 def occupancy_values(log_odds: np.ndarray) -> np.ndarray:
     """nav_msgs/OccupancyGrid cell values: (h, w) int8, -1 unknown, else round(100 p) in 0..100."""
-    values = np.rint(np.float32(100.0) * probabilities(log_odds)).astype(np.int8)
+    values: np.ndarray = np.rint(np.float32(100.0) * probabilities(log_odds)).astype(np.int8)
     values[log_odds == 0.0] = -1
     return values
 

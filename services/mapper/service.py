@@ -387,7 +387,7 @@ class MapperService:
             rel = cov - j @ ref_cov @ j.T
             rel = 0.5 * (rel + rel.T)
             w, v = np.linalg.eigh(rel)
-            rel = (v * np.maximum(w, 0.0)) @ v.T
+            rel = np.asarray((v * np.maximum(w, 0.0)) @ v.T, dtype=np.float64)
             cfg = self.settings
             if (ellipse90(rel[:2, :2])[0] <= cfg.ref_ellipse_m
                     and rel[2, 2] <= math.radians(cfg.ref_heading_sigma_deg) ** 2):
