@@ -7,18 +7,21 @@ kappa-scaled position block S and heading variance s_tt of the sensor pose (opti
 range variance v0, lambda_max(S) and the unscaled position covariance (for the probit Pblk of 3.3).
 Case 4 (3.8) is the same kernel with S = 0, s_tt = 0 and v0 = a_maj^2.
 
-Per cell of the expanded footprint F' (r, phi at the nominal pose, u the unit vector sensor -> cell):
-    var_r = u^T S u + v0,  tau^2 = s_tt + u_perp^T S u_perp / max(r, 0.3)^2,  sigma_k^2 = sigma_r(R)^2 + var_r
-    in F'  <=>  |phi| <= beta/2 + 2 tau,  r >= r_min,  r - R <= W_k = window_sigmas sigma_k
-    a_k = a0 sigma_phi / sqrt(sigma_phi^2 + tau^2) exp(-phi^2 / (2 (sigma_phi^2 + tau^2)))
-    w_k = N(r - R; 0, sigma_k^2) on |r - R| <= W_k
+Per cell of the expanded footprint F' (r, phi at the nominal pose, u the unit vector sensor -> cell, e its
+half extent; docs/sensor_model.md section 4):
+    var_r = u^T S u + v0,  tau^2 = s_tt + u_perp^T S u_perp / max(r, 0.3)^2,  sigma_k^2 = sigma_n(R)^2 + var_r
+    empty:    |phi| <= beta/2 + 2 tau, r >= r_min, r + e < R - W_k (W_k = window_sigmas sigma_k);
+              a_k = b + (a0 - b) x the beam profile at phi convolved with N(0, tau^2)
+    occupied: |phi| <= beta/2 + 2 sqrt(tau^2 + (e/r)^2 / 3), range extent meeting [R - W_k, R + W_k];
+              a_k and w_k of beam_model with tau^2 and sigma_k
 Rows are scanned over the hull of rings [r_j, 1.5 r_j): on a ring tau is bounded by its inner radius and
 the largest u_perp^T S u_perp over the directions the ring can hold, so the ring lies in a wedge bounded
 analytically as in the conventional kernel; the exact per-cell test decides. A cheap vector pass
 classifies the cells, a scalar pass compacts F', and the transcendental terms run on the compacted
-arrays only. Cells nearer than R - W (W bounded over the directions that can hold a w > 0 cell) have
-w = 0 and precede every w > 0 cell, so lambda = (1 - a_k) / (1 - b) whatever the map holds (2.4; 3.6
-once the soft band is added). The rest is sorted by (r, |phi|, row-major index) and evaluated:
+arrays only. Empty cells take lambda = (1 - a_k) / (1 - b) whatever the map holds; under a soft order only
+those nearer than r_coll (bounded over the directions that can hold a w > 0 cell, minus the soft band)
+do, which Eq. 20 gives exactly, and the others are evaluated with the band at w = 0. The rest is sorted by
+(r, |phi|, row-major index) and evaluated:
 - hard order: the S/E/U recursion of 2.4 ("Case 3-hard" of 3.9);
 - soft order: Eq. 20 via 3.6 steps 5-6, band-limited as in 3.7.1: B[k, c] = P(k blocks c) is P_ord (or
   the probit Pblk within ``near`` of the sensor) for |r_k - r_c| <= band, else exactly 0 or 1, so cells
@@ -481,7 +484,7 @@ def _update_uncertain(
     ee = np.zeros((_MAX_RINGS, 2), dtype=np.int64)
     kk = np.zeros((_MAX_RINGS, 2))
     cap = 0
-    br = bp = bt = bv = be = bl = ba = bq = bw = bx = by = er = ep = et = e_e = ev = np.empty(0)
+    br = bp = bt = bv = be = bl = ba = bq = bw = bx = by = ep = et = ev = np.empty(0)
     ea = np.empty(0)
     sr = sa = sq = sw = sx_ = sy_ = lam = np.empty(0)
     work = np.empty((4, 1))
@@ -544,7 +547,7 @@ def _update_uncertain(
         if need > cap:
             cap = max(need, 2 * cap)
             br, bp, bt, bv, bl = np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap)
-            be, er, e_e = np.empty(cap), np.empty(cap), np.empty(cap)
+            be = np.empty(cap)
             ea = np.empty(cap)
             ba, bq, bw, bx, by = np.empty(cap), np.empty(cap), np.empty(cap), np.zeros(cap), np.zeros(cap)
             ep, et, ev = np.empty(cap), np.empty(cap), np.empty(cap)
@@ -585,7 +588,7 @@ def _update_uncertain(
                         cl = cls[j]
                         if cl == 1.0:
                             if ne < cap:
-                                eoff[ne], ep[ne], et[ne], er[ne], e_e[ne] = base + j, pp[j], tt[j], rr[j], ee_[j]
+                                eoff[ne], ep[ne], et[ne] = base + j, pp[j], tt[j]
                                 ne += 1
                         elif cl == 2.0 and nb < cap:
                             br[nb], bp[nb], bt[nb], bv[nb], be[nb] = rr[j], pp[j], tt[j], vv[j], ee_[j]

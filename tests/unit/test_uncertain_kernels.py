@@ -334,36 +334,26 @@ def twin_uncertain(  # noqa: PLR0917
         evaluate = band | (empty & (ordering != "hard"))
         shortcut = empty & ~evaluate
         delta[shortcut] = (free_w * np.log((1.0 - a_centre) / (1.0 - p.b)))[shortcut]
-        if ordering == "hard":
-            sel = np.flatnonzero(band.ravel())
-            order = np.lexsort((ix.flat[sel], iy.flat[sel], phi.flat[sel], r.flat[sel]))
-            sel = sel[order]
-            rows, cols = iy.flat[sel] - oy, ix.flat[sel] - ox
-            old = dense[rows, cols].astype(np.float64)
+        sel = np.flatnonzero(evaluate.ravel())
+        sel = sel[np.lexsort((ix.flat[sel], iy.flat[sel], phi.flat[sel], r.flat[sel]))]
+        if sel.size:
+            old = dense[iy.flat[sel] - oy, ix.flat[sel] - ox].astype(np.float64)
             occ = 1.0 / (1.0 + np.exp(-(old + l0)))
-            aa = a.flat[sel]
+            in_band = band.flat[sel]
+            aa = np.where(in_band, a.flat[sel], a_centre.flat[sel])
             q = np.minimum(aa * occ + p.b * (1.0 - occ), p.q_max)
-            if sel.size:
-                w = twin_range_weight(r.flat[sel], e.flat[sel], rng, np.sqrt(sig2.flat[sel]))
-                lam = _twin_recursion(q, aa, np.full_like(aa, p.b), w / w.sum())
-                delta.flat[sel] = np.log(np.clip(lam, 2.0**-30, 2.0**30))
-        else:
-            sel = np.flatnonzero(evaluate.ravel())
-            order = np.lexsort((ix.flat[sel], iy.flat[sel], phi.flat[sel], r.flat[sel]))
-            sel = sel[order]
-            rows, cols = iy.flat[sel] - oy, ix.flat[sel] - ox
-            old = dense[rows, cols].astype(np.float64)
-            occ = 1.0 / (1.0 + np.exp(-(old + l0)))
-            aa = np.where(band.flat[sel], a.flat[sel], a_centre.flat[sel])
-            q = np.minimum(aa * occ + p.b * (1.0 - occ), p.q_max)
-            w = np.where(band.flat[sel], twin_range_weight(r.flat[sel], e.flat[sel], rng, np.sqrt(sig2.flat[sel])), 0.0)
+            w = np.where(in_band, twin_range_weight(r.flat[sel], e.flat[sel], rng, np.sqrt(sig2.flat[sel])), 0.0)
             b = np.full_like(aa, p.b)
-            near_m = PBLK_NEAR_M if ordering == "soft_pblk" else -1.0
-            diag = res * math.sqrt(2.0)
-            blk = _probit_blocks(r.flat[sel], ux.flat[sel], uy.flat[sel], diag, BAND_DIAGONALS * diag,
-                                 cov[:2, :2], near_m)  # fmt: skip
-            lam = _incremental(q, aa, b, w, blk)
-            delta.flat[sel] = np.log(np.clip(lam, 2.0**-30, 2.0**30)) * np.where(band.flat[sel], 1.0, free_w.flat[sel])
+            if ordering == "hard":
+                lam = _twin_recursion(q, aa, b, w / w.sum())
+            else:
+                near_m = PBLK_NEAR_M if ordering == "soft_pblk" else -1.0
+                diag = res * math.sqrt(2.0)
+                blk = _probit_blocks(r.flat[sel], ux.flat[sel], uy.flat[sel], diag, BAND_DIAGONALS * diag,
+                                     cov[:2, :2], near_m)  # fmt: skip
+                lam = _incremental(q, aa, b, w, blk)
+            # Empty cells evaluated with the band (soft orders) carry the reading's free weight too.
+            delta.flat[sel] = np.log(np.clip(lam, 2.0**-30, 2.0**30)) * np.where(in_band, 1.0, free_w.flat[sel])
         rows, cols = iy[foot] - oy, ix[foot] - ox
         assert rows.min() >= 0 and cols.min() >= 0 and rows.max() < dense.shape[0] and cols.max() < dense.shape[1]
         old = dense[rows, cols].astype(np.float64)
