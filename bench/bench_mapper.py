@@ -9,6 +9,7 @@ the Python around them (pose tracking, the rate limit, bookkeeping). Small batch
 increment once per scan, large ones once per several scans.
 
     .venv/bin/python bench/bench_mapper.py [--robots 125] [--scans-per-robot 48] [--batch 64,512] [--runs 3]
+                                  [--models uncertainty,halting]
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ def main() -> None:
     parser.add_argument("--scans-per-robot", type=int, default=48)
     parser.add_argument("--batch", default="64,512")
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--models", default="uncertainty,halting",
+                        help="sensor models to compare in the same run (default: %(default)s; the first is the default)")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -46,8 +49,8 @@ def main() -> None:
     obs = [streams[k][i] for i in range(args.scans_per_robot) for k in range(args.robots)]
     warm = min(200, len(obs) // 4)
 
-    def run(batch: int) -> tuple[float, float, float]:
-        m = MapperService(MapperSettings())
+    def run(batch: int, model: str) -> tuple[float, float, float]:
+        m = MapperService(MapperSettings(model=model))  # type: ignore[arg-type]
         m.apply(obs[:warm])  # compile or load the kernels, allocate the first tiles
         a0 = m.assembly_seconds_total
         t0 = time.perf_counter()
@@ -58,13 +61,14 @@ def main() -> None:
         return n / wall, (m.assembly_seconds_total - a0) / n, wall / n
 
     print(f"{args.robots} robots x {args.scans_per_robot} scans, interleaved; one core; medians of {args.runs} runs")
-    print(f"{'batch':>6} {'scans/s':>9} {'us/scan':>8} {'assembly us':>12} {'share':>6}")
+    print(f"{'model':>12} {'batch':>6} {'scans/s':>9} {'us/scan':>8} {'assembly us':>12} {'share':>6}")
     for batch in (int(b) for b in args.batch.split(",")):
-        runs = [run(batch) for _ in range(args.runs)]
-        rate = statistics.median(r[0] for r in runs)
-        per = statistics.median(r[2] for r in runs) * 1e6
-        asm = statistics.median(r[1] for r in runs) * 1e6
-        print(f"{batch:6d} {rate:9,.0f} {per:8.1f} {asm:12.1f} {asm / per:6.2f}", flush=True)
+        for model in args.models.split(","):
+            runs = [run(batch, model) for _ in range(args.runs)]
+            rate = statistics.median(r[0] for r in runs)
+            per = statistics.median(r[2] for r in runs) * 1e6
+            asm = statistics.median(r[1] for r in runs) * 1e6
+            print(f"{model:>12} {batch:6d} {rate:9,.0f} {per:8.1f} {asm:12.1f} {asm / per:6.2f}", flush=True)
 
 
 if __name__ == "__main__":

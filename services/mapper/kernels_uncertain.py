@@ -100,6 +100,38 @@ _PHI_NARROW = 2.0 * math.atan(_ATAN_T_MAX) - 1e-6
 
 
 @_kernel
+def _covariances_plainly_valid(covs: np.ndarray, out: np.ndarray) -> bool:
+    """True if every (3, 3) block of ``covs`` is finite, symmetric to 1e-9 of its largest entry and, once
+    symmetrised into ``out``, has all seven principal minors >= 0 (positive semi-definite): the public
+    wrapper's checks pass without numpy's per-call reductions. False says nothing (a singular block's
+    minors may round below 0); the wrapper then runs its exact checks and their messages."""
+    for k in range(covs.shape[0]):
+        c = covs[k]
+        scale = 0.0
+        for a in range(3):
+            for b in range(3):
+                if not math.isfinite(c[a, b]):
+                    return False
+                scale = max(scale, abs(c[a, b]))
+        o = out[k]
+        for a in range(3):
+            for b in range(3):
+                if abs(c[a, b] - c[b, a]) > 1e-9 * scale + 1e-300:
+                    return False
+                o[a, b] = 0.5 * (c[a, b] + c[b, a])
+        if o[0, 0] < 0.0 or o[1, 1] < 0.0 or o[2, 2] < 0.0:
+            return False
+        if (o[0, 0] * o[1, 1] - o[0, 1] * o[0, 1] < 0.0 or o[0, 0] * o[2, 2] - o[0, 2] * o[0, 2] < 0.0
+                or o[1, 1] * o[2, 2] - o[1, 2] * o[1, 2] < 0.0):
+            return False
+        det = (o[0, 0] * (o[1, 1] * o[2, 2] - o[1, 2] * o[1, 2]) - o[0, 1] * (o[0, 1] * o[2, 2] - o[1, 2] * o[0, 2])
+               + o[0, 2] * (o[0, 1] * o[1, 2] - o[1, 1] * o[0, 2]))  # fmt: skip
+        if det < 0.0:
+            return False
+    return True
+
+
+@_kernel
 def _atan_pos(t: float) -> float:
     """atan(t) for t >= 0 (Cephes range reduction onto the rational atan of the conventional kernel)."""
     big = t > _TAN_3PI_8

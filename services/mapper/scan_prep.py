@@ -102,3 +102,63 @@ def _sandwich(j: np.ndarray, c: np.ndarray) -> np.ndarray:
             for k in range(3):
                 out[a, b] += jc[a, k] * j[b, k]
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def relative_covariance(
+    pose: np.ndarray, cov: np.ndarray, ref_pose: np.ndarray, ref_cov: np.ndarray
+) -> tuple[np.ndarray, bool]:
+    """(C - J C_a J^T symmetrised, whether it is positive semi-definite) with J the Jacobian of
+    x = x_a (+) u in x_a: the pose error accumulated since the reference pose (MapperService._relative_cov).
+
+    Positive semi-definite by the principal minors (all seven >= 0, a small relative tolerance for the
+    rounding of a singular matrix); when not, the caller projects it (an eigendecomposition numba would
+    need SciPy's LAPACK for).
+    """
+    j = np.eye(3)
+    j[0, 2], j[1, 2] = -(pose[1] - ref_pose[1]), pose[0] - ref_pose[0]
+    jc = _sandwich(j, ref_cov)
+    rel = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            rel[a, b] = cov[a, b] - jc[a, b]
+    for a in range(3):
+        for b in range(a + 1, 3):
+            m = 0.5 * (rel[a, b] + rel[b, a])
+            rel[a, b] = m
+            rel[b, a] = m
+    scale = 0.0
+    for a in range(3):
+        for b in range(3):
+            scale = max(scale, abs(cov[a, b]), abs(jc[a, b]))
+    tol = 1e-12 * scale
+    ok = rel[0, 0] >= 0.0 and rel[1, 1] >= 0.0 and rel[2, 2] >= 0.0
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        ok = ok and rel[a, a] * rel[b, b] - rel[a, b] * rel[a, b] >= -tol * tol
+    det = (rel[0, 0] * (rel[1, 1] * rel[2, 2] - rel[1, 2] * rel[1, 2])
+           - rel[0, 1] * (rel[0, 1] * rel[2, 2] - rel[1, 2] * rel[0, 2])
+           + rel[0, 2] * (rel[0, 1] * rel[1, 2] - rel[1, 1] * rel[0, 2]))  # fmt: skip
+    ok = ok and det >= -tol * tol * tol
+    return rel, ok
+
+
+@numba.njit(cache=True, nogil=True)
+def major_axis_90(cov: np.ndarray, k2_90: float) -> float:
+    """The 90% semi-major axis (m) of the position block of a 3 x 3 covariance (pose.ellipse90's first
+    value, for a finite symmetric block)."""
+    a, b, d = cov[0, 0], 0.5 * (cov[0, 1] + cov[1, 0]), cov[1, 1]
+    mid, rad = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
+    return math.sqrt(k2_90 * max(mid + rad, 0.0))
+
+
+@numba.njit(cache=True, nogil=True)
+def sensor_covariances_jit(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) J1 C J1^T per sensor pose (MapperService's ``sensor_covariances``, ALGORITHMS.md 1.5)."""
+    m = sensor_poses.shape[0]
+    out = np.empty((m, 3, 3))
+    j = np.eye(3)
+    for k in range(m):
+        j[0, 2] = -(sensor_poses[k, 1] - robot_pose[1])
+        j[1, 2] = sensor_poses[k, 0] - robot_pose[0]
+        out[k] = _sandwich(j, cov)
+    return out

@@ -39,8 +39,8 @@ from services.mapper.fusion import FusionMode, SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
 from services.mapper.map_state import MapState, atomic_write
-from services.mapper.pose import MotionModel, PoseTracker, ellipse90
-from services.mapper.scan_prep import prepare_scan
+from services.mapper.pose import K2_90, MotionModel, PoseTracker
+from services.mapper.scan_prep import major_axis_90, prepare_scan, relative_covariance, sensor_covariances_jit
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings
@@ -128,15 +128,12 @@ class MapperSettings:
 def sensor_covariances(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
     """(m, 3, 3) covariances of sensor poses x_s = x_r (+) mount: J1 C J1^T (ALGORITHMS.md 1.5), batched.
 
-    J1 = [[1, 0, -(y_s - y_r)], [0, 1, x_s - x_r], [0, 0, 1]]: the lever arm of the heading error.
+    J1 = [[1, 0, -(y_s - y_r)], [0, 1, x_s - x_r], [0, 0, 1]]: the lever arm of the heading error. Jitted
+    (scan_prep.sensor_covariances_jit): an einsum per scan cost more than the arithmetic.
     """
-    m = len(sensor_poses)
-    j = np.zeros((m, 3, 3))
-    j[:, 0, 0] = j[:, 1, 1] = j[:, 2, 2] = 1.0
-    j[:, 0, 2] = -(sensor_poses[:, 1] - robot_pose[1])
-    j[:, 1, 2] = sensor_poses[:, 0] - robot_pose[0]
-    out: np.ndarray = np.einsum("mij,jk,mlk->mil", j, cov, j)
-    return out
+    return sensor_covariances_jit(np.ascontiguousarray(robot_pose, dtype=np.float64),
+                                  np.ascontiguousarray(cov, dtype=np.float64),
+                                  np.ascontiguousarray(sensor_poses, dtype=np.float64).reshape(-1, 3))  # fmt: skip
 
 
 @dataclass
@@ -382,14 +379,12 @@ class MapperService:
         ref = getattr(table, "ref", None)  # tables from snapshots written before the reference existed
         if ref is not None:
             ref_pose, ref_cov = ref
-            j = np.eye(3)
-            j[0, 2], j[1, 2] = -(pose[1] - ref_pose[1]), pose[0] - ref_pose[0]
-            rel = cov - j @ ref_cov @ j.T
-            rel = 0.5 * (rel + rel.T)
-            w, v = np.linalg.eigh(rel)
-            rel = np.asarray((v * np.maximum(w, 0.0)) @ v.T, dtype=np.float64)
+            rel, psd = relative_covariance(pose, cov, ref_pose, ref_cov)
+            if not psd:  # first-order differences can dip below zero: project onto the PSD cone
+                w, v = np.linalg.eigh(rel)
+                rel = np.asarray((v * np.maximum(w, 0.0)) @ v.T, dtype=np.float64)
             cfg = self.settings
-            if (ellipse90(rel[:2, :2])[0] <= cfg.ref_ellipse_m
+            if (major_axis_90(rel, K2_90) <= cfg.ref_ellipse_m
                     and rel[2, 2] <= math.radians(cfg.ref_heading_sigma_deg) ** 2):
                 return rel
         table.ref = (pose.copy(), cov.copy())
@@ -500,9 +495,9 @@ class MapperService:
             cov = self._relative_cov(table, pose, cov)
         if uncertain and n_use:
             # Too uncertain in position or heading: the expanded footprint would cover everything.
-            major_m = ellipse90(cov[:2, :2])[0]
+            major_m = major_axis_90(cov, K2_90)
             heading_var, cfg = cov[2, 2], self.settings
-            if major_m > cfg.max_position_ellipse_m or not heading_var <= cfg.max_heading_sigma_rad**2:
+            if not major_m <= cfg.max_position_ellipse_m or not heading_var <= cfg.max_heading_sigma_rad**2:
                 self.readings_too_uncertain += n_use
                 self._skipped(acc, obs.robot_id, "too_uncertain", n_use, major_m, math.sqrt(max(heading_var, 0.0)))
                 use[:] = False

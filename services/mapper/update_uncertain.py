@@ -35,6 +35,9 @@ def _covariances(sensor_covs: ArrayLike, n: int) -> np.ndarray:
     if covs.shape != (n, 3, 3):
         msg = f"sensor_covs must have shape ({n}, 3, 3), got {covs.shape}"
         raise BadRequestError(msg)
+    sym = np.empty((n, 3, 3))
+    if ku._covariances_plainly_valid(np.ascontiguousarray(covs), sym):  # the common case, cheaply
+        return sym
     if not np.isfinite(covs).all():
         msg = "sensor_covs must be finite"
         raise BadRequestError(msg)

@@ -8,9 +8,18 @@ import math
 import numpy as np
 import pytest
 
-from services.mapper.pose import C_MOVE_SIM, C_TURN_SIM, MotionModel, PoseTracker
-from services.mapper.scan_prep import prepare_scan, random_walk_step
+from services.errors import BadRequestError
+from services.mapper import kernels_uncertain as ku
+from services.mapper.pose import C_MOVE_SIM, C_TURN_SIM, K2_90, MotionModel, PoseTracker, ellipse90
+from services.mapper.scan_prep import (
+    major_axis_90,
+    prepare_scan,
+    random_walk_step,
+    relative_covariance,
+    sensor_covariances_jit,
+)
 from services.mapper.update import sensor_world_poses
+from services.mapper.update_uncertain import _covariances
 
 
 def _numpy_prepare(pose, mounts, last_pose, ranges, is_sonar, min_move, min_turn, no_echo_free):  # noqa: PLR0917
@@ -89,3 +98,82 @@ def test_tracker_random_walk_grows_the_covariance_along_a_drive() -> None:
         traces.append(float(np.trace(cov)))
         assert np.all(np.linalg.eigvalsh(cov) >= -1e-15)
     assert traces[0] == 0.0 and all(b > a for a, b in itertools.pairwise(traces))
+
+
+def _random_cov(rng: np.random.Generator, rank: int = 3) -> np.ndarray:
+    a = rng.normal(0.0, 0.1, (3, rank))
+    return a @ a.T
+
+
+def test_relative_covariance_matches_the_numpy_formula_and_flags_what_needs_projection() -> None:
+    rng = np.random.default_rng(11)
+    flagged = 0
+    for _ in range(400):
+        ref_pose, pose = rng.uniform(-5, 5, 3), rng.uniform(-5, 5, 3)
+        ref_cov = _random_cov(rng)
+        j = np.eye(3)
+        j[0, 2], j[1, 2] = -(pose[1] - ref_pose[1]), pose[0] - ref_pose[0]
+        # Half the cases grow from the reference (a PSD difference), half are arbitrary (often not PSD).
+        grown = j @ ref_cov @ j.T + _random_cov(rng)
+        cov = 0.5 * (grown + grown.T) if rng.random() < 0.5 else _random_cov(rng)
+        want = cov - j @ ref_cov @ j.T
+        want = 0.5 * (want + want.T)
+        got, psd = relative_covariance(pose, cov, ref_pose, ref_cov)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+        lowest = np.linalg.eigvalsh(want).min()
+        scale = max(np.abs(cov).max(), np.abs(j @ ref_cov @ j.T).max())
+        if psd:
+            assert lowest >= -1e-9 * scale
+        else:
+            flagged += 1
+            assert lowest < 1e-9 * scale  # flagged ones really sit at or below the PSD boundary
+    assert 20 < flagged < 380
+
+
+def test_major_axis_90_is_ellipse90s_semi_major_axis() -> None:
+    rng = np.random.default_rng(12)
+    for _ in range(200):
+        c = _random_cov(rng, rank=int(rng.integers(1, 4)))
+        assert major_axis_90(c, K2_90) == pytest.approx(ellipse90(c[:2, :2])[0], rel=1e-12, abs=1e-15)
+    assert major_axis_90(np.zeros((3, 3)), K2_90) == 0.0
+
+
+def test_sensor_covariances_jit_matches_the_einsum() -> None:
+    rng = np.random.default_rng(13)
+    robot, cov, sensors = rng.uniform(-3, 3, 3), _random_cov(rng), rng.uniform(-3, 3, (16, 3))
+    j = np.zeros((16, 3, 3))
+    j[:, 0, 0] = j[:, 1, 1] = j[:, 2, 2] = 1.0
+    j[:, 0, 2] = -(sensors[:, 1] - robot[1])
+    j[:, 1, 2] = sensors[:, 0] - robot[0]
+    np.testing.assert_allclose(sensor_covariances_jit(robot, cov, sensors), np.einsum("mij,jk,mlk->mil", j, cov, j),
+                               rtol=1e-12, atol=1e-15)  # fmt: skip
+    assert sensor_covariances_jit(robot, cov, np.empty((0, 3))).shape == (0, 3, 3)
+
+
+def test_the_covariance_fast_check_accepts_only_what_the_exact_checks_accept() -> None:
+    rng = np.random.default_rng(14)
+    accepted = 0
+    for _ in range(300):
+        covs = np.stack([_random_cov(rng) for _ in range(4)])
+        kind = rng.integers(0, 4)
+        if kind == 1:
+            covs[0, 0, 0] = -1e-3  # not PSD
+        elif kind == 2:
+            covs[1, 0, 1] += 1e-3  # not symmetric
+        elif kind == 3:
+            covs[2, 2, 2] = np.nan
+        out = np.empty_like(covs)
+        fast = ku._covariances_plainly_valid(covs, out)
+        accepted += fast
+        if fast:
+            # What the wrapper's exact checks demand: symmetric to 1e-9, eigenvalues >= -1e-9 of the scale.
+            scale = np.abs(covs).max(axis=(1, 2))
+            assert (np.abs(covs - covs.transpose(0, 2, 1)).max(axis=(1, 2)) <= 1e-9 * scale).all()
+            assert (np.linalg.eigvalsh(out).min(axis=1) >= -1e-9 * scale).all()
+            np.testing.assert_array_equal(_covariances(covs, 4), out)
+            np.testing.assert_allclose(out, 0.5 * (covs + covs.transpose(0, 2, 1)), rtol=0, atol=0)
+        if kind:
+            assert not fast
+            with pytest.raises(BadRequestError):
+                _covariances(covs, 4)
+    assert accepted > 50
