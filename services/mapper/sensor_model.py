@@ -85,7 +85,7 @@ class SonarModelParams:
     no_echo: NoEcho = "skip"
     free_range_frac: float = 0.8
     free_weight: float = 0.5
-    surface_per_m: float = 1.0
+    surface_per_m: float = 0.5
     free_full_m: float = 1.5
     free_zero_m: float = 3.0
     sigma_phi_frac: float = 0.25
