@@ -231,10 +231,10 @@ def _check_people(
     # Every person is in the dynamic layer while there, and has faded 3 T_d after leaving: at most the clamp
     # decayed three time constants, give or take the occupied region of a later echo whose arc crosses the
     # spot (the sparse prior of docs/sensor_model.md makes such arcs assertive: measured up to 0.66 against
-    # the decay bound's 0.54).
+    # the decay bound's 0.54 with surface_per_m = 1, 0.70 with the default 0.5).
     assert (seen_dyn > 0.9).all(), report
     bound = 1.0 / (1.0 + math.exp(-DYNAMIC_L_MAX * math.exp(-3.0)))
-    assert np.isfinite(faded).all() and (faded <= bound + 0.15).all(), report
+    assert np.isfinite(faded).all() and (faded <= bound + 0.18).all(), report
     # The static map registers people while they are there, and keeps next to nothing of them once they are
     # gone (measured: at most 4 of some 570 crossed cells, where a person stood still beyond the 1.5-3 m of
     # echo range whose free evidence the model trusts fully).

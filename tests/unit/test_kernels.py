@@ -500,11 +500,12 @@ def test_cell_extent_is_the_squares_range_extent() -> None:
 
 
 def test_sparse_prior_scales_with_cell_size() -> None:
-    p = SonarModelParams()
-    assert p.prior(0.05) == pytest.approx(0.05)
-    assert p.prior(0.10) == pytest.approx(0.10)
-    assert p.prior(0.25) == pytest.approx(0.25)
+    p = SonarModelParams()  # surface_per_m 0.5 m^-1 (docs/sensor_model.md section 5)
+    assert p.prior(0.05) == pytest.approx(0.025)
+    assert p.prior(0.10) == pytest.approx(0.05)
+    assert p.prior(0.25) == pytest.approx(0.125)
     assert p.prior(2.0) == beam_model.PRIOR_MAX
+    assert SonarModelParams(surface_per_m=2.0).prior(0.1) == pytest.approx(0.2)
     assert beam_model.prior_logit(1.0, 0.05) == pytest.approx(math.log(0.05 / 0.95))
 
 
