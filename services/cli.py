@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
+from services.errors import StartupError
 from services.logs import setup_logging
 
 if TYPE_CHECKING:
@@ -373,6 +374,11 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except KeyboardInterrupt:
         return 130
+    except StartupError as error:
+        # The data on disk cannot be served as it is: say what and what to do, without a traceback.
+        logging.getLogger("sonarmap").error("refusing to start: %s", error)
+        print(f"sonarmap: refusing to start: {error}", file=sys.stderr, flush=True)
+        return 2
 
 
 if __name__ == "__main__":

@@ -5,6 +5,8 @@ SonarmapError
  +-- BadRequestError        a request that can never succeed as asked (422)
  |    +-- RegionTooLargeError   a map region above the server's cell limit
  +-- UnavailableError       the service cannot answer right now (503)
+ +-- StartupError           the data on disk cannot be served as it is: the server refuses to start
+      +-- JournalError          the journal file is unreadable (damaged, truncated, not a journal)
 """
 
 from __future__ import annotations
@@ -27,4 +29,12 @@ class RegionTooLargeError(BadRequestError):
 
 
 class UnavailableError(SonarmapError):
+    pass
+
+
+class StartupError(SonarmapError):
+    """Raised before serving; the message says what is wrong and what the operator can do."""
+
+
+class JournalError(StartupError):
     pass

@@ -19,7 +19,7 @@ from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.mapper.service import MapperService
 from services.settings import ServerSettings
-from services.snapshot import SnapshotStore, Snapshotter, restore
+from services.snapshot import SnapshotStore, Snapshotter, choose, restore
 
 log = logging.getLogger("sonarmap.server")
 
@@ -44,18 +44,16 @@ class EmbeddedServer:
         conf = zenoh.Config.from_json5(
             zenoh_config_json5("peer", list(self.settings.zenoh_listen), list(self.settings.zenoh_connect))
         )
+        # The newest snapshot first (checked against the journal before anything listens), then only the
+        # journal rows after it.
+        store = SnapshotStore(self.settings.snapshot_dir)
+        choose(store, self.journal)
         self.session = zenoh.open(conf)
         self.ingest = IngestService(self.session, self.keys, self.journal, self.mapper.submit)
         t0 = time.monotonic()
-        # The newest snapshot first, then only the journal rows after it.
-        store = SnapshotStore(self.settings.snapshot_dir)
-        base = restore(self.ingest, self.mapper, store)
+        base = restore(self.ingest, self.mapper, store, self.journal)  # StartupError on a mismatch
         if base:
             log.info("loaded the snapshot at journal position %d in %.1f s", base, time.monotonic() - t0)
-        elif self.journal.compacted_to:
-            msg = (f"the journal was compacted up to {self.journal.compacted_to} but no snapshot is readable in "
-                   f"{self.settings.snapshot_dir}: refusing to start with a partial history")
-            raise RuntimeError(msg)
         self.mapper.start()
         replayed = self.ingest.replay(progress, after_jseq=base)
         self.mapper.wait_idle(timeout_s=3600.0)

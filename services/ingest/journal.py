@@ -3,16 +3,26 @@
 One SQLite file in WAL mode with ``synchronous=FULL``: a row is on disk when ``commit`` returns, so
 the ingest may ack it. ``jseq`` (the row id) is the journal order, which is the replay order: a
 restart reads the rows back in ``jseq`` order and rebuilds exactly the same state and maps.
+
+Each journal has an identity (``journal_id``, random, made with the file) that snapshots record with
+their position, so a start can tell a replaced, deleted or foreign journal from the one a snapshot
+was taken of (services/snapshot.py ``choose``). An unreadable file (truncated, damaged, not SQLite)
+raises JournalError with what to do, never a raw sqlite3 traceback.
 """
 
 from __future__ import annotations
 
+import os
+import secrets
 import sqlite3
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
+
+from services.datadir import create_private, private_dir, private_file
+from services.errors import JournalError
 
 EntryKind = Literal["config", "scan", "refused"]
 
@@ -57,17 +67,32 @@ class Journal:
     """Append-only journal. Not shared between threads except ``last_jseq`` (read under a lock)."""
 
     def __init__(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        private_dir(path.parent)
         self.path = path
-        self._db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.executescript(_SCHEMA)
+        # Made 0600 before SQLite opens it: its -wal and -shm files take the database file's mode.
+        self.created = not path.exists()
+        if self.created:
+            os.close(create_private(path))
+        for suffix in ("", "-wal", "-shm"):
+            private_file(path.with_name(path.name + suffix))
         self._lock = threading.Lock()
-        row = self._db.execute("SELECT COALESCE(MAX(jseq), 0) FROM journal").fetchone()
-        # Rows up to a snapshot may have been compacted away; positions never go back.
-        self._compacted_to = self._meta("compacted_to")
+        try:
+            self._db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.executescript(_SCHEMA)
+            row = self._db.execute("SELECT COALESCE(MAX(jseq), 0) FROM journal").fetchone()
+            # Rows up to a snapshot may have been compacted away; positions never go back.
+            self._compacted_to = self._meta("compacted_to")
+            self.journal_id = self._identity()
+        except sqlite3.DatabaseError as exc:
+            raise JournalError(unreadable_message(path, exc)) from exc
         self._last_jseq: int = max(int(row[0]), self._compacted_to)
+
+    def _identity(self) -> int:
+        self._db.execute("INSERT OR IGNORE INTO journal_meta (key, value) VALUES ('journal_id', ?)",
+                         (secrets.randbits(62),))
+        return self._meta("journal_id")
 
     def _meta(self, key: str) -> int:
         row = self._db.execute("SELECT value FROM journal_meta WHERE key = ?", (key,)).fetchone()
@@ -128,11 +153,14 @@ class Journal:
         cursor = after_jseq
         while True:
             with self._lock:
-                rows = self._db.execute(
-                    "SELECT jseq, robot_id, kind, epoch, seq, payload FROM journal"
-                    " WHERE jseq > ? ORDER BY jseq LIMIT ?",
-                    (cursor, batch),
-                ).fetchall()
+                try:
+                    rows = self._db.execute(
+                        "SELECT jseq, robot_id, kind, epoch, seq, payload FROM journal"
+                        " WHERE jseq > ? ORDER BY jseq LIMIT ?",
+                        (cursor, batch),
+                    ).fetchall()
+                except sqlite3.DatabaseError as exc:
+                    raise JournalError(unreadable_message(self.path, exc)) from exc
             if not rows:
                 return
             for jseq, robot_id, kind, epoch, seq, payload in rows:
@@ -158,3 +186,11 @@ class Journal:
     def close(self) -> None:
         with self._lock:
             self._db.close()
+
+
+def unreadable_message(path: Path, exc: Exception) -> str:
+    return (f"the journal {path} is unreadable ({exc}): it is damaged or truncated (a full disk, a copy cut short, "
+            f"a bad restore). Put back a good copy of it; or, to keep what is readable, run "
+            f"`sqlite3 {path} .recover > recovered.sql`, rebuild it with `sqlite3 new.sqlite3 < recovered.sql` and put "
+            f"new.sqlite3 in its place (the start then checks it against the snapshots). sonarmap does not start on "
+            f"a damaged journal, so that no acked scan is silently dropped.")

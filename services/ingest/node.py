@@ -41,7 +41,7 @@ from services.errors import NotFoundError
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.observation import Observation
-from services.snapshot import SnapshotInfo, SnapshotStore
+from services.snapshot import SnapshotInfo, SnapshotStore, choose
 from services.transport import (
     QueryServer,
     encode_observations,
@@ -227,14 +227,10 @@ class IngestNode:
     def _restore(self) -> None:
         if self._store is None:
             return
-        found = self._store.latest()
+        found = choose(self._store, self._journal)  # StartupError when they do not fit
         if found is None:
             return
         jseq, data = found
-        if jseq > self._journal.last_jseq:
-            log.warning("snapshot at journal position %d is ahead of the journal (%d): ignored", jseq,
-                        self._journal.last_jseq)  # fmt: skip
-            return
         self.service.restore_bytes(data["ingest"])
         self.releases = pickle.loads(data["releases"])  # our own snapshot file, never network input
         self._mapper_floors = {k: v for k, v in dict(data.get("mappers", {})).items() if k not in self._forget}
@@ -251,7 +247,8 @@ class IngestNode:
         with self.service.batch_lock:  # no batch half journaled, acked or released
             jseq = self._journal.last_jseq
             payload = {"ingest": self.service.snapshot_bytes(), "releases": pickle.dumps(self.releases, protocol=5),
-                       "mappers": dict(self._mapper_floors), "created_unix_s": time.time()}  # fmt: skip
+                       "mappers": dict(self._mapper_floors), "created_unix_s": time.time(),
+                       "journal_id": self._journal.journal_id}  # fmt: skip
         path = self._store.write(jseq, payload)
         info = SnapshotInfo(jseq, path, path.stat().st_size, time.monotonic() - t0)
         self._snapshot_jseq = jseq

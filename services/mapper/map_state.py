@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from schemas.api import Bounds, MapSummary
+from services.datadir import create_private, private_dir
 from services.errors import BadRequestError, RegionTooLargeError
 from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
@@ -314,9 +315,9 @@ class MapState:
 
 def atomic_write(path: Path, data: bytes) -> None:
     """Write a file so a crash leaves the old or the new content: temp file, fsync, rename, fsync dir."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    private_dir(path.parent)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("wb") as f:
+    with os.fdopen(create_private(tmp), "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
