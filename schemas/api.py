@@ -47,6 +47,8 @@ class IngestCounts(ApiModel):
     accepted: int = 0
     duplicates: int = 0
     refused: dict[str, int] = Field(default_factory=dict)
+    # Messages the ingest queue had no room for (answered ``overloaded``, not settled: the robot resends).
+    overloaded: int = 0
 
 
 class Ellipse(ApiModel):

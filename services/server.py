@@ -100,7 +100,7 @@ class EmbeddedServer:
         line = (
             f"status: {rate:.1f} scans/s, maps={len(self.mapper.map_ids())}, robots={len(self.ingest.robot_ids())},"
             f" accepted={accepted}, duplicates={totals.get('duplicates', 0)}, refused={totals.get('refused', 0)},"
-            f" mapper_lag={self.mapper.lag}, queued={totals.get('queued', 0)}"
+            f" overloaded={totals.get('overloaded', 0)}, mapper_lag={self.mapper.lag}, queued={totals.get('queued', 0)}"
         )
         return line, (now, accepted)
 

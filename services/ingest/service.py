@@ -1,16 +1,18 @@
 """The ingest service: zenoh subscriptions -> validation -> journal commit -> acks, rejects, mapper.
 
-Zenoh callbacks only hand samples to a bounded queue (they never block and never call zenoh). One
-worker thread drains the queue in batches: it validates every message (IngestState), appends the
+Zenoh callbacks only hand samples to a queue bounded in bytes with a fair share per robot (they
+never block and never call zenoh; services/ingest/fair_queue.py). One worker thread drains the queue
+in batches, one message of each robot in turn: it validates every message (IngestState), appends the
 batch to the journal in one transaction, commits, and only then publishes acks and rejects and hands
-the released observations to the mapper sink, in journal order.
+the released observations to the mapper sink, in journal order. A message the queue had no room for
+is answered ``overloaded`` (retry) by the worker, at most once per robot every ``overload_notice_s``,
+and counted; refusals are logged once per (robot, reason), then summed every few seconds.
 """
 
 from __future__ import annotations
 
 import logging
 import pickle
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -21,8 +23,10 @@ import zenoh
 from schemas.api import IngestCounts, PoseOut, RobotState
 from schemas.codec import encode
 from schemas.keys import KeySpace
-from schemas.wire import Ack, RejectReason
+from schemas.wire import MAX_PAYLOAD_BYTES, Ack, Reject, RejectReason
+from services.ingest.fair_queue import FairQueue, Queued
 from services.ingest.journal import Journal
+from services.ingest.refusal_log import RefusalLog
 from services.ingest.state import IngestState, Outcome
 from services.observation import Observation
 
@@ -33,8 +37,19 @@ ObservationSink = Callable[[list[Observation]], None]
 
 @dataclass(frozen=True)
 class IngestSettings:
-    queue_capacity: int = 200_000
+    # Payload bytes queued at most (bench/bench_flood.py: a flooding robot cannot grow memory past it).
+    queue_capacity_bytes: int = 64 * 1024 * 1024
+    # A robot's share of the queue never drops below this, however many robots have something queued.
+    robot_floor_bytes: int = 1024 * 1024
     batch_max: int = 4096
+    # A batch stops taking messages past this many payload bytes, so one batch of a flooder's large
+    # messages does not hold back the next turn of everyone else.
+    batch_max_bytes: int = 2 * 1024 * 1024
+    # And this many messages of one robot: the others' acks wait for at most this much of a flooder's work.
+    batch_max_per_robot: int = 256
+    # At most one ``overloaded`` reject per robot this often (the robot resends what is unacked anyway).
+    overload_notice_s: float = 0.5
+    refusal_summary_s: float = 5.0
     # A robot silent this long is logged as gone (robot clients also hold a liveliness token).
     silent_after_s: float = 15.0
 
@@ -51,7 +66,14 @@ class IngestService:
         self._settings = settings or IngestSettings()
         self._state = IngestState()
         self._lock = threading.Lock()
-        self._queue: queue.Queue[tuple[str, str, bytes]] = queue.Queue(self._settings.queue_capacity)
+        cfg = self._settings
+        self._queue = FairQueue(cfg.queue_capacity_bytes, cfg.robot_floor_bytes)
+        self.refusals = RefusalLog(log, cfg.refusal_summary_s)
+        # Filled by the zenoh callbacks (under _overload_lock only): refused for lack of room, per robot.
+        self._overload_lock = threading.Lock()
+        self._overload_pending: dict[str, int] = {}
+        self._overload_noticed: dict[str, float] = {}
+        self._dropped_ids = 0
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._subscribers: list[object] = []
@@ -111,12 +133,18 @@ class IngestService:
         key = str(sample.key_expr)
         parsed = self._keys.parse_robot_key(key)
         if parsed is None:
+            # A robot id outside the documented pattern: no reply is possible (no valid key to answer on).
+            self._dropped_ids += 1
+            self.refusals.refused("(invalid id)", "invalid_robot_id", f"key {key[:120]!r} names no valid robot id")
             return
-        try:
-            self._queue.put_nowait((parsed[0], parsed[1], sample.payload.to_bytes()))
-        except queue.Full:
-            # Not acked, so the robot client sends it again; counted so operators see the overload.
-            self._overloaded += 1
+        robot_id, kind = parsed
+        size = len(sample.payload)
+        # An oversized payload is refused by the worker without its bytes ever being queued.
+        payload = sample.payload.to_bytes() if size <= MAX_PAYLOAD_BYTES else None
+        if not self._queue.put(Queued(robot_id, kind, payload, size)):
+            # Not acked, so the robot sends it again; the worker answers overloaded and counts it.
+            with self._overload_lock:
+                self._overload_pending[robot_id] = self._overload_pending.get(robot_id, 0) + 1
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parsed = self._keys.parse_robot_key(str(sample.key_expr))
@@ -132,34 +160,53 @@ class IngestService:
     # ------------------------------------------------------------------ worker
 
     def _run(self) -> None:
+        cfg = self._settings
         while not self._stop.is_set():
+            batch = self._queue.get_batch(cfg.batch_max, cfg.batch_max_bytes, timeout_s=0.1,
+                                          max_per_robot=cfg.batch_max_per_robot)
             try:
-                first = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            batch = [first]
-            while len(batch) < self._settings.batch_max:
-                try:
-                    batch.append(self._queue.get_nowait())
-                except queue.Empty:
-                    break
-            try:
-                self._process(batch)
+                if batch:
+                    self._process(batch)
+                self._notify_overloaded()
+                self.refusals.flush()
             except Exception:
                 # A journal failure (disk full, I/O error) must not be acked; stop taking input so the
                 # robots keep their outboxes, and let the operator restart.
                 log.exception("ingest batch failed; ingest stops accepting scans")
                 self.failed = True
                 self._stop.set()
+        self.refusals.flush(force=True)
 
-    def _process(self, batch: list[tuple[str, str, bytes]]) -> None:
+    def _notify_overloaded(self) -> None:
+        with self._overload_lock:
+            if not self._overload_pending:
+                return
+            pending, self._overload_pending = self._overload_pending, {}
+        now = time.monotonic()
+        for robot_id, n in pending.items():
+            with self._lock:
+                self._state.count_overloaded(robot_id, n)
+            self._overloaded += n
+            share = self._queue.share_bytes(robot_id)
+            self.refusals.refused(robot_id, RejectReason.OVERLOADED.value,
+                                  f"the ingest queue holds this robot's share ({share} bytes)", count=n)
+            if now - self._overload_noticed.get(robot_id, -1e9) < self._settings.overload_notice_s:
+                continue
+            self._overload_noticed[robot_id] = now
+            reject = Reject(robot_id=robot_id, reason=RejectReason.OVERLOADED, retry=True,
+                            detail=f"{n} messages not taken: the ingest queue holds this robot's share ({share} "
+                            "bytes); they are not settled: resend what the ack does not cover, more slowly")
+            self._session.put(self._keys.robot(robot_id, "reject"), encode(reject))
+
+    def _process(self, batch: list[Queued]) -> None:
         with self.batch_lock:
             self._process_batch(batch)
 
-    def _process_batch(self, batch: list[tuple[str, str, bytes]]) -> None:
+    def _process_batch(self, batch: list[Queued]) -> None:
         now = time.time()
         with self._lock:
-            outcomes = [self._state.handle(robot_id, kind, payload, now) for robot_id, kind, payload in batch]
+            outcomes = [self._state.handle(q.robot_id, q.kind, q.payload, now) if q.payload is not None
+                        else self._state.refuse_oversized(q.robot_id, q.size_bytes) for q in batch]
             entries = self._state.pending_entries
         jseqs = self._journal.append(entries)  # commit (fsync) before any ack
         with self._lock:
@@ -183,13 +230,12 @@ class IngestService:
                 out.append((robot_id, Ack(robot_id=robot_id, epoch=epoch, acked_seq=progress.watermark)))
         return out
 
-    @staticmethod
-    def _log_reject(outcome: Outcome) -> None:
+    def _log_reject(self, outcome: Outcome) -> None:
         reject = outcome.reject
         assert reject is not None
-        level = logging.DEBUG if reject.reason == RejectReason.UNKNOWN_ROBOT else logging.WARNING
-        log.log(level, "refused %s seq=%s from %s: %s", reject.reason.value, reject.seq, outcome.robot_id,
-                reject.detail, extra={"robot_id": outcome.robot_id, "seq": reject.seq})
+        # unknown_robot is the normal first exchange of a robot that sent scans before its config.
+        self.refusals.refused(outcome.robot_id, reject.reason.value, f"seq={reject.seq}: {reject.detail}",
+                              quiet=reject.reason == RejectReason.UNKNOWN_ROBOT)
 
     # ------------------------------------------------------------------ snapshots
 
@@ -208,7 +254,9 @@ class IngestService:
         with self._lock:
             out = dict(self._state.totals)
         out["overloaded"] = self._overloaded
-        out["queued"] = self._queue.qsize()
+        out["queued"] = self._queue.queued
+        out["queued_bytes"] = self._queue.queued_bytes
+        out["dropped_invalid_id"] = self._dropped_ids
         return out
 
     @property
@@ -238,5 +286,6 @@ class IngestService:
                 last_pose=PoseOut(x_m=last.odom.x_m, y_m=last.odom.y_m, yaw_rad=last.odom.yaw_rad)
                 if last is not None else None,
                 last_seen_unix_s=rec.last_seen_unix_s,
-                counts=IngestCounts(accepted=rec.accepted, duplicates=rec.duplicates, refused=dict(rec.refused)),
+                counts=IngestCounts(accepted=rec.accepted, duplicates=rec.duplicates, refused=dict(rec.refused),
+                                    overloaded=getattr(rec, "overloaded", 0)),  # older snapshots lack it
             )

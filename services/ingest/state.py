@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 from schemas.codec import decode
 from schemas.errors import WireError
-from schemas.wire import Reject, RejectReason, RobotConfig, Scan
+from schemas.wire import MAX_PAYLOAD_BYTES, Reject, RejectReason, RobotConfig, Scan
 from services.ingest.journal import JournalEntry, PendingEntry
 from services.observation import Observation
 
@@ -76,6 +76,7 @@ class RobotRecord:
     accepted: int = 0
     duplicates: int = 0
     refused: Counter[str] = field(default_factory=Counter)
+    overloaded: int = 0
     last_scan: Scan | None = None
     last_seen_unix_s: float | None = None
 
@@ -123,6 +124,15 @@ class IngestState:
         self.totals["refused"] += 1
         reject = Reject(robot_id=rec.robot_id, epoch=epoch, seq=seq, reason=reason, detail=detail, retry=retry)
         return Outcome(robot_id, reject=reject)
+
+    def count_overloaded(self, robot_id: str, n: int) -> None:
+        """Messages the queue had no room for (nothing decoded, nothing settled: they come again)."""
+        self.record(robot_id).overloaded += n
+
+    def refuse_oversized(self, robot_id: str, size_bytes: int) -> Outcome:
+        """A payload over the wire limit, refused from its size alone (its bytes were never queued)."""
+        return self._refuse(robot_id, RejectReason.OVERSIZED,
+                            f"payload of {size_bytes} bytes exceeds {MAX_PAYLOAD_BYTES}", epoch=None, seq=None)
 
     # ------------------------------------------------------------------ live path
 
