@@ -42,7 +42,34 @@ def _from_shades(shades: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out[::-1])
 
 
+def _check_npy_header(data: bytes) -> None:
+    """Check the shape a .npy header claims against the limit and the bytes sent, before numpy
+    allocates it: a 100 bytes upload claiming (100000, 100000) must be a 422, not a 10 GB allocation."""
+    stream = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(stream)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(stream)
+        elif version in ((2, 0), (3, 0)):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
+        else:
+            msg = f"unsupported .npy version {version}"
+            raise ValueError(msg)
+    except (ValueError, OSError, EOFError, TypeError, SyntaxError) as exc:
+        msg = f"not a .npy array: {type(exc).__name__}"
+        raise _fail(msg) from None
+    if len(shape) != 2:
+        msg = f"ground truth must be 2-D, got {len(shape)}-D"
+        raise _fail(msg)
+    _check_shape(int(shape[0]), int(shape[1]))
+    expected = int(shape[0]) * int(shape[1]) * dtype.itemsize
+    if dtype.hasobject or len(data) - stream.tell() < expected:
+        msg = f"the .npy header claims {shape[1]} x {shape[0]} cells of {dtype}, but the body is shorter"
+        raise _fail(msg)
+
+
 def decode_npy(data: bytes) -> np.ndarray:
+    _check_npy_header(data)
     try:
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:

@@ -87,3 +87,21 @@ def test_bad_quality_requests_are_4xx(client: SyncClient, query: str) -> None:
     r = client.request("POST", f"/v1/maps/m/quality?{query}", content=_npy(TRUTH))
     assert 400 <= r.status_code < 500 and r.headers["content-type"].startswith("application/problem+json")
     assert client.request("POST", "/v1/maps/nope/quality?resolution_m=0.1", content=_npy(TRUTH)).status_code == 404
+
+
+def _npy_claiming(shape: tuple[int, ...], body: bytes = b"") -> bytes:
+    """A .npy header claiming ``shape`` of int8 followed by ``body`` (not that many bytes)."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "|i1", "fortran_order": False, "shape": shape})
+    return buf.getvalue() + body
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [_npy_claiming((100_000, 100_000)), _npy_claiming((40, 30), b"\x00" * 100), _npy_claiming((2**40, 1)),
+     _npy_claiming((10, 10, 10))],
+)
+def test_npy_header_claims_are_checked_before_allocating(client: SyncClient, payload: bytes) -> None:
+    r = client.request("POST", "/v1/maps/m/quality?resolution_m=0.1&format=npy", content=payload)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
