@@ -50,6 +50,8 @@ class ApiSettings:
     # API keys and scopes (services/api/auth.py); None: no authentication (library use and unit tests
     # only: the command line always configures it).
     auth: AuthSettings | None = None
+    # Plans and costmap builds run at once (services/api/planning_service.py); more get a 503.
+    max_concurrent_plans: int = 2
 
 
 def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:

@@ -2,7 +2,8 @@
 
     NotFoundError                     -> 404
     BadRequestError (RegionTooLarge)  -> 422
-    UnavailableError                  -> 503 (Retry-After)
+    UnavailableError                  -> 503 (Retry-After); its ``problem_kind`` names the type
+                                         (planner-busy: as many plans running as the server allows)
     RequestValidationError            -> 422, without echoing the rejected input
     starlette HTTPException           -> its own status (404 unknown path, 405, ...)
     request body over the limit       -> 413 (BodyLimitMiddleware)
@@ -74,7 +75,7 @@ async def _unavailable(request: Request, exc: Exception) -> Response:
     return problem_response(
         503,
         str(exc),
-        kind="unavailable",
+        kind=str(getattr(exc, "problem_kind", "unavailable")),
         instance=request.url.path,
         headers={"Retry-After": str(RETRY_AFTER_S)},
     )

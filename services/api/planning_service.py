@@ -11,8 +11,11 @@ dynamic layer decays with every new scan of its map, so its version is the map's
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,15 +33,18 @@ from schemas.api import (
 from schemas.grid import L_MAX
 from services.api.backend import MAX_REGION_CELLS, MapBackend, Region
 from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
-from services.planning.astar import plan_path
+from services.planning.astar import PlanResult, plan_path
 from services.planning.cache import Bbox, CostmapCache, CostmapKey, CostmapParams
 from services.planning.costmap import MAX_COSTMAP_CELLS, Costmap, build_costmap
+from services.planning.errors import PlannerBusyError
 from services.planning.vfh import SteerResult, VfhParams, from_occupancy
 
 DYNAMIC_LETHAL_LOG_ODDS = 0.85
 PLAN_MARGIN_M = 1.0
 VFH_RESOLUTION_M = 0.1
 _MAX_CELLS = min(MAX_REGION_CELLS, MAX_COSTMAP_CELLS)
+# Plans and costmap builds at once: one per core of a small server; each may take ~210 MB (4000^2 cells).
+MAX_CONCURRENT_PLANS = 2
 
 
 @dataclass(frozen=True)
@@ -101,9 +107,12 @@ def _points(path: np.ndarray) -> list[tuple[float, float]]:
 
 
 class PlanningService:
-    def __init__(self, backend: MapBackend, cache: CostmapCache | None = None) -> None:
+    def __init__(self, backend: MapBackend, cache: CostmapCache | None = None,
+                 max_concurrent: int = MAX_CONCURRENT_PLANS) -> None:
         self._backend = backend
         self._cache = cache or CostmapCache()
+        self.max_concurrent = max_concurrent
+        self._slots = threading.BoundedSemaphore(max_concurrent)
         # map_id -> whether it keeps a dynamic layer (a server setting, so learned once per map)
         self._dynamic: dict[str, bool] = {}
 
@@ -122,10 +131,27 @@ class PlanningService:
         dynamic = summary.version if self._has_dynamic(map_id, bbox) else -1
         return CostmapKey(map_id, static, dynamic, bbox, params)
 
+    @contextlib.contextmanager
+    def slot(self) -> Iterator[None]:
+        """Hold one of the ``max_concurrent`` planning slots; PlannerBusyError (503) if none is free."""
+        if not self._slots.acquire(blocking=False):
+            msg = (f"the server is running {self.max_concurrent} plans or costmap builds already (each may take "
+                   "hundreds of MB); retry after Retry-After")
+            raise PlannerBusyError(msg)
+        try:
+            yield
+        finally:
+            self._slots.release()
+
     def costmap(self, key: CostmapKey) -> BuiltCostmap:
-        """The costmap of key, from the cache or built (then stored under the versions it shows)."""
-        built_key, costmap, hit = self._cache.get_or_build(key, lambda: self._build(key))
+        """The costmap of key, from the cache or built (then stored under the versions it shows); a
+        build takes a planning slot."""
+        built_key, costmap, hit = self._cache.get_or_build(key, lambda: self._build_in_slot(key))
         return BuiltCostmap(built_key, costmap, hit)
+
+    def _build_in_slot(self, key: CostmapKey) -> tuple[CostmapKey, Costmap]:
+        with self.slot():
+            return self._build(key)
 
     def _has_dynamic(self, map_id: str, bbox: Bbox | None) -> bool:
         known = self._dynamic.get(map_id)
@@ -187,12 +213,11 @@ class PlanningService:
         """Raises NotFoundError, BadRequestError (services/planning/errors.py: outside, blocked, no path),
         PlanTimeoutError (503)."""
         params = CostmapParams(request.robot_radius_m, request.unknown, request.inflation_m)
-        built = self.costmap(self.costmap_key(map_id, self.plan_bbox(map_id, request), params))
-        result = plan_path(
-            built.costmap, (request.start.x_m, request.start.y_m), (request.goal.x_m, request.goal.y_m),
-            cost_model=request.cost_model, max_expansions=request.max_expansions,
-            time_limit_s=request.time_limit_s, smooth=request.smooth,
-        )  # fmt: skip
+        key = self.costmap_key(map_id, self.plan_bbox(map_id, request), params)
+        with self.slot():  # the costmap build (if not cached) and the search, in one slot
+            built_key, costmap, hit = self._cache.get_or_build(key, lambda: self._build(key))
+            built = BuiltCostmap(built_key, costmap, hit)
+            result = self._search(built, request)
         smoothed = result.smoothed_m
         return PlanResponse(
             map_id=map_id,
@@ -209,6 +234,14 @@ class PlanningService:
             costmap_cached=built.cached,
             dynamic_layer=built.dynamic,
         )
+
+    @staticmethod
+    def _search(built: BuiltCostmap, request: PlanRequest) -> PlanResult:
+        return plan_path(
+            built.costmap, (request.start.x_m, request.start.y_m), (request.goal.x_m, request.goal.y_m),
+            cost_model=request.cost_model, max_expansions=request.max_expansions,
+            time_limit_s=request.time_limit_s, smooth=request.smooth,
+        )  # fmt: skip
 
     # -- steering -----------------------------------------------------------------------------
 

@@ -34,7 +34,8 @@ router = APIRouter(prefix="/v1", tags=["planning"])
 _PROBLEMS: dict[int | str, dict[str, Any]] = {
     404: {"model": Problem, "description": "unknown map or robot, or a robot without a local grid"},
     422: {"model": Problem, "description": "invalid body or parameter; start or goal outside, blocked, no path"},
-    503: {"model": Problem, "description": "planner out of time or expansions (Retry-After), backend unavailable"},
+    503: {"model": Problem, "description": "planner out of time or expansions, or as many plans running as the "
+          "server allows (type urn:sonarmap:problem:planner-busy), or backend unavailable; Retry-After"},
 }
 
 
@@ -42,7 +43,8 @@ async def get_planning_service(request: Request) -> PlanningService:
     """The app's PlanningService, made on first use (on the event loop, so only once)."""
     service: PlanningService | None = getattr(request.app.state, "planning", None)
     if service is None:
-        service = PlanningService(request.app.state.backend)
+        service = PlanningService(request.app.state.backend,
+                                  max_concurrent=request.app.state.settings.max_concurrent_plans)
         request.app.state.planning = service
     return service
 

@@ -9,6 +9,7 @@ SonarmapError (services.errors)
  |         +-- NoPathError         start and goal passable but not connected
  +-- UnavailableError (503)
       +-- PlanTimeoutError         the expansion limit or the time limit ran out first
+      +-- PlannerBusyError         the server runs as many plans and costmap builds as it allows already
 
 NoPathError is a 422 like the other request errors: on the costmap given the request cannot succeed (a
 changed map is a new request). PlanTimeoutError is a 503: the planner gave up on its budget, not on the
@@ -52,3 +53,10 @@ class PlanTimeoutError(UnavailableError):
         self.limit: Literal["expansions", "time"] = limit
         self.expansions = expansions
         self.elapsed_s = elapsed_s
+
+
+class PlannerBusyError(UnavailableError):
+    """Each large plan holds a costmap and the search's arrays (about 210 MB for 4000 x 4000 cells):
+    beyond ``max_concurrent`` at once the request is refused, with Retry-After, rather than queued."""
+
+    problem_kind = "planner-busy"

@@ -448,3 +448,23 @@ def test_map_steer_sees_the_dynamic_layer(client: SyncClient, backend: PlanningB
     backend.dynamic["dyn"] = np.zeros((60, 80), dtype=np.float32)
     steer = SteerResponse.model_validate_json(steer_map(client, "dyn", (2.5, 3.0, 0.0), (6.0, 3.0)).content)
     assert steer.mode == "free" and steer.heading_rad == pytest.approx(0.0)
+
+
+def test_plans_beyond_the_concurrency_limit_are_503_planner_busy(backend: PlanningBackend) -> None:
+    import contextlib
+
+    app = create_app(ApiSettings(max_concurrent_plans=2), backend)
+    body = {"start": point(1.0, 1.0), "goal": point(6.0, 1.0)}
+    with open_client(app, raise_app_exceptions=False) as client:
+        assert plan(client, "lab", **body).status_code == 200
+        service = app.state.planning
+        with contextlib.ExitStack() as held:
+            for _ in range(2):  # two plans running (as a 4000 x 4000 search would be, for seconds)
+                held.enter_context(service.slot())
+            busy = plan(client, "lab", **body)
+            problem = assert_problem(busy, 503)
+            assert problem.type == "urn:sonarmap:problem:planner-busy" and busy.headers["retry-after"] == "1"
+            costmap = client.request("GET", "/v1/maps/split/costmap?format=npy")  # an uncached build too
+            assert assert_problem(costmap, 503).type == "urn:sonarmap:problem:planner-busy"
+        assert plan(client, "lab", **body).status_code == 200  # slots given back
+        assert client.request("GET", "/v1/maps/split/costmap?format=npy").status_code == 200
