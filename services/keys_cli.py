@@ -35,7 +35,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
             print(f"no key {args.key_id!r} in {args.file}")
             return 1
         store.save(args.file)
-        print(f"revoked {args.key_id} (servers read the store at start: restart them)")
+        print(f"revoked {args.key_id} (running servers follow the file: refused within about a second)")
         return 0
     scopes = tuple(s.strip() for s in args.scopes.split(",") if s.strip())
     try:

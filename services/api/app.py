@@ -20,7 +20,7 @@ from services.api import (
     routes_tiles,
     routes_viewer,
 )
-from services.api.auth import AuthMiddleware, AuthSettings
+from services.api.auth import AuthMiddleware, AuthSettings, document_security
 from services.api.backend import MapBackend
 from services.api.cache import RenderCache
 from services.api.errors import BodyLimitMiddleware, install_error_handlers
@@ -60,6 +60,8 @@ def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
     app.state.backend = backend
     app.state.render_cache = RenderCache(settings.render_cache_entries, settings.render_cache_bytes)
     install_error_handlers(app)
+    if settings.auth is not None:
+        document_security(app, open_read=settings.auth.open_read)
     registry, http_latency = make_registry(backend)
     app.state.metrics_registry = registry
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)

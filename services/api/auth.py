@@ -13,7 +13,13 @@ Scopes, from the method and path (one table, ``required_scope``):
 
 No key or a bad key: 401 with ``WWW-Authenticate: Bearer``; a key without the scope: 403; over the
 key's rate: 429 with Retry-After. With ``open_read``, requests without a key may read (rate-limited
-per client address); a bad key is still refused.
+per client address); a bad key is still refused. Refused credentials are rate-limited too, per client
+address (``failed_rate_per_s``, ``failed_burst``): past that a client gets 429 instead of 401, so
+guessing keys or hammering without one costs the server little. A revoked key stops working within a
+second (services/api/keys.py: the store follows its file).
+
+``document_security`` puts this in the OpenAPI document: a bearer security scheme (and the
+``access_token`` query form), the scopes' routes marked with it, and their 401, 403 and 429 responses.
 """
 
 from __future__ import annotations
@@ -23,10 +29,12 @@ import re
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
+from fastapi import FastAPI
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from services.api.errors import problem_response
+from services.api.errors import PROBLEM_MEDIA_TYPE, problem_response
 from services.api.keys import SCOPES, ApiKey, KeyStore, ScopeName, ensure_store, new_key
 
 # Longest query string accepted (bbox and a few numbers need far less).
@@ -83,6 +91,9 @@ class AuthSettings:
     open_read: bool = False
     anonymous_rate_per_s: float = 20.0
     anonymous_burst: int = 40
+    # Refused credentials (401s) per client address: then 429 until the bucket refills.
+    failed_rate_per_s: float = 2.0
+    failed_burst: int = 20
 
 
 def _bearer(scope: Scope) -> str | None:
@@ -124,6 +135,14 @@ class AuthMiddleware:
             client = scope.get("client") or ("?", 0)
             who, rate, burst = f"ip:{client[0]}", self.settings.anonymous_rate_per_s, self.settings.anonymous_burst
         elif key is None:
+            client = scope.get("client") or ("?", 0)
+            wait = self.limiter.take(f"failed:{client[0]}", self.settings.failed_rate_per_s,
+                                     self.settings.failed_burst)
+            if wait > 0.0:
+                await problem_response(429, "too many requests with a missing or invalid API key",
+                                       kind="rate-limited", instance=path,
+                                       headers={"Retry-After": str(max(1, math.ceil(wait)))})(scope, receive, send)
+                return
             detail = "an API key is required (Authorization: Bearer <key>)" if token is None else "invalid API key"
             await problem_response(401, detail, kind="unauthorized", instance=path,
                                    headers={"WWW-Authenticate": 'Bearer realm="sonarmap"'})(scope, receive, send)
@@ -142,5 +161,46 @@ class AuthMiddleware:
         await self.app(scope, receive, send)
 
 
+_SECURITY_RESPONSES = {
+    "401": "no API key, or an invalid one (WWW-Authenticate: Bearer)",
+    "403": "the key lacks the scope this route needs",
+    "429": "over the key's rate, or too many refused credentials from this address (Retry-After)",
+}
+
+
+def document_security(app: FastAPI, *, open_read: bool = False) -> None:
+    """Declare the bearer scheme in the OpenAPI document and mark every route that needs a scope."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        components = schema.setdefault("components", {})
+        components["securitySchemes"] = {
+            "bearer": {"type": "http", "scheme": "bearer", "description": "an API key: Authorization: Bearer smk_..."},
+            "access_token": {"type": "apiKey", "in": "query", "name": "access_token",
+                             "description": "the same key as a query parameter (for EventSource)"},
+        }
+        problem = {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+        for path, item in schema.get("paths", {}).items():
+            for method, operation in item.items():
+                need = required_scope(method.upper(), path)
+                if need is None:
+                    continue
+                security: list[dict[str, list[str]]] = [{"bearer": []}, {"access_token": []}]
+                if open_read and need == "read":
+                    security.append({})  # readable without a key too
+                operation["security"] = security
+                operation["description"] = (operation.get("description", "") + f"\n\nNeeds an API key with "
+                                            f"the `{need}` scope.").strip()
+                for status, text in _SECURITY_RESPONSES.items():
+                    operation.setdefault("responses", {}).setdefault(status, {"description": text,
+                                                                              "content": problem})
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 __all__ = ["SCOPES", "ApiKey", "AuthMiddleware", "AuthSettings", "KeyStore", "RateLimiter", "ScopeName",
-           "ensure_store", "new_key", "required_scope"]
+           "document_security", "ensure_store", "new_key", "required_scope"]

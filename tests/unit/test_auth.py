@@ -49,7 +49,7 @@ def routes(app: FastAPI) -> list[tuple[str, str]]:
 
 def test_authorisation_matrix_has_no_mismatch() -> None:
     store, secrets = keys()
-    app = create_app(ApiSettings(auth=AuthSettings(store)), backend())
+    app = create_app(ApiSettings(auth=AuthSettings(store, failed_burst=10**6)), backend())
     table = routes(app)
     assert len(table) >= 20
     creds: dict[str, dict[str, str]] = {"none": {}, "bad": {"Authorization": "Bearer smk_not-a-key"},
@@ -93,7 +93,7 @@ def test_scope_table() -> None:
 
 def test_open_read_lets_anonymous_reads_through_but_not_writes() -> None:
     store, secrets = keys()
-    app = create_app(ApiSettings(auth=AuthSettings(store, open_read=True)), backend())
+    app = create_app(ApiSettings(auth=AuthSettings(store, open_read=True, failed_burst=10**6)), backend())
     with open_client(app, raise_app_exceptions=False) as client:
         assert client.get("/v1/maps").status_code == 200
         assert client.get("/v1/maps", headers={"Authorization": "Bearer wrong"}).status_code == 401
@@ -144,3 +144,68 @@ def test_long_query_strings_are_refused() -> None:
     with open_client(app) as client:
         r = client.get("/v1/maps?" + "x=" + "1" * 5000, headers={"Authorization": f"Bearer {secrets['read']}"})
         assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
+
+
+def test_refused_credentials_are_rate_limited_per_address() -> None:
+    store, secrets = keys()
+    app = create_app(ApiSettings(auth=AuthSettings(store, failed_rate_per_s=0.01, failed_burst=5)), backend())
+    with open_client(app) as client:
+        bad = {"Authorization": "Bearer smk_guess"}
+        codes = [client.get("/v1/maps", headers=bad).status_code for _ in range(5)]
+        assert codes == [401] * 5
+        for headers in (bad, {}):  # a guess or no key at all: the same budget
+            r = client.get("/v1/maps", headers=headers)
+            assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
+            assert r.headers["content-type"] == "application/problem+json"
+        good = client.get("/v1/maps", headers={"Authorization": f"Bearer {secrets['read']}"})
+        assert good.status_code == 200  # a valid key is checked first: never locked out by the guesses
+
+
+def test_a_revoked_key_stops_working_without_a_restart(tmp_path: Path) -> None:
+    from services.cli import main
+
+    path = tmp_path / "keys.json"
+    store, _ = ensure_store(path)
+    app = create_app(ApiSettings(auth=AuthSettings(store)), backend())
+    secret, key = new_key("robot7", ("read",))
+    on_disk = KeyStore.load(path)
+    on_disk.add(key)
+    on_disk.save(path)
+    headers = {"Authorization": f"Bearer {secret}"}
+    with open_client(app) as client:
+        assert wait_for(lambda: client.get("/v1/maps", headers=headers).status_code == 200)  # created: picked up
+        assert main(["keys", "--file", str(path), "revoke", "robot7"]) == 0
+        assert wait_for(lambda: client.get("/v1/maps", headers=headers).status_code == 401)
+        path.write_text("{half written")  # a broken file keeps the keys loaded before
+        store.refresh(force=True)
+        assert client.get("/v1/maps", headers=headers).status_code == 401
+
+
+def wait_for(predicate, timeout_s: float = 10.0) -> bool:  # type: ignore[no-untyped-def]
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return bool(predicate())
+
+
+def test_openapi_declares_the_bearer_scheme_and_the_auth_responses() -> None:
+    store, _ = keys()
+    doc = create_app(ApiSettings(auth=AuthSettings(store)), backend()).openapi()
+    schemes = doc["components"]["securitySchemes"]
+    assert schemes["bearer"] == {"type": "http", "scheme": "bearer", "description": schemes["bearer"]["description"]}
+    checked = 0
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            if required_scope(method.upper(), path) is None:
+                assert "security" not in op, (method, path)
+                continue
+            checked += 1
+            assert {"bearer": []} in op["security"], (method, path)
+            for status in ("401", "403", "429"):
+                assert "application/problem+json" in op["responses"][status]["content"], (method, path, status)
+    assert checked >= 20
+    assert "security" not in doc["paths"]["/healthz"]["get"]
