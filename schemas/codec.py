@@ -33,6 +33,11 @@ def _as_u63(value: Any) -> int | None:
     return None
 
 
+def _json_type(value: Any) -> str:
+    names = {bool: "boolean", int: "number", float: "number", str: "string", list: "array", dict: "object"}
+    return "null" if value is None else names.get(type(value), type(value).__name__)
+
+
 def _reason_of(err: dict[str, Any], data: dict[str, Any]) -> RejectReason:
     kind = err.get("type", "")
     loc = err.get("loc", ())
@@ -44,6 +49,8 @@ def _reason_of(err: dict[str, Any], data: dict[str, Any]) -> RejectReason:
             return RejectReason.NEGATIVE_VALUE
     if loc and loc[0] == "ranges_m" and kind in ("too_long", "too_short"):
         return RejectReason.WRONG_RANGE_COUNT
+    if len(loc) == 2 and loc[0] == "ranges_m" and kind in ("less_than_equal", "less_than"):
+        return RejectReason.RANGE_OUT_OF_LIMITS  # beyond the wire's 50 m, as beyond a sensor's max
     return RejectReason.INVALID_FIELD
 
 
@@ -90,11 +97,16 @@ def decode_checked(payload: bytes, model: type[M]) -> M:
     epoch, seq = _as_u63(data.get("epoch")), _as_u63(data.get("seq"))
     expected = model.model_fields["schema_"].default
     if data.get("schema") != expected:
-        msg = f"schema must be {expected!r}, got {str(data.get('schema'))[:80]!r}"
+        got = "none (the field is missing)" if "schema" not in data else repr(str(data.get("schema"))[:80])
+        msg = f"schema must be {expected!r}, got {got}"
         raise WireError(RejectReason.UNKNOWN_SCHEMA, msg, epoch=epoch, seq=seq)
-    if data.get("version") != model.model_fields["version"].default:
-        msg = f"version {str(data.get('version'))[:20]} of {expected} is not supported (supported: 1)"
+    version = data.get("version")
+    # 1.0 is the number 1 in JSON (and to the JSON Schema's const); "1" and true are not.
+    if isinstance(version, bool) or not isinstance(version, int | float) or version != 1:
+        shown = "missing" if "version" not in data else f"{json.dumps(version)[:20]} (a JSON {_json_type(version)})"
+        msg = f"version {shown} of {expected} is not supported (supported: 1, a JSON integer)"
         raise WireError(RejectReason.UNSUPPORTED_VERSION, msg, epoch=epoch, seq=seq)
+    data["version"] = 1
     try:
         return model.model_validate(data)
     except ValidationError as exc:

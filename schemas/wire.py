@@ -10,7 +10,7 @@ import math
 from enum import StrEnum
 from typing import Annotated, Any, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from schemas.keys import ID_PATTERN
 from schemas.presets import PRESETS
@@ -26,6 +26,17 @@ MapId = Annotated[str, Field(pattern=ID_PATTERN)]
 Coord = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
 # Epoch and seq are unsigned 63-bit so every language's int64 holds them.
 U63 = Annotated[int, Field(ge=0, le=2**63 - 1)]
+
+
+def _not_a_boolean(value: Any) -> Any:
+    # JSON true equals 1 to Python, and would pass as version 1; the codec's slow path refuses it too.
+    if isinstance(value, bool):
+        msg = "version must be the number 1, not a boolean"
+        raise ValueError(msg)
+    return value
+
+
+Version = Annotated[Literal[1], BeforeValidator(_not_a_boolean)]
 
 
 class WireModel(BaseModel):
@@ -80,7 +91,7 @@ class RobotConfig(WireModel):
     """
 
     schema_: Literal["sonarmap.robot_config"] = Field("sonarmap.robot_config", alias="schema")
-    version: Literal[1] = 1
+    version: Version = 1
     robot_id: RobotId
     map_id: MapId = "default"
     preset: Literal["p3dx16", "ring24"] | None = None
@@ -116,7 +127,7 @@ class Scan(WireModel):
     """
 
     schema_: Literal["sonarmap.scan"] = Field("sonarmap.scan", alias="schema")
-    version: Literal[1] = 1
+    version: Version = 1
     robot_id: RobotId
     epoch: U63
     seq: U63
@@ -162,7 +173,7 @@ class Ack(WireModel):
     """
 
     schema_: Literal["sonarmap.ack"] = Field("sonarmap.ack", alias="schema")
-    version: Literal[1] = 1
+    version: Version = 1
     robot_id: RobotId
     epoch: U63
     acked_seq: Annotated[int, Field(ge=-1, le=2**63 - 1)]
@@ -193,18 +204,22 @@ class RejectReason(StrEnum):
 class Reject(WireModel):
     """Server to robot on ``.../robots/{robot_id}/reject``.
 
-    ``retry: true`` means the scan was not settled and may be sent again once the cause is fixed
-    (for example ``unknown_robot`` before the config arrived); otherwise it is refused for good.
+    ``settled: true``: the (epoch, seq) is settled, refused for good (the ack moves past it: drop it).
+    ``settled: false``: nothing was settled (no seq could be read, or the reason leaves it open); with
+    ``retry: true`` the same message may succeed later (``unknown_robot`` before the config arrived,
+    ``overloaded``), with ``retry: false`` it never will as sent: fix it, or drop it and know that the ack
+    will not move past its seq in this epoch. docs/protocol.md lists both per reason.
     """
 
     schema_: Literal["sonarmap.reject"] = Field("sonarmap.reject", alias="schema")
-    version: Literal[1] = 1
+    version: Version = 1
     robot_id: RobotId
     epoch: U63 | None = None
     seq: U63 | None = None
     reason: Annotated[RejectReason, Field(strict=False)]
     detail: Annotated[str, Field(max_length=500)]
     retry: bool = False
+    settled: bool = Field(False, description="the seq is settled (refused for good): the ack moves past it")
 
     model_config = ConfigDict(
         extra="forbid", frozen=True, strict=True, allow_inf_nan=False, populate_by_name=True
@@ -212,3 +227,26 @@ class Reject(WireModel):
 
 
 SCHEMA_OF_KIND: dict[str, type[WireModel]] = {"config": RobotConfig, "scan": Scan, "ack": Ack, "reject": Reject}
+
+
+def wire_json_schema(model: type[WireModel]) -> dict[str, Any]:
+    """The JSON Schema of a message as the server checks it (``sonarmap schema`` prints it).
+
+    pydantic's own schema describes construction in Python, where ``schema`` and ``version`` have
+    defaults and a preset is expanded before ``sensors`` is checked. On the wire ``schema`` and
+    ``version`` must be present (codec.py), and a config needs ``sensors`` or a ``preset``.
+    """
+    schema = model.model_json_schema(by_alias=True)
+    props = schema.get("properties", {})
+    head = [name for name in ("schema", "version") if name in props]
+    for name in head:
+        props[name].pop("default", None)
+    required = head + [name for name in schema.get("required", []) if name not in head]
+    if model is RobotConfig:
+        required.remove("sensors")
+        props["sensors"] = {"anyOf": [props["sensors"], {"type": "null"}], "title": "Sensors",
+                            "description": "required unless preset names one; given both, sensors are used"}
+        schema["anyOf"] = [{"required": ["sensors"], "properties": {"sensors": {"type": "array"}}},
+                           {"required": ["preset"], "properties": {"preset": {"type": "string"}}}]
+    schema["required"] = required
+    return schema

@@ -339,10 +339,10 @@ def _cmd_navigate(args: argparse.Namespace) -> int:
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
-    from schemas.wire import SCHEMA_OF_KIND
+    from schemas.wire import SCHEMA_OF_KIND, wire_json_schema
 
     names = [args.name] if args.name else list(SCHEMA_OF_KIND)
-    out = {name: SCHEMA_OF_KIND[name].model_json_schema(by_alias=True) for name in names}
+    out = {name: wire_json_schema(SCHEMA_OF_KIND[name]) for name in names}
     print(json.dumps(out if len(out) > 1 else out[names[0]], indent=2))
     return 0
 

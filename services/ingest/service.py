@@ -54,6 +54,13 @@ class IngestSettings:
     silent_after_s: float = 15.0
 
 
+def overloaded_reject(robot_id: str, n: int, share_bytes: int) -> Reject:
+    """The one reject for ``n`` messages the queue had no room for (none read, none settled)."""
+    return Reject(robot_id=robot_id, reason=RejectReason.OVERLOADED, retry=True, settled=False,
+                  detail=f"{n} messages not taken: the ingest queue holds this robot's share ({share_bytes} "
+                  "bytes); they are not settled: resend what the ack does not cover, more slowly")
+
+
 class IngestService:
     def __init__(
         self, session: zenoh.Session, keys: KeySpace, journal: Journal, sink: ObservationSink,
@@ -193,9 +200,7 @@ class IngestService:
             if now - self._overload_noticed.get(robot_id, -1e9) < self._settings.overload_notice_s:
                 continue
             self._overload_noticed[robot_id] = now
-            reject = Reject(robot_id=robot_id, reason=RejectReason.OVERLOADED, retry=True,
-                            detail=f"{n} messages not taken: the ingest queue holds this robot's share ({share} "
-                            "bytes); they are not settled: resend what the ack does not cover, more slowly")
+            reject = overloaded_reject(robot_id, n, share)
             self._session.put(self._keys.robot(robot_id, "reject"), encode(reject))
 
     def _process(self, batch: list[Queued]) -> None:

@@ -20,8 +20,10 @@ from services.observation import Observation
 
 # A robot may run this far ahead of its watermark; beyond, scans are refused with retry (memory bound).
 MAX_SEQ_AHEAD = 100_000
-# Epochs remembered per robot; a scan from an older one is refused as stale.
+# Epochs remembered per robot (the most recently started); a scan of an epoch dropped from them is
+# refused as stale (up to MAX_RETIRED dropped epochs are remembered; any other epoch starts a new boot).
 MAX_EPOCHS = 8
+MAX_RETIRED = 1024
 # Robots whose refusals are counted individually; more unknown ids are pooled under OVERFLOW_ID.
 MAX_ROBOTS = 100_000
 OVERFLOW_ID = "_other"
@@ -72,7 +74,8 @@ class RobotRecord:
     robot_id: str
     config: RobotConfig | None = None
     config_payload: bytes | None = None
-    epochs: dict[int, EpochProgress] = field(default_factory=dict)
+    epochs: dict[int, EpochProgress] = field(default_factory=dict)  # in the order they started
+    retired: tuple[int, ...] = ()  # epochs dropped from ``epochs``, the latest last
     accepted: int = 0
     duplicates: int = 0
     refused: Counter[str] = field(default_factory=Counter)
@@ -82,7 +85,8 @@ class RobotRecord:
 
     @property
     def newest_epoch(self) -> int | None:
-        return max(self.epochs) if self.epochs else None
+        """The epoch started last (the robot's current boot), whatever its number."""
+        return next(reversed(self.epochs)) if self.epochs else None
 
 
 @dataclass
@@ -182,7 +186,7 @@ class IngestState:
         progress = self._progress(rec, scan.epoch)
         if progress is None:
             return self._refuse(robot_id, RejectReason.STALE_EPOCH,
-                                f"epoch {scan.epoch} is older than the {MAX_EPOCHS} epochs kept",
+                                f"epoch {scan.epoch} was retired: {MAX_EPOCHS} newer epochs started since",
                                 epoch=scan.epoch, seq=scan.seq)
         if progress.is_settled(scan.seq):
             rec.duplicates += 1
@@ -222,6 +226,8 @@ class IngestState:
         out.slot = self._new_slot(PendingEntry(robot_id, "refused", epoch, seq, reason.value.encode()))
         self._settle_refused(progress, seq)
         out.ack_epoch = epoch
+        if out.reject is not None:
+            out.reject = out.reject.model_copy(update={"settled": True})
         return out
 
     def commit(self, jseqs: list[int]) -> list[Observation]:
@@ -274,11 +280,12 @@ class IngestState:
         progress = rec.epochs.get(epoch)
         if progress is not None:
             return progress
+        if epoch in rec.retired:
+            return None
         if len(rec.epochs) >= MAX_EPOCHS:
-            oldest = min(rec.epochs)
-            if epoch < oldest:
-                return None
-            del rec.epochs[oldest]
+            first = next(iter(rec.epochs))  # the least recently started, whatever its number
+            del rec.epochs[first]
+            rec.retired = (*rec.retired, first)[-MAX_RETIRED:]
         progress = rec.epochs[epoch] = EpochProgress()
         return progress
 
@@ -287,7 +294,7 @@ class IngestState:
         progress.settled[scan.seq] = scan.stamp_ns
         progress.held[scan.seq] = _Held(slot, config, scan)
         newest = rec.last_scan
-        if newest is None or (scan.epoch, scan.seq) > (newest.epoch, newest.seq):
+        if scan.epoch == rec.newest_epoch and (newest is None or newest.epoch != scan.epoch or scan.seq > newest.seq):
             rec.last_scan = scan
         self._advance(progress)
 

@@ -53,7 +53,10 @@ AUTH = ApiSettings(auth=AuthSettings(KeyStore([ADMIN_KEY])))
 # query that is not 4 numbers or has x_max <= x_min, a plan whose bbox_m is empty, a route naming neither
 # (or both) a state and a position, a quality upload whose octet-stream is not an .npy file, and 69.0 for
 # an integer (JSON Schema allows it; the API's strict integers do not).
-EXCLUDED_CHECKS = [schemathesis.checks.positive_data_acceptance]
+# ignored_auth (now that the document declares the bearer scheme) resends each request without its key
+# over `requests`, which needs a base URL these in-process apps do not have; tests/unit/test_auth.py
+# checks every route without a key, with a bad one and with each scope.
+EXCLUDED_CHECKS = [schemathesis.checks.positive_data_acceptance, schemathesis.checks.ignored_auth]
 CALLS: dict[str, Counter[tuple[str, int]]] = {"open": Counter(), "any_id": Counter(), "auth": Counter()}
 
 
@@ -61,11 +64,12 @@ def _openapi(api: ApiSettings) -> dict[str, Any]:
     return create_app(api, MemoryBackend()).openapi()
 
 
-def _schema(max_examples: int, *, pin_ids: bool = True, coverage: bool = True) -> Any:
+def _schema(max_examples: int, *, pin_ids: bool = True, coverage: bool = True, api: ApiSettings | None = None) -> Any:
     # Loaded at import from the same create_app (schemathesis.pytest.from_fixture needs Function._nodeid,
     # gone in pytest 9); the app over the fixture's backend is handed to every call, and
     # test_schema_is_the_app_s_own checks both apps publish this schema.
-    schema = schemathesis.openapi.from_dict(_openapi(ApiSettings()))
+    # The authed app's document adds the bearer scheme and each scoped route's 401, 403 and 429.
+    schema = schemathesis.openapi.from_dict(_openapi(api or ApiSettings()))
     schema.config.generation.update(modes=[GenerationMode.POSITIVE, GenerationMode.NEGATIVE],
                                     max_examples=max_examples, deterministic=True)
     schema.config.update(request_timeout=REQUEST_TIMEOUT_S, parameters=KNOWN_IDS if pin_ids else None)
@@ -77,7 +81,7 @@ def _schema(max_examples: int, *, pin_ids: bool = True, coverage: bool = True) -
 
 open_schema = _schema(MAX_EXAMPLES)
 any_id_schema = _schema(MAX_EXAMPLES_ANY_ID, pin_ids=False, coverage=False)
-authed_schema = _schema(MAX_EXAMPLES_AUTH, coverage=False)
+authed_schema = _schema(MAX_EXAMPLES_AUTH, coverage=False, api=AUTH)
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +96,7 @@ def authed_app(embedded_backend: EmbeddedBackend) -> Any:
 
 def test_schema_is_the_app_s_own(open_app: Any, authed_app: Any) -> None:
     assert open_app.openapi() == open_schema.raw_schema
-    assert authed_app.openapi() == open_schema.raw_schema
+    assert authed_app.openapi() == authed_schema.raw_schema
 
 
 def call(case: Any, run: str, **kwargs: Any) -> None:

@@ -73,6 +73,9 @@ def test_flood_is_refused_overloaded_and_counted_while_others_are_acked(
                     robots.put(KEYS.robot("honest", "scan"), scan("honest", seq))
                 assert wait_until(lambda: ingest.totals()["queued_bytes"] > 0, 10, 0.05)
             assert wait_until(lambda: acks.get("honest") == 4, 20, 0.05)  # every honest scan acked
+            for bad_id in ("-starts-with-a-dash", "x" * 65):  # ids outside the pattern: counted, logged
+                robots.put(f"{KEYS.root}/robots/{bad_id}/scan", scan("honest", 99))
+            assert wait_until(lambda: ingest.totals()["dropped_invalid_id"] == 2, 10, 0.05)
             overloaded = [r for r in rejects if r.reason == RejectReason.OVERLOADED]
             assert overloaded and all(r.retry and r.robot_id == "flood" and r.seq is None for r in overloaded)
             assert wait_until(lambda: ingest.robot_state("flood") is not None
@@ -92,8 +95,9 @@ def test_flood_is_refused_overloaded_and_counted_while_others_are_acked(
             ingest.stop()
         lines = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
         # The first of each (robot, reason) at once, then the sums: not a line per refused message.
-        assert len(lines) <= 4, lines
+        assert len(lines) <= 6, lines
         assert any("flood overloaded x" in line for line in lines)
+        assert sum("(invalid id) invalid_robot_id" in line or "from (invalid id)" in line for line in lines) == 2
     finally:
         for sub in subs:
             sub.undeclare()

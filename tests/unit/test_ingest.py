@@ -64,7 +64,7 @@ def test_every_bad_message_is_refused_and_good_ones_flow(tmp_path: Path) -> None
 def test_duplicates_dropped_and_out_of_order_released_in_seq_order(tmp_path: Path) -> None:
     state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
     msgs = [("r1", "config", encode(CONFIG))] + [("r1", "scan", scan_bytes(s)) for s in (2, 0, 0, 3, 1, 2)]
-    outcomes, released = run(state, journal, msgs)
+    _, released = run(state, journal, msgs)
     assert [o.scan.seq for o in released] == [0, 1, 2, 3]
     assert state.robots["r1"].duplicates == 2
     assert journal.count() == 5  # config + 4 scans
@@ -109,3 +109,28 @@ def test_replay_rebuilds_same_state_and_release_order(tmp_path: Path) -> None:
     # After the restart a resend is a duplicate.
     outcome = again.handle("r1", "scan", scan_bytes(1), 0.0)
     assert outcome.reject is None and outcome.slot is None and again.robots["r1"].duplicates == 1
+
+
+def test_any_new_epoch_starts_a_boot_even_a_lower_one(tmp_path: Path) -> None:
+    from services.ingest.state import MAX_EPOCHS
+
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG))])
+    _, released = run(state, journal, [("r1", "scan", scan_bytes(k, epoch=1_000)) for k in range(3)])
+    assert len(released) == 3
+    # The robot's clock went back: a lower epoch is a new boot, not stale, and is the one shown.
+    outcomes, released = run(state, journal, [("r1", "scan", scan_bytes(0, epoch=5))])
+    assert outcomes[0].reject is None and [o.scan.epoch for o in released] == [5]
+    assert state.robots["r1"].newest_epoch == 5 and state.robots["r1"].last_scan.epoch == 5
+    # A late resend of the previous boot still settles (as a duplicate) and does not change the current one.
+    outcomes, _ = run(state, journal, [("r1", "scan", scan_bytes(2, epoch=1_000))])
+    assert outcomes[0].ack_epoch == 1_000 and state.robots["r1"].newest_epoch == 5
+    run(state, journal, [("r1", "scan", scan_bytes(0, epoch=10 + k)) for k in range(MAX_EPOCHS)])
+    outcomes, _ = run(state, journal, [("r1", "scan", scan_bytes(3, epoch=1_000))])  # retired by 8 newer boots
+    assert outcomes[0].reject is not None and outcomes[0].reject.reason == RejectReason.STALE_EPOCH
+    assert not outcomes[0].reject.settled
+    again = IngestState()  # the journal replays to the same state
+    for entry in journal.entries():
+        again.replay(entry)
+    assert again.robots["r1"].newest_epoch == state.robots["r1"].newest_epoch == 10 + MAX_EPOCHS - 1
+    assert again.robots["r1"].retired == state.robots["r1"].retired

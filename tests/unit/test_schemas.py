@@ -80,7 +80,10 @@ def test_key_space() -> None:
         (json.dumps(_scan(extra=1)).encode(), RejectReason.INVALID_FIELD),
         (json.dumps(_scan(robot_id="a/b")).encode(), RejectReason.INVALID_FIELD),
         (json.dumps(_scan(seq=-1)).encode(), RejectReason.NEGATIVE_VALUE),
-        (json.dumps(_scan(ranges_m=[1e9])).encode(), RejectReason.INVALID_FIELD),
+        (json.dumps(_scan(ranges_m=[1e9])).encode(), RejectReason.RANGE_OUT_OF_LIMITS),
+        (json.dumps(_scan(ranges_m=[1.0, 50.5])).encode(), RejectReason.RANGE_OUT_OF_LIMITS),
+        (json.dumps(_scan(version="1")).encode(), RejectReason.UNSUPPORTED_VERSION),
+        (json.dumps(_scan(version=True)).encode(), RejectReason.UNSUPPORTED_VERSION),
     ],
 )
 def test_refusal_reasons(payload: bytes, reason: RejectReason) -> None:
