@@ -60,6 +60,14 @@ class Ellipse(ApiModel):
     angle_rad: float
 
 
+class IdConflict(ApiModel):
+    """Two sources publish under this robot id (services/ingest/takeover.py): give each its own id."""
+
+    reason: Literal["alternating_epochs", "alternating_configs"]
+    since_unix_s: float
+    detail: str
+
+
 class RobotState(ApiModel):
     robot_id: str
     map_id: str | None
@@ -71,6 +79,9 @@ class RobotState(ApiModel):
     last_pose: PoseOut | None
     last_seen_unix_s: float | None
     counts: IngestCounts
+    id_conflict: IdConflict | None = Field(
+        default=None, description="set when two sources seem to use this robot id (their epochs or configs "
+        "alternate); the server maps both as one robot, so give each robot its own id")
     pose_covariance: list[float] | None = Field(
         default=None, description="row-major 3x3 covariance of (x, y, yaw) at the last integrated scan"
     )

@@ -71,7 +71,11 @@ def _robot_metrics(robots: list[Any]) -> Iterator[Metric]:
         "(rate_limit, repeated_pose, no_echo, too_uncertain, held)", labels=["robot", "reason"])
     held_fused = CounterMetricFamily("sonarmap_readings_held_then_fused", "held readings that reached the map later",
                                      labels=["robot"])
+    conflict = GaugeMetricFamily("sonarmap_robot_id_conflict", "1 for a robot id two sources seem to use "
+                                 "(their epochs or configs alternate)", labels=["robot", "reason"])
     for r in robots:
+        if r.id_conflict is not None:
+            conflict.add_metric([r.robot_id, r.id_conflict.reason], 1.0)
         accepted.add_metric([r.robot_id], float(r.counts.accepted))
         dups.add_metric([r.robot_id], float(r.counts.duplicates))
         for reason, n in sorted(r.counts.refused.items()):
@@ -86,6 +90,7 @@ def _robot_metrics(robots: list[Any]) -> Iterator[Metric]:
     yield mapped
     yield not_mapped
     yield held_fused
+    yield conflict
 
 
 def _mapper_metrics(stats: dict[str, Any]) -> Iterator[Metric]:

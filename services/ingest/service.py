@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from schemas.api import IngestCounts, PoseOut, RobotState
+from schemas.api import IdConflict, IngestCounts, PoseOut, RobotState
 from schemas.codec import encode
 from schemas.keys import KeySpace
 from schemas.wire import MAX_PAYLOAD_BYTES, Ack, Reject, RejectReason
@@ -28,6 +28,7 @@ from services.ingest.fair_queue import FairQueue, Queued
 from services.ingest.journal import Journal
 from services.ingest.refusal_log import RefusalLog
 from services.ingest.state import IngestState, Outcome
+from services.ingest.takeover import TakeoverWatch
 from services.observation import Observation
 
 log = logging.getLogger("sonarmap.ingest")
@@ -218,6 +219,11 @@ class IngestService:
             released = self._state.commit(jseqs)
             acks = self._acks(outcomes)
         for outcome in outcomes:
+            if outcome.conflict is not None:
+                c = outcome.conflict
+                log.warning("robot id %s is used by two sources: %s. Both are mapped as one robot (their scans mix "
+                            "in one map and pose); give each robot its own id (logged once)", outcome.robot_id,
+                            c.detail, extra={"robot_id": outcome.robot_id, "id_conflict": c.reason})
             if outcome.reject is not None:
                 self._log_reject(outcome)
                 self._session.put(self._keys.robot(outcome.robot_id, "reject"), encode(outcome.reject))
@@ -293,4 +299,12 @@ class IngestService:
                 last_seen_unix_s=rec.last_seen_unix_s,
                 counts=IngestCounts(accepted=rec.accepted, duplicates=rec.duplicates, refused=dict(rec.refused),
                                     overloaded=getattr(rec, "overloaded", 0)),  # older snapshots lack it
+                id_conflict=_conflict(rec.watch),
             )
+
+
+def _conflict(watch: TakeoverWatch | None) -> IdConflict | None:
+    c = watch.conflict if watch is not None else None
+    if c is None:
+        return None
+    return IdConflict.model_validate({"reason": c.reason, "since_unix_s": c.since_unix_s, "detail": c.detail})

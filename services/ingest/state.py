@@ -16,6 +16,7 @@ from schemas.codec import decode
 from schemas.errors import WireError
 from schemas.wire import MAX_PAYLOAD_BYTES, Reject, RejectReason, RobotConfig, Scan
 from services.ingest.journal import JournalEntry, PendingEntry
+from services.ingest.takeover import Conflict, TakeoverWatch
 from services.observation import Observation
 
 # A robot may run this far ahead of its watermark; beyond, scans are refused with retry (memory bound).
@@ -82,6 +83,12 @@ class RobotRecord:
     overloaded: int = 0
     last_scan: Scan | None = None
     last_seen_unix_s: float | None = None
+    watch: TakeoverWatch | None = None  # made at the first scan or config change (older snapshots lack it)
+
+    def takeover(self) -> TakeoverWatch:
+        if self.watch is None:
+            self.watch = TakeoverWatch()
+        return self.watch
 
     @property
     def newest_epoch(self) -> int | None:
@@ -97,6 +104,7 @@ class Outcome:
     reject: Reject | None = None
     ack_epoch: int | None = None  # publish the watermark of this epoch
     slot: _Slot | None = None
+    conflict: Conflict | None = None  # two sources under this robot id, first seen now: log it
 
 
 class IngestState:
@@ -166,7 +174,7 @@ class IngestState:
         slot = self._new_slot(PendingEntry(robot_id, "config", None, None, payload))
         self._apply_config(rec, config, payload)
         self.totals["configs"] += 1
-        return Outcome(robot_id, slot=slot)
+        return Outcome(robot_id, slot=slot, conflict=rec.takeover().new_config(payload, now))
 
     def _handle_scan(self, robot_id: str, payload: bytes, now: float) -> Outcome:
         try:
@@ -210,7 +218,7 @@ class IngestState:
         self._settle_scan(rec, progress, slot, rec.config, scan)
         rec.accepted += 1
         self.totals["accepted"] += 1
-        return Outcome(robot_id, ack_epoch=scan.epoch, slot=slot)
+        return Outcome(robot_id, ack_epoch=scan.epoch, slot=slot, conflict=rec.takeover().new_scan(scan.epoch, now))
 
     def _refuse_settling(
         self, robot_id: str, reason: RejectReason, detail: str, epoch: int | None, seq: int | None

@@ -134,3 +134,30 @@ def test_any_new_epoch_starts_a_boot_even_a_lower_one(tmp_path: Path) -> None:
         again.replay(entry)
     assert again.robots["r1"].newest_epoch == state.robots["r1"].newest_epoch == 10 + MAX_EPOCHS - 1
     assert again.robots["r1"].retired == state.robots["r1"].retired
+
+
+def test_two_sources_under_one_id_are_noticed_once_and_a_reboot_is_not(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG))])
+    # A reboot: epoch 1 ends, epoch 2 begins, two in-flight scans of epoch 1 arrive late.
+    reboot = [("r1", "scan", scan_bytes(k, epoch=1)) for k in range(20)]
+    reboot += [("r1", "scan", scan_bytes(k, epoch=2)) for k in range(3)] + [("r1", "scan", scan_bytes(20, epoch=1))]
+    reboot += [("r1", "scan", scan_bytes(k, epoch=2)) for k in range(3, 20)]
+    outcomes, _ = run(state, journal, reboot)
+    assert not any(o.conflict for o in outcomes) and state.robots["r1"].watch.conflict is None
+    # Two robots started with the same id: their epochs interleave.
+    twins = [("r1", "scan", scan_bytes(k, epoch=e)) for k in range(20, 40) for e in (2, 3)]
+    outcomes, _ = run(state, journal, twins)
+    raised = [o.conflict for o in outcomes if o.conflict is not None]
+    assert len(raised) == 1 and raised[0].reason == "alternating_epochs"  # once, not per message
+    assert "epochs" in raised[0].detail
+
+
+def test_two_configs_replacing_each_other_are_noticed(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    a, b = encode(CONFIG), encode(RobotConfig(robot_id="r1", preset="ring24"))
+    outcomes, _ = run(state, journal, [("r1", "config", a), ("r1", "config", b)])  # a real reconfiguration
+    assert not any(o.conflict for o in outcomes)
+    outcomes, _ = run(state, journal, [("r1", "config", c) for _ in range(10) for c in (a, b)])
+    raised = [o.conflict for o in outcomes if o.conflict is not None]
+    assert len(raised) == 1 and raised[0].reason == "alternating_configs"
