@@ -162,9 +162,11 @@ def add_mapper(sub: SubParsers[argparse.ArgumentParser]) -> None:
 
 def cmd_mapper(args: argparse.Namespace) -> int:
     from services.cli import mapper_settings
+    from services.datadir import private_dir
     from services.mapper.node import MapperNode
 
     setup_logging(args.log_json)
+    private_dir(args.data_dir)  # its snapshots hold the maps: 0700, as the ingest's and the server's
     session = open_session(args)
     owned = tuple(m.strip() for m in args.maps.split(",") if m.strip()) or ("*",)
     node = MapperNode(session, KeySpace(args.key_prefix), mapper_settings(args), owned, args.node_id,

@@ -200,6 +200,8 @@ class IngestService:
                                   f"the ingest queue holds this robot's share ({share} bytes)", count=n)
             if now - self._overload_noticed.get(robot_id, -1e9) < self._settings.overload_notice_s:
                 continue
+            if len(self._overload_noticed) > 100_000:  # bounded however many ids flood: forget them all
+                self._overload_noticed.clear()
             self._overload_noticed[robot_id] = now
             reject = overloaded_reject(robot_id, n, share)
             self._session.put(self._keys.robot(robot_id, "reject"), encode(reject))
