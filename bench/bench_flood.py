@@ -194,8 +194,8 @@ def phase(name: str, seconds: float) -> dict[str, object]:
             done.set()
             totals = server.get_json("/v1/robots")["robots"]
             lat = np.array(honest.latency_s) if honest.latency_s else np.array([np.nan])
-            refused = {r["robot_id"]: {**r["counts"]["refused"], "overloaded": r["counts"]["overloaded"]}
-                       for r in totals if r["counts"]["refused"] or r["counts"]["overloaded"]}
+            refused = {r["robot_id"]: {**r["counts"]["refused"], "overloaded": r["counts"].get("overloaded", 0)}
+                       for r in totals if r["counts"]["refused"] or r["counts"].get("overloaded")}
             accepted = sum(r["counts"]["accepted"] for r in totals if r["robot_id"].startswith("honest"))
         finally:
             server.stop()

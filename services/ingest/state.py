@@ -191,6 +191,14 @@ class IngestState:
             return self._refuse(robot_id, RejectReason.UNKNOWN_ROBOT,
                                 "no config received for this robot: publish its config first",
                                 epoch=scan.epoch, seq=scan.seq, retry=True)
+        watermark = self._watermark(rec, scan.epoch)
+        if watermark is not None and scan.seq > watermark + MAX_SEQ_AHEAD:
+            # Checked before the epoch is made: a scan that is not journaled must not start (or retire) an
+            # epoch, or the journal's replay would rebuild other epochs than the live path kept.
+            return self._refuse(robot_id, RejectReason.SEQ_TOO_FAR_AHEAD,
+                                f"seq {scan.seq} is more than {MAX_SEQ_AHEAD} ahead of the watermark"
+                                f" {watermark}; send the earlier scans first",
+                                epoch=scan.epoch, seq=scan.seq, retry=True)
         progress = self._progress(rec, scan.epoch)
         if progress is None:
             return self._refuse(robot_id, RejectReason.STALE_EPOCH,
@@ -200,11 +208,6 @@ class IngestState:
             rec.duplicates += 1
             self.totals["duplicates"] += 1
             return Outcome(robot_id, ack_epoch=scan.epoch)
-        if scan.seq > progress.watermark + MAX_SEQ_AHEAD:
-            return self._refuse(robot_id, RejectReason.SEQ_TOO_FAR_AHEAD,
-                                f"seq {scan.seq} is more than {MAX_SEQ_AHEAD} ahead of the watermark"
-                                f" {progress.watermark}; send the earlier scans first",
-                                epoch=scan.epoch, seq=scan.seq, retry=True)
         problem = _check_against_config(scan, rec.config)
         if problem is None:
             lower, upper = progress.stamp_bounds(scan.seq)
@@ -228,8 +231,11 @@ class IngestState:
         rec = self.robots.get(robot_id)
         if rec is None or rec.config is None or epoch is None or seq is None:
             return out
+        watermark = self._watermark(rec, epoch)
+        if watermark is None or seq > watermark + MAX_SEQ_AHEAD:
+            return out  # a retired epoch, or too far ahead to remember: nothing settled, no epoch made
         progress = self._progress(rec, epoch)
-        if progress is None or progress.is_settled(seq) or seq > progress.watermark + MAX_SEQ_AHEAD:
+        if progress is None or progress.is_settled(seq):
             return out
         out.slot = self._new_slot(PendingEntry(robot_id, "refused", epoch, seq, reason.value.encode()))
         self._settle_refused(progress, seq)
@@ -282,6 +288,14 @@ class IngestState:
     def _apply_config(rec: RobotRecord, config: RobotConfig, payload: bytes) -> None:
         rec.config = config
         rec.config_payload = payload
+
+    @staticmethod
+    def _watermark(rec: RobotRecord, epoch: int) -> int | None:
+        """The epoch's watermark (-1 for one not started yet) without starting it; None if it is retired."""
+        progress = rec.epochs.get(epoch)
+        if progress is not None:
+            return progress.watermark
+        return None if epoch in rec.retired else -1
 
     @staticmethod
     def _progress(rec: RobotRecord, epoch: int) -> EpochProgress | None:

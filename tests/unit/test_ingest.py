@@ -161,3 +161,19 @@ def test_two_configs_replacing_each_other_are_noticed(tmp_path: Path) -> None:
     outcomes, _ = run(state, journal, [("r1", "config", c) for _ in range(10) for c in (a, b)])
     raised = [o.conflict for o in outcomes if o.conflict is not None]
     assert len(raised) == 1 and raised[0].reason == "alternating_configs"
+
+
+def test_a_refused_scan_starts_no_epoch_so_replay_keeps_the_same_epochs(tmp_path: Path) -> None:
+    from services.ingest.state import MAX_EPOCHS, MAX_SEQ_AHEAD
+
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG)), ("r1", "scan", scan_bytes(0, epoch=1))])
+    far = [("r1", "scan", scan_bytes(MAX_SEQ_AHEAD + 5, epoch=100 + k)) for k in range(MAX_EPOCHS)]
+    far += [("r1", "scan", scan_bytes(MAX_SEQ_AHEAD + 5, epoch=200, ranges=[1.0] * 3))]  # refused twice over
+    outcomes, _ = run(state, journal, far)
+    assert all(o.reject is not None and o.slot is None for o in outcomes)
+    assert list(state.robots["r1"].epochs) == [1] and state.robots["r1"].retired == ()
+    again = IngestState()
+    for entry in journal.entries():
+        again.replay(entry)
+    assert list(again.robots["r1"].epochs) == list(state.robots["r1"].epochs)
