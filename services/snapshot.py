@@ -141,8 +141,8 @@ def choose(store: SnapshotStore, journal: Journal) -> tuple[int, dict[str, Any]]
     jseq, data = found
     snap_id = data.get("journal_id")
     aside = (f"Put back the journal these snapshots were taken with (a good backup ending at position {jseq} or "
-             f"later); or, to give up what is missing, move {store.directory} and {journal.path} aside and start "
-             "empty (robots then need a new epoch).")
+             f"later); or, to give up what is missing, move {store.directory} and {journal.path} (with its -wal and "
+             "-shm files) aside and start empty (robots then need a new epoch: their acked seqs are gone).")
     if snap_id is not None and snap_id != journal.journal_id:
         new = " (it did not exist: a new empty one was made)" if journal.created else ""
         msg = (f"snapshot {jseq} was taken with journal id {snap_id}, but the {where} is another journal{new}: it "
