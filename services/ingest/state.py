@@ -14,14 +14,17 @@ from dataclasses import dataclass, field
 
 from schemas.codec import decode
 from schemas.errors import WireError
-from schemas.wire import Reject, RejectReason, RobotConfig, Scan
+from schemas.wire import MAX_PAYLOAD_BYTES, Reject, RejectReason, RobotConfig, Scan
 from services.ingest.journal import JournalEntry, PendingEntry
+from services.ingest.takeover import Conflict, TakeoverWatch
 from services.observation import Observation
 
 # A robot may run this far ahead of its watermark; beyond, scans are refused with retry (memory bound).
 MAX_SEQ_AHEAD = 100_000
-# Epochs remembered per robot; a scan from an older one is refused as stale.
+# Epochs remembered per robot (the most recently started); a scan of an epoch dropped from them is
+# refused as stale (up to MAX_RETIRED dropped epochs are remembered; any other epoch starts a new boot).
 MAX_EPOCHS = 8
+MAX_RETIRED = 1024
 # Robots whose refusals are counted individually; more unknown ids are pooled under OVERFLOW_ID.
 MAX_ROBOTS = 100_000
 OVERFLOW_ID = "_other"
@@ -72,16 +75,25 @@ class RobotRecord:
     robot_id: str
     config: RobotConfig | None = None
     config_payload: bytes | None = None
-    epochs: dict[int, EpochProgress] = field(default_factory=dict)
+    epochs: dict[int, EpochProgress] = field(default_factory=dict)  # in the order they started
+    retired: tuple[int, ...] = ()  # epochs dropped from ``epochs``, the latest last
     accepted: int = 0
     duplicates: int = 0
     refused: Counter[str] = field(default_factory=Counter)
+    overloaded: int = 0
     last_scan: Scan | None = None
     last_seen_unix_s: float | None = None
+    watch: TakeoverWatch | None = None  # made at the first scan or config change (older snapshots lack it)
+
+    def takeover(self) -> TakeoverWatch:
+        if self.watch is None:
+            self.watch = TakeoverWatch()
+        return self.watch
 
     @property
     def newest_epoch(self) -> int | None:
-        return max(self.epochs) if self.epochs else None
+        """The epoch started last (the robot's current boot), whatever its number."""
+        return next(reversed(self.epochs)) if self.epochs else None
 
 
 @dataclass
@@ -92,6 +104,7 @@ class Outcome:
     reject: Reject | None = None
     ack_epoch: int | None = None  # publish the watermark of this epoch
     slot: _Slot | None = None
+    conflict: Conflict | None = None  # two sources under this robot id, first seen now: log it
 
 
 class IngestState:
@@ -124,6 +137,15 @@ class IngestState:
         reject = Reject(robot_id=rec.robot_id, epoch=epoch, seq=seq, reason=reason, detail=detail, retry=retry)
         return Outcome(robot_id, reject=reject)
 
+    def count_overloaded(self, robot_id: str, n: int) -> None:
+        """Messages the queue had no room for (nothing decoded, nothing settled: they come again)."""
+        self.record(robot_id).overloaded += n
+
+    def refuse_oversized(self, robot_id: str, size_bytes: int) -> Outcome:
+        """A payload over the wire limit, refused from its size alone (its bytes were never queued)."""
+        return self._refuse(robot_id, RejectReason.OVERSIZED,
+                            f"payload of {size_bytes} bytes exceeds {MAX_PAYLOAD_BYTES}", epoch=None, seq=None)
+
     # ------------------------------------------------------------------ live path
 
     def handle(self, robot_id: str, kind: str, payload: bytes, now_unix_s: float | None = None) -> Outcome:
@@ -152,7 +174,7 @@ class IngestState:
         slot = self._new_slot(PendingEntry(robot_id, "config", None, None, payload))
         self._apply_config(rec, config, payload)
         self.totals["configs"] += 1
-        return Outcome(robot_id, slot=slot)
+        return Outcome(robot_id, slot=slot, conflict=rec.takeover().new_config(payload, now))
 
     def _handle_scan(self, robot_id: str, payload: bytes, now: float) -> Outcome:
         try:
@@ -169,20 +191,23 @@ class IngestState:
             return self._refuse(robot_id, RejectReason.UNKNOWN_ROBOT,
                                 "no config received for this robot: publish its config first",
                                 epoch=scan.epoch, seq=scan.seq, retry=True)
+        watermark = self._watermark(rec, scan.epoch)
+        if watermark is not None and scan.seq > watermark + MAX_SEQ_AHEAD:
+            # Checked before the epoch is made: a scan that is not journaled must not start (or retire) an
+            # epoch, or the journal's replay would rebuild other epochs than the live path kept.
+            return self._refuse(robot_id, RejectReason.SEQ_TOO_FAR_AHEAD,
+                                f"seq {scan.seq} is more than {MAX_SEQ_AHEAD} ahead of the watermark"
+                                f" {watermark}; send the earlier scans first",
+                                epoch=scan.epoch, seq=scan.seq, retry=True)
         progress = self._progress(rec, scan.epoch)
         if progress is None:
             return self._refuse(robot_id, RejectReason.STALE_EPOCH,
-                                f"epoch {scan.epoch} is older than the {MAX_EPOCHS} epochs kept",
+                                f"epoch {scan.epoch} was retired: {MAX_EPOCHS} newer epochs started since",
                                 epoch=scan.epoch, seq=scan.seq)
         if progress.is_settled(scan.seq):
             rec.duplicates += 1
             self.totals["duplicates"] += 1
             return Outcome(robot_id, ack_epoch=scan.epoch)
-        if scan.seq > progress.watermark + MAX_SEQ_AHEAD:
-            return self._refuse(robot_id, RejectReason.SEQ_TOO_FAR_AHEAD,
-                                f"seq {scan.seq} is more than {MAX_SEQ_AHEAD} ahead of the watermark"
-                                f" {progress.watermark}; send the earlier scans first",
-                                epoch=scan.epoch, seq=scan.seq, retry=True)
         problem = _check_against_config(scan, rec.config)
         if problem is None:
             lower, upper = progress.stamp_bounds(scan.seq)
@@ -196,7 +221,7 @@ class IngestState:
         self._settle_scan(rec, progress, slot, rec.config, scan)
         rec.accepted += 1
         self.totals["accepted"] += 1
-        return Outcome(robot_id, ack_epoch=scan.epoch, slot=slot)
+        return Outcome(robot_id, ack_epoch=scan.epoch, slot=slot, conflict=rec.takeover().new_scan(scan.epoch, now))
 
     def _refuse_settling(
         self, robot_id: str, reason: RejectReason, detail: str, epoch: int | None, seq: int | None
@@ -206,12 +231,17 @@ class IngestState:
         rec = self.robots.get(robot_id)
         if rec is None or rec.config is None or epoch is None or seq is None:
             return out
+        watermark = self._watermark(rec, epoch)
+        if watermark is None or seq > watermark + MAX_SEQ_AHEAD:
+            return out  # a retired epoch, or too far ahead to remember: nothing settled, no epoch made
         progress = self._progress(rec, epoch)
-        if progress is None or progress.is_settled(seq) or seq > progress.watermark + MAX_SEQ_AHEAD:
+        if progress is None or progress.is_settled(seq):
             return out
         out.slot = self._new_slot(PendingEntry(robot_id, "refused", epoch, seq, reason.value.encode()))
         self._settle_refused(progress, seq)
         out.ack_epoch = epoch
+        if out.reject is not None:
+            out.reject = out.reject.model_copy(update={"settled": True})
         return out
 
     def commit(self, jseqs: list[int]) -> list[Observation]:
@@ -260,15 +290,24 @@ class IngestState:
         rec.config_payload = payload
 
     @staticmethod
+    def _watermark(rec: RobotRecord, epoch: int) -> int | None:
+        """The epoch's watermark (-1 for one not started yet) without starting it; None if it is retired."""
+        progress = rec.epochs.get(epoch)
+        if progress is not None:
+            return progress.watermark
+        return None if epoch in rec.retired else -1
+
+    @staticmethod
     def _progress(rec: RobotRecord, epoch: int) -> EpochProgress | None:
         progress = rec.epochs.get(epoch)
         if progress is not None:
             return progress
+        if epoch in rec.retired:
+            return None
         if len(rec.epochs) >= MAX_EPOCHS:
-            oldest = min(rec.epochs)
-            if epoch < oldest:
-                return None
-            del rec.epochs[oldest]
+            first = next(iter(rec.epochs))  # the least recently started, whatever its number
+            del rec.epochs[first]
+            rec.retired = (*rec.retired, first)[-MAX_RETIRED:]
         progress = rec.epochs[epoch] = EpochProgress()
         return progress
 
@@ -277,7 +316,7 @@ class IngestState:
         progress.settled[scan.seq] = scan.stamp_ns
         progress.held[scan.seq] = _Held(slot, config, scan)
         newest = rec.last_scan
-        if newest is None or (scan.epoch, scan.seq) > (newest.epoch, newest.seq):
+        if scan.epoch == rec.newest_epoch and (newest is None or newest.epoch != scan.epoch or scan.seq > newest.seq):
             rec.last_scan = scan
         self._advance(progress)
 

@@ -64,7 +64,7 @@ def test_every_bad_message_is_refused_and_good_ones_flow(tmp_path: Path) -> None
 def test_duplicates_dropped_and_out_of_order_released_in_seq_order(tmp_path: Path) -> None:
     state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
     msgs = [("r1", "config", encode(CONFIG))] + [("r1", "scan", scan_bytes(s)) for s in (2, 0, 0, 3, 1, 2)]
-    outcomes, released = run(state, journal, msgs)
+    _, released = run(state, journal, msgs)
     assert [o.scan.seq for o in released] == [0, 1, 2, 3]
     assert state.robots["r1"].duplicates == 2
     assert journal.count() == 5  # config + 4 scans
@@ -109,3 +109,71 @@ def test_replay_rebuilds_same_state_and_release_order(tmp_path: Path) -> None:
     # After the restart a resend is a duplicate.
     outcome = again.handle("r1", "scan", scan_bytes(1), 0.0)
     assert outcome.reject is None and outcome.slot is None and again.robots["r1"].duplicates == 1
+
+
+def test_any_new_epoch_starts_a_boot_even_a_lower_one(tmp_path: Path) -> None:
+    from services.ingest.state import MAX_EPOCHS
+
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG))])
+    _, released = run(state, journal, [("r1", "scan", scan_bytes(k, epoch=1_000)) for k in range(3)])
+    assert len(released) == 3
+    # The robot's clock went back: a lower epoch is a new boot, not stale, and is the one shown.
+    outcomes, released = run(state, journal, [("r1", "scan", scan_bytes(0, epoch=5))])
+    assert outcomes[0].reject is None and [o.scan.epoch for o in released] == [5]
+    assert state.robots["r1"].newest_epoch == 5 and state.robots["r1"].last_scan.epoch == 5
+    # A late resend of the previous boot still settles (as a duplicate) and does not change the current one.
+    outcomes, _ = run(state, journal, [("r1", "scan", scan_bytes(2, epoch=1_000))])
+    assert outcomes[0].ack_epoch == 1_000 and state.robots["r1"].newest_epoch == 5
+    run(state, journal, [("r1", "scan", scan_bytes(0, epoch=10 + k)) for k in range(MAX_EPOCHS)])
+    outcomes, _ = run(state, journal, [("r1", "scan", scan_bytes(3, epoch=1_000))])  # retired by 8 newer boots
+    assert outcomes[0].reject is not None and outcomes[0].reject.reason == RejectReason.STALE_EPOCH
+    assert not outcomes[0].reject.settled
+    again = IngestState()  # the journal replays to the same state
+    for entry in journal.entries():
+        again.replay(entry)
+    assert again.robots["r1"].newest_epoch == state.robots["r1"].newest_epoch == 10 + MAX_EPOCHS - 1
+    assert again.robots["r1"].retired == state.robots["r1"].retired
+
+
+def test_two_sources_under_one_id_are_noticed_once_and_a_reboot_is_not(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG))])
+    # A reboot: epoch 1 ends, epoch 2 begins, two in-flight scans of epoch 1 arrive late.
+    reboot = [("r1", "scan", scan_bytes(k, epoch=1)) for k in range(20)]
+    reboot += [("r1", "scan", scan_bytes(k, epoch=2)) for k in range(3)] + [("r1", "scan", scan_bytes(20, epoch=1))]
+    reboot += [("r1", "scan", scan_bytes(k, epoch=2)) for k in range(3, 20)]
+    outcomes, _ = run(state, journal, reboot)
+    assert not any(o.conflict for o in outcomes) and state.robots["r1"].watch.conflict is None
+    # Two robots started with the same id: their epochs interleave.
+    twins = [("r1", "scan", scan_bytes(k, epoch=e)) for k in range(20, 40) for e in (2, 3)]
+    outcomes, _ = run(state, journal, twins)
+    raised = [o.conflict for o in outcomes if o.conflict is not None]
+    assert len(raised) == 1 and raised[0].reason == "alternating_epochs"  # once, not per message
+    assert "epochs" in raised[0].detail
+
+
+def test_two_configs_replacing_each_other_are_noticed(tmp_path: Path) -> None:
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    a, b = encode(CONFIG), encode(RobotConfig(robot_id="r1", preset="ring24"))
+    outcomes, _ = run(state, journal, [("r1", "config", a), ("r1", "config", b)])  # a real reconfiguration
+    assert not any(o.conflict for o in outcomes)
+    outcomes, _ = run(state, journal, [("r1", "config", c) for _ in range(10) for c in (a, b)])
+    raised = [o.conflict for o in outcomes if o.conflict is not None]
+    assert len(raised) == 1 and raised[0].reason == "alternating_configs"
+
+
+def test_a_refused_scan_starts_no_epoch_so_replay_keeps_the_same_epochs(tmp_path: Path) -> None:
+    from services.ingest.state import MAX_EPOCHS, MAX_SEQ_AHEAD
+
+    state, journal = IngestState(), Journal(tmp_path / "j.sqlite3")
+    run(state, journal, [("r1", "config", encode(CONFIG)), ("r1", "scan", scan_bytes(0, epoch=1))])
+    far = [("r1", "scan", scan_bytes(MAX_SEQ_AHEAD + 5, epoch=100 + k)) for k in range(MAX_EPOCHS)]
+    far += [("r1", "scan", scan_bytes(MAX_SEQ_AHEAD + 5, epoch=200, ranges=[1.0] * 3))]  # refused twice over
+    outcomes, _ = run(state, journal, far)
+    assert all(o.reject is not None and o.slot is None for o in outcomes)
+    assert list(state.robots["r1"].epochs) == [1] and state.robots["r1"].retired == ()
+    again = IngestState()
+    for entry in journal.entries():
+        again.replay(entry)
+    assert list(again.robots["r1"].epochs) == list(state.robots["r1"].epochs)
