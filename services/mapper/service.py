@@ -43,7 +43,7 @@ from services.mapper.pose import MotionModel, PoseTracker, ellipse90
 from services.mapper.scan_prep import prepare_scan
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
-from services.mapper.update import integrate_readings
+from services.mapper.update import integrate_readings, sensor_world_poses
 from services.mapper.update_uncertain import integrate_readings_uncertain
 from services.observation import Observation
 from services.planning.topology import TopologyGraph
@@ -465,8 +465,13 @@ class MapperService:
         else:
             n_no_echo = scan.ranges_m.count(None)  # all sonars: a list count costs less than numpy here
         if not uncertain and (table.has_ir or state.dynamic is not None):
-            # The per-scan fusion path: everything before it first, then this scan alone.
+            # The per-scan fusion path: everything before it first, then this scan alone. Its sonar echoes
+            # feed the line extractor as on every other path (the features must not depend on map options).
             self._flush_group(state, grid, g)
+            sonar_echo = table.is_sonar & np.isfinite(ranges)
+            if sonar_echo.any():
+                self._feed_lines(state, obs.robot_id, sensor_world_poses(pose, table.mounts), ranges, sonar_echo,
+                                 table)
             n_used = 0
             if self._scan_is_fresh(table, pose, min_move, min_turn):
                 self._integrate_scan(state, grid, table.layout, pose, ranges, scan.stamp_ns)
@@ -513,8 +518,7 @@ class MapperService:
             table.last_pose[use | ir] = poses[use | ir]
         sonar_echo = table.is_sonar & echo
         if sonar_echo.any():
-            # Every sonar echo, rate limit or not: the line fit wants all returns (ALGORITHMS.md 7).
-            state.lines.add(obs.robot_id, poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
+            self._feed_lines(state, obs.robot_id, poses, ranges, sonar_echo, table)
         certain = anchor_certain or not hold
         if not certain and g.pending and g.certain:
             # Per-scan semantics: the certain scans before this one are fused before its evidence,
@@ -531,6 +535,15 @@ class MapperService:
             state.readings_integrated += n_ir
             integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
         g.anchor, g.residual, g.pending, g.certain, g.hold = pose, residual, True, certain, hold
+
+    @staticmethod
+    def _feed_lines(  # noqa: PLR0917 (one scan's arrays)
+        state: MapState, robot_id: str, sensor_poses: np.ndarray, ranges: np.ndarray, sonar_echo: np.ndarray,
+        table: _SensorTable,
+    ) -> None:
+        """Every sonar echo of a scan (m,) mask, rate limit or not, to the map's line extractor: the line fit
+        wants all returns (ALGORITHMS.md 7), whatever the model, fusion mode or dynamic layer."""
+        state.lines.add(robot_id, sensor_poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
 
     # ------------------------------------------------------------------ anchor policy and accounting
 

@@ -23,6 +23,7 @@ from schemas.wire import Pose2D, Reject, RejectReason, RobotConfig, Scan
 from schemas.zenoh_conf import zenoh_config_json5
 from services.quality import blank_weighted_match, occupancy_scores, weighted_match
 from tests.integration.procs import run_sim, serving, wait_until
+from tests.integration.test_lines_every_option import on_walls_fraction
 
 pytestmark = pytest.mark.integration
 KEYS = KeySpace()
@@ -202,6 +203,9 @@ def test_sonar_and_ir_robot_over_zenoh_with_fusion_and_dynamic_layer(tmp_path: P
         assert status == 200, body[:200]
         layer = np.load(io.BytesIO(body))
         assert layer.shape[0] > 0 and float(layer.max()) > 0.5  # something moved, or was new, recently
+        # The per-scan fusion path (IR, dynamic layer) feeds the wall lines as every other path does.
+        lines = srv.get_json("/v1/maps/f/lines")["segments"]
+        assert len(lines) >= 2 and on_walls_fraction(lines) >= 0.8, lines
         status, headers, _ = srv.get_bytes("/v1/maps/f/dynamic?format=png")
         assert status == 200 and headers["content-type"] == "image/png"
         status, headers, body = srv.get_bytes("/v1/maps/nope/dynamic")
