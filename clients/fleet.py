@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass
@@ -22,6 +23,15 @@ from schemas.keys import KeySpace
 from schemas.zenoh_conf import zenoh_config_json5
 
 log = logging.getLogger("sonarmap.fleet")
+
+
+def run_robot_prefix(kind: str = "sim") -> str:
+    """A robot id prefix of its own for one simulator run: ``KIND-xxxxxx-`` (6 random hex digits).
+
+    Two fleets publishing one robot id would write into each other's robots (their scans, acks and
+    epochs mixed), so every run names its robots apart unless told otherwise (``--robot-prefix``).
+    """
+    return f"{kind}-{secrets.token_hex(3)}-"
 
 
 @dataclass(frozen=True)

@@ -40,10 +40,13 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--simulate", type=int, default=0, metavar="N", help="also drive N simulated robots (default 0)")
     p.add_argument("--world", default="office", help="world of the simulated robots: office, room, min1997_g1, "
                    "min1997_g2 (default office)")
-    p.add_argument("--sim-rate", type=float, default=10.0, help="scan rate of each simulated robot in Hz")
-    p.add_argument("--seed", type=int, default=1, help="seed of the simulated fleet")
+    p.add_argument("--sim-rate", type=float, default=10.0, help="scan rate of each simulated robot in Hz (default 10)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the simulated fleet (default 1)")
+    p.add_argument("--sim-robot-prefix", default=None, metavar="PREFIX",
+                   help="the simulated robots' ids are PREFIX1, PREFIX2, ... (default: sim-xxxxxx- with 6 random hex "
+                   "digits per run, so two fleets never take over each other's robot ids)")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
-    p.add_argument("--status-every", type=float, default=10.0, help="seconds between status lines")
+    p.add_argument("--status-every", type=float, default=10.0, help="seconds between status lines (default 10)")
     p.add_argument("--log-json", action="store_true", help="log one JSON object per line")
     add_auth_flags(p)
     p.add_argument("--snapshot-every", type=float, default=60.0, metavar="S",
@@ -118,17 +121,30 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--robots", type=int, default=3, help="number of robots (default 3)")
     p.add_argument("--world", default="office", help="office, room, min1997_g1, min1997_g2 (default office)")
     p.add_argument("--map-id", default="default", help="map the robots write into (default 'default')")
-    p.add_argument("--rate-hz", type=float, default=10.0, help="scans per second per robot")
-    p.add_argument("--speed", type=float, default=0.4, help="robot speed in m/s")
-    p.add_argument("--preset", default="p3dx16", choices=["p3dx16", "ring24"], help="sonar ring")
+    p.add_argument("--rate-hz", type=float, default=10.0, help="scans per second per robot (default 10)")
+    p.add_argument("--speed", type=float, default=0.4,
+                   help="robot speed in m/s (with --navigate-to: its top speed; default 0.4)")
+    p.add_argument("--preset", default="p3dx16", choices=["p3dx16", "ring24"],
+                   help="sonar ring: p3dx16 (the Pioneer 3-DX's 16 sonars) or ring24 (24 in a 0.3 m circle); "
+                   "default p3dx16")
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many simulated seconds, then wait for the acks (default: run)")
-    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall-clock second")
-    p.add_argument("--seed", type=int, default=1, help="seed (robots, odometry error and sonar noise)")
-    p.add_argument("--robot-prefix", default="sim", help="robot ids are PREFIX1, PREFIX2, ...")
-    p.add_argument("--odometry-only", action="store_true",
-                   help="robots without a localiser: they report their drifting odometry and no pose_covariance "
-                   "(default: localised poses, truth plus 1 cm / 0.14 deg noise, with pose_covariance)")
+    p.add_argument("--speedup", type=float, default=1.0,
+                   help="simulated seconds per wall-clock second (default 1: real time)")
+    p.add_argument("--seed", type=int, default=1, help="seed (robots, odometry error and sonar noise; default 1)")
+    p.add_argument("--robot-prefix", default=None,
+                   help="robot ids are PREFIX1, PREFIX2, ... (default: sim-xxxxxx- with 6 random hex digits per run, "
+                   "so two runs never take over each other's robot ids; with --secure: the ids its configs were "
+                   "made for, so give the prefix)")
+    localisation = p.add_mutually_exclusive_group()
+    localisation.add_argument("--localised", dest="dead_reckoning", action="store_false",
+                              help="robots with a localiser: they report localised poses (truth plus 1 cm / 0.14 deg "
+                              "noise) with pose_covariance (the default)")
+    localisation.add_argument("--dead-reckoning", "--odometry-only", dest="dead_reckoning", action="store_true",
+                              help="robots without a localiser: they report their drifting odometry (Min et al. "
+                              "Table 1 error) and no pose_covariance, so the uncertainty features (growing "
+                              "ellipses, the uncertainty model's spread) can be seen; --odometry-only is the old name")
+    p.set_defaults(dead_reckoning=False)
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
     p.add_argument("--secure", type=Path, default=None, metavar="DIR",
                    help="a directory written by `sonarmap secure-config`: each robot connects with its own "
@@ -140,7 +156,8 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--start", action="append", default=[], metavar="X,Y,YAW_DEG",
                    help="with --navigate-to: a start pose, repeatable (default the Kang & Jin starts, moved to the "
                    "nearest free poses of the office world: 4.5,0.85,120 and 6.0,1.0,150)")
-    p.add_argument("--api-url", default="http://127.0.0.1:8080", help="with --navigate-to: the server's HTTP API")
+    p.add_argument("--api-url", default="http://127.0.0.1:8080",
+                   help="with --navigate-to: the server's HTTP API (default http://127.0.0.1:8080)")
     p.add_argument("--api-key", default=None, help="with --navigate-to: an API key with the read and plan scopes")
     p.set_defaults(func=cmd_sim)
 
@@ -153,9 +170,11 @@ def _add_schema(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("groundtruth", help="export a simulator world's ground-truth grid (npy + PGM/YAML)")
-    p.add_argument("--world", default="office")
-    p.add_argument("--resolution", type=float, default=0.05)
+    p = sub.add_parser("groundtruth", help="export a simulator world's ground-truth grid (npy + PGM/YAML)",
+                       description="Write a simulator world's ground-truth occupancy grid as OUT.npy (0 free, 1 "
+                       "occupied) and OUT.pgm with its YAML sidecar (a ROS map_server map), to score served maps.")
+    p.add_argument("--world", default="office", help="office, room, min1997_g1, min1997_g2 (default office)")
+    p.add_argument("--resolution", type=float, default=0.05, help="cell size in metres (default 0.05)")
     p.add_argument("--out", type=Path, required=True, help="output path without extension")
     p.set_defaults(func=cmd_groundtruth)
 
@@ -230,7 +249,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         zenoh_listen=tuple(args.zenoh_listen or [DEFAULT_SERVER_LISTEN]),
         zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
         mapper=mapper_settings(args), simulate=args.simulate, world=args.world,
-        sim_rate_hz=args.sim_rate, sim_seed=args.seed, status_every_s=args.status_every, log_json=args.log_json,
+        sim_rate_hz=args.sim_rate, sim_seed=args.seed, sim_robot_prefix=args.sim_robot_prefix,
+        status_every_s=args.status_every, log_json=args.log_json,
         api_keys_path=args.api_keys, open_read=args.open_read, snapshot_every_s=args.snapshot_every,
         snapshot_min_rows=args.snapshot_rows, snapshot_on_shutdown=not args.no_snapshot_on_shutdown,
     )
@@ -259,13 +279,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port = server.bound_port()
         if port is None:
             return
-        print(f"sonarmap: API listening on http://{settings.http_host}:{port} (OpenAPI at /docs)", flush=True)
+        base = f"http://{settings.http_host}:{port}"
+        print(f"sonarmap: API listening on {base} (viewer at {base}/, OpenAPI at {base}/docs)", flush=True)
         if settings.simulate > 0:
-            from clients.fleet import Fleet, FleetSettings
+            from clients.fleet import Fleet, FleetSettings, run_robot_prefix
 
+            prefix = settings.sim_robot_prefix if settings.sim_robot_prefix is not None else run_robot_prefix()
+            print(f"sonarmap: simulating robots {prefix}1..{prefix}{settings.simulate}", flush=True)
             fleet = Fleet(FleetSettings(connect=(settings.zenoh_listen[0],), robots=settings.simulate,
                                         world=settings.world, rate_hz=settings.sim_rate_hz, seed=settings.sim_seed,
-                                        key_prefix=settings.key_prefix))
+                                        key_prefix=settings.key_prefix, robot_prefix=prefix))
             fleet.start()
 
     threading.Thread(target=announce, name="announce", daemon=True).start()
@@ -288,19 +311,27 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from clients.fleet import Fleet, FleetSettings
+    from clients.fleet import Fleet, FleetSettings, run_robot_prefix
 
     setup_logging(False)
+    if args.robot_prefix is None:
+        if args.secure is not None:
+            raise SystemExit("sonarmap sim: --secure needs --robot-prefix (the robot ids its configs were made for)")
+        args.robot_prefix = run_robot_prefix()
     if args.navigate_to is not None:
         if args.secure is not None:
             raise SystemExit("sonarmap sim: --secure drives a plain fleet; --navigate-to connects with --connect")
+        if args.dead_reckoning:
+            raise SystemExit("sonarmap sim: --navigate-to drives localised robots (the planner needs their poses)")
         return _cmd_navigate(args)
+    print(f"sonarmap sim: robots {args.robot_prefix}1..{args.robot_prefix}{args.robots} "
+          f"({'dead reckoning' if args.dead_reckoning else 'localised'})", flush=True)
     fleet = Fleet(FleetSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), robots=args.robots,
                                 world=args.world, map_id=args.map_id, rate_hz=args.rate_hz, speed_m_s=args.speed,
                                 seed=args.seed, duration_s=args.duration, preset=args.preset,
                                 key_prefix=args.key_prefix, robot_prefix=args.robot_prefix,
                                 speedup=args.speedup, secure_dir=args.secure,
-                                localiser_sigma=None if args.odometry_only else FleetSettings.localiser_sigma))
+                                localiser_sigma=None if args.dead_reckoning else FleetSettings.localiser_sigma))
     try:
         with contextlib.suppress(KeyboardInterrupt):
             fleet.run()
@@ -329,7 +360,9 @@ def _cmd_navigate(args: argparse.Namespace) -> int:
                            speedup=args.speedup, duration_s=args.duration or 240.0, seed=args.seed,
                            preset=args.preset, key_prefix=args.key_prefix, robot_prefix=args.robot_prefix)
     try:
-        results = run_navigation(settings)
+        print(f"sonarmap sim: robots {args.robot_prefix}1..{args.robot_prefix}{len(settings.starts)} driving to "
+              f"({goal[0]:.2f}, {goal[1]:.2f}) for at most {settings.duration_s:.0f} simulated s", flush=True)
+        results = run_navigation(settings, lambda line: print(f"sonarmap sim: {line}", flush=True))
     except ValueError as error:  # a start pose too close to a wall of the world
         raise SystemExit(str(error)) from None
     for result in results:

@@ -9,7 +9,9 @@ from services.api.keys import SCOPES, KeyStore, new_key
 
 
 def add_keys(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("keys", help="create, list and revoke HTTP API keys (scopes read, plan, admin)")
+    p = sub.add_parser("keys", help="create, list and revoke HTTP API keys (scopes read, plan, admin)",
+                       description="Manage the hashed HTTP API key store: create a key (its secret is printed "
+                       "once), list key ids and scopes, revoke a key.")
     p.add_argument("--file", type=Path, default=Path("sonarmap-data/api-keys.json"),
                    help="the key store (default sonarmap-data/api-keys.json)")
     ops = p.add_subparsers(dest="op", required=True, metavar="OP")

@@ -62,7 +62,9 @@ def wait_for_signal() -> None:
 
 
 def add_router(sub: SubParsers[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("router", help="run a zenoh router (the hub of a multi-process or multi-host deployment)")
+    p = sub.add_parser("router", help="run a zenoh router (the hub of a multi-process or multi-host deployment)",
+                       description="Run a zenoh router: the hub the roles of a multi-process or multi-host "
+                       "deployment connect to (deploy/README.md).")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help=f"endpoint to listen on, repeatable (default {DEFAULT_SERVER_LISTEN}: loopback only)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -96,9 +98,12 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def add_ingest(sub: SubParsers[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("ingest", help="run the ingest role: validation, journal, acks; publishes per map")
+    p = sub.add_parser("ingest", help="run the ingest role: validation, journal, acks; publishes per map",
+                       description="Run the ingest role: it validates the robots' configs and scans, journals them "
+                       "durably, acks them and publishes the released observations per map for the mappers.")
     _zenoh_flags(p, listen_default=[], connect_default=[DEFAULT_SERVER_LISTEN])
-    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"), help="directory of the journal")
+    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
+                   help="directory of the journal (default ./sonarmap-data)")
     p.add_argument("--snapshot-every", type=float, default=60.0, metavar="S",
                    help="snapshot the validation state and release log every S seconds once the journal grew by "
                    "--snapshot-rows (0: only at shutdown; default 60); a restart replays only the rows after it")
@@ -144,12 +149,15 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 def add_mapper(sub: SubParsers[argparse.ArgumentParser]) -> None:
     from services.cli import add_mapping_flags
 
-    p = sub.add_parser("mapper", help="run a mapper owning some maps (all by default)")
+    p = sub.add_parser("mapper", help="run a mapper owning some maps (all by default)",
+                       description="Run a mapper: it applies the ingest's observations of the maps it owns and "
+                       "answers the api replicas' queries for them over zenoh.")
     _zenoh_flags(p, listen_default=[], connect_default=[DEFAULT_SERVER_LISTEN])
     p.add_argument("--maps", default="*", help="comma-separated map ids this mapper owns ('*': all; default)")
-    p.add_argument("--node-id", default="mapper1", help="name of this mapper in health and logs")
+    p.add_argument("--node-id", default="mapper1", help="name of this mapper in health and logs (default mapper1)")
     p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
-                   help="where the mapper keeps its snapshots and operator settings (contribution weights)")
+                   help="where the mapper keeps its snapshots and operator settings (contribution weights; default "
+                   "./sonarmap-data)")
     p.add_argument("--snapshot-every", type=float, default=60.0, metavar="S",
                    help="snapshot the maps every S seconds once --snapshot-rows more observations were applied "
                    "(0: only at shutdown; default 60); a restart loads the newest and catches up after it")
@@ -190,11 +198,14 @@ def cmd_mapper(args: argparse.Namespace) -> int:
 def add_api(sub: SubParsers[argparse.ArgumentParser]) -> None:
     from services.cli import add_auth_flags
 
-    p = sub.add_parser("api", help="run a stateless api replica (reads mappers and the ingest over zenoh)")
+    p = sub.add_parser("api", help="run a stateless api replica (reads mappers and the ingest over zenoh)",
+                       description="Run a stateless HTTP API replica (and the viewer at /): it reads the maps from "
+                       "the mappers and the robots from the ingest over zenoh.")
     _zenoh_flags(p, listen_default=[], connect_default=[DEFAULT_SERVER_LISTEN])
     p.add_argument("--http-host", default="127.0.0.1", help="HTTP bind address (default loopback only)")
     p.add_argument("--http-port", type=int, default=8080, help="HTTP port; 0 picks a free one (default 8080)")
-    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"), help="where the API key store lives")
+    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
+                   help="where the API key store lives (default ./sonarmap-data)")
     add_auth_flags(p)
     p.set_defaults(func=cmd_api)
 
@@ -221,7 +232,8 @@ def cmd_api(args: argparse.Namespace) -> int:
         for _ in range(1200):
             if server.started:
                 port = next(int(s.getsockname()[1]) for srv in server.servers for s in srv.sockets)
-                print(f"sonarmap api: listening on http://{args.http_host}:{port}", flush=True)
+                base = f"http://{args.http_host}:{port}"
+                print(f"sonarmap api: listening on {base} (viewer at {base}/, OpenAPI at {base}/docs)", flush=True)
                 return
             if server.should_exit:
                 return

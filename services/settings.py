@@ -23,6 +23,8 @@ class ServerSettings:
     world: str = "office"
     sim_rate_hz: float = 10.0
     sim_seed: int = 1
+    # Robot ids of the simulated fleet are PREFIX1, PREFIX2, ...; None: a prefix of its own per run.
+    sim_robot_prefix: str | None = None
     status_every_s: float = 10.0
     log_json: bool = False
     # API keys (services/api/auth.py): default <data-dir>/api-keys.json, created with an admin key.

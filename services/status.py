@@ -17,10 +17,17 @@ from typing import Any
 
 
 def add_status(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("status", help="print a live summary of a running server (health, maps, robots)")
-    p.add_argument("--url", default="http://127.0.0.1:8080", help="the server's HTTP API (default 127.0.0.1:8080)")
-    p.add_argument("--every", type=float, default=2.0, help="seconds between refreshes (default 2)")
-    p.add_argument("--once", action="store_true", help="print one summary and exit")
+    p = sub.add_parser("status", help="print a live summary of a running server (health, maps, robots)",
+                       description="A live summary of a running server read from its HTTP API: health (journal "
+                       "position, mapper lag), every map (version, tiles, scans, robots) and every robot (scans "
+                       "accepted, scans/s, refusals, last seen, 90%% pose ellipse, share of readings mapped). "
+                       "Redrawn in place on a terminal; --once prints one summary and exits.")
+    p.add_argument("--url", default="http://127.0.0.1:8080",
+                   help="the server's HTTP API, with or without http:// (default http://127.0.0.1:8080)")
+    p.add_argument("--every", type=float, default=2.0,
+                   help="seconds between refreshes; with --once, the window scans/s is measured over (default 2)")
+    p.add_argument("--once", action="store_true",
+                   help="print one summary and exit (it takes --every seconds: scans/s needs two readings)")
     p.add_argument("--api-key", default=None, help="an API key with the read scope (unless the server is open-read)")
     p.set_defaults(func=cmd_status)
 
@@ -74,13 +81,30 @@ def summary(url: str, previous: dict[str, tuple[float, int]] | None = None) -> t
     return "\n".join(lines), seen_now
 
 
+def base_url(url: str) -> str:
+    """The API's base URL: ``host:port`` (the form the help shows) gets http://; no trailing slash."""
+    url = url.strip().rstrip("/")
+    return url if "://" in url else f"http://{url}"
+
+
 def cmd_status(args: argparse.Namespace) -> int:
-    url = args.url.rstrip("/")
+    url = base_url(args.url)
+    if not (args.every > 0 and args.every < 3600):
+        msg = f"sonarmap status: --every must be within (0, 3600) s, got {args.every}"
+        raise SystemExit(msg)
     if args.api_key:
         _HEADERS["Authorization"] = f"Bearer {args.api_key}"
     tty = sys.stdout.isatty()
     previous = None
     try:
+        if args.once:
+            # scans/s is the change between two readings: take the first one a window before the summary.
+            try:
+                _, previous = summary(url)
+            except (urllib.error.URLError, OSError) as exc:
+                print(f"sonarmap at {url}: unreachable ({exc})", file=sys.stderr)
+                return 1
+            time.sleep(args.every)
         while True:
             try:
                 text, previous = summary(url, previous)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -68,15 +69,20 @@ class Child:
 
 
 def add_topology(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("topology", help="start router, ingest, mappers and api replicas on this host (one command)")
+    p = sub.add_parser("topology", help="start router, ingest, mappers and api replicas on this host (one command)",
+                       description="The one-host deployment in one command: a zenoh router, the ingest, one mapper "
+                       "per --mapper and --apis api replicas as child processes wired on loopback; it checks that "
+                       "its ports are free before starting anything and stops them all on SIGTERM or SIGINT "
+                       "(deploy/README.md).")
     p.add_argument("--router", default=DEFAULT_SERVER_LISTEN, help=f"router endpoint (default {DEFAULT_SERVER_LISTEN})")
-    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"), help="journal and mapper settings")
+    p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
+                   help="journal and mapper settings (default ./sonarmap-data)")
     p.add_argument("--mapper", action="append", metavar="NAME=MAPS",
                    help="a mapper and the maps it owns (comma-separated, '*' for all), repeatable "
                    "(default: one mapper m1 owning every map)")
     p.add_argument("--apis", type=int, default=2, help="api replicas (default 2)")
     p.add_argument("--http-port", type=int, default=8080,
-                   help="port of the first api replica; the others take the next ports (0: free ports)")
+                   help="port of the first api replica; the others take the next ports (0: free ports; default 8080)")
     p.add_argument("--mapper-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every mapper, repeatable (e.g. --mapper-arg=--model=uncertainty)")
     p.add_argument("--log-json", action="store_true", help="children log one JSON object per line")
@@ -129,10 +135,48 @@ def children(args: argparse.Namespace) -> list[Child]:
     return out
 
 
+def _port_in_use(host: str, port: int) -> str | None:
+    """Why (host, port) cannot be listened on now, or None. SO_REUSEADDR as the servers set it, so a port
+    only in TIME_WAIT counts as free."""
+    try:
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((host, port))
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+def busy_ports(args: argparse.Namespace) -> list[str]:
+    """The ports the topology would listen on that are taken: the router's tcp endpoint and the api replicas'
+    HTTP ports (none with --http-port 0, or with --secure: the router's config names its own)."""
+    wanted: list[tuple[str, str, int]] = []
+    if args.secure is None:
+        proto, _, address = args.router.partition("/")
+        host, _, port = address.rpartition(":")
+        if proto in {"tcp", "tls", "quic", "udp"} and port.isdigit():
+            wanted.append(("router", host.strip("[]") or "0.0.0.0", int(port)))
+    if args.http_port != 0:
+        wanted += [(f"api{k + 1}", "127.0.0.1", args.http_port + k) for k in range(args.apis)]
+    out = []
+    for name, host, port in wanted:
+        why = _port_in_use(host, port)
+        if why is not None:
+            out.append(f"{name}: {host}:{port} ({why})")
+    return out
+
+
 def cmd_topology(args: argparse.Namespace) -> int:
     from services.api.auth import ensure_store
 
     setup_logging(False)
+    # Before anything starts: a taken port would otherwise surface as one child failing after the others ran.
+    busy = busy_ports(args)
+    if busy:
+        print("sonarmap topology: ports already in use, nothing started: " + "; ".join(busy)
+              + " (--router, --http-port; 0 picks free HTTP ports)", file=sys.stderr, flush=True)
+        return 2
     # One key store for every api replica, created before they start (printed once).
     keys_path = args.data_dir / "api-keys.json"
     _, secret = ensure_store(keys_path)
@@ -152,7 +196,10 @@ def cmd_topology(args: argparse.Namespace) -> int:
             if not child.wait_ready(180.0):
                 log.error("%s did not start:\n%s", child.name, "\n".join(child.lines[-20:]))
                 return 1
-        print("sonarmap topology: ready (" + ", ".join(c.name for c in procs) + ")", flush=True)
+        viewers = [line.split("listening on ")[1].split(maxsplit=1)[0] + "/" for c in procs
+                   for line in c.lines if c.name.startswith("api") and "listening on http" in line]
+        print("sonarmap topology: ready (" + ", ".join(c.name for c in procs) + "); viewer at " + ", ".join(viewers),
+              flush=True)
         reported: set[str] = set()
         while not stop.wait(0.5):
             for child in procs:

@@ -24,6 +24,7 @@ import logging
 import math
 import time
 import urllib.error
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -256,8 +257,30 @@ def parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
-def run_navigation(settings: NavSettings) -> list[NavResult]:
-    """Drive every start to the goal (module docstring); results per robot, in the order of the starts."""
+# Simulated seconds between progress lines (run_navigation's ``progress``).
+PROGRESS_EVERY_S = 10.0
+
+
+def progress_line(now_s: float, navigators: list[Navigator], goal_xy_m: tuple[float, float]) -> str:
+    """One line of where every robot is: ``t=20 s: nav1 3.2 m to go, nav2 reached``."""
+    parts = []
+    for nav in navigators:
+        if nav.result.reached:
+            parts.append(f"{nav.robot_id} reached the goal")
+        elif nav.body.collided:
+            parts.append(f"{nav.robot_id} collided")
+        else:
+            to_go = math.hypot(nav.body.pose[0] - goal_xy_m[0], nav.body.pose[1] - goal_xy_m[1])
+            parts.append(f"{nav.robot_id} at ({nav.body.pose[0]:.1f}, {nav.body.pose[1]:.1f}) {to_go:.1f} m to go, "
+                         f"{nav.result.plans} plans")
+    return f"t={now_s:.0f} s: " + ", ".join(parts)
+
+
+def run_navigation(settings: NavSettings, progress: Callable[[str], None] | None = None) -> list[NavResult]:
+    """Drive every start to the goal (module docstring); results per robot, in the order of the starts.
+
+    ``progress`` gets a line (``progress_line``) every PROGRESS_EVERY_S simulated seconds and whenever a robot
+    reaches the goal or collides."""
     world = get_world(settings.world)
     planner = PlannerClient(settings.api_url, timeout_s=settings.http_timeout_s, api_key=settings.api_key)
     navigators = [Navigator(f"{settings.robot_prefix}{k + 1}", world, start, settings, settings.seed * 1000 + k)
@@ -285,14 +308,20 @@ def run_navigation(settings: NavSettings) -> list[NavResult]:
                 nav.result.trajectory.append((float(nav.body.pose[0]), float(nav.body.pose[1]),
                                               float(nav.body.pose[2])))
             tick += 1
+            changed = False
             for k in list(active):
                 nav = navigators[k]
                 gx, gy = settings.goal_xy_m
                 if math.hypot(nav.body.pose[0] - gx, nav.body.pose[1] - gy) <= settings.goal_tolerance_m:
                     nav.result.reached, nav.result.time_s = True, tick * dt_s
                     active.remove(k)
+                    changed = True
                 elif nav.body.collided:
                     active.remove(k)
+                    changed = True
+            every = max(1, round(PROGRESS_EVERY_S / dt_s))
+            if progress is not None and (changed or tick % every == 0):
+                progress(progress_line(tick * dt_s, navigators, settings.goal_xy_m))
             delay = start_wall + tick * dt_s / settings.speedup - time.monotonic()
             if delay > 0:
                 time.sleep(delay)

@@ -27,7 +27,7 @@ _COUNT = f"() => ({_CANVASES})().reduce(([a, b], [d, f]) => [a + d, b + f], [0, 
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServeProcess]:
-    with serving(tmp_path_factory.mktemp("fleet"), extra=["--simulate", "3"]) as srv:
+    with serving(tmp_path_factory.mktemp("fleet"), extra=["--simulate", "3", "--sim-robot-prefix", "sim"]) as srv:
         assert wait_until(lambda: any(m["tiles"] >= 2 for m in srv.get_json("/v1/maps")["maps"]), 90.0), \
             "\n".join(srv.lines[-30:])
         yield srv

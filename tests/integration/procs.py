@@ -177,8 +177,12 @@ def wait_until(predicate: Any, timeout_s: float, interval_s: float = 0.2) -> boo
     return bool(predicate())
 
 
-def run_sim(endpoint: str, *args: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, *args]
+def run_sim(endpoint: str, *args: str, timeout_s: float = 300.0, own_prefix: bool = False
+            ) -> subprocess.CompletedProcess[str]:
+    """``sonarmap sim``: robots sim1, sim2, ... unless ``args`` name a --robot-prefix, or ``own_prefix`` leaves the
+    command its default (a random prefix per run)."""
+    prefix = [] if own_prefix or "--robot-prefix" in args else ["--robot-prefix", "sim"]
+    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, *prefix, *args]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False)
 
 

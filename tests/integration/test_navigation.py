@@ -155,6 +155,9 @@ def test_sim_navigate_command(server: ServeProcess) -> None:
     lines = [line for line in out.stdout.splitlines() if line.startswith("sonarmap sim: cli")]
     assert out.returncode == 0, out.stdout + out.stderr[-2000:]
     assert len(lines) == 2 and all("reached the goal" in line for line in lines), lines
+    # Progress while it runs: where each robot is, every 10 simulated seconds and when one arrives.
+    progress = [line for line in out.stdout.splitlines() if line.startswith("sonarmap sim: t=")]
+    assert progress and "m to go" in progress[0] and "reached the goal" in progress[-1], out.stdout
     bad_cmd = [sys.executable, "-m", "services.cli", "sim", "--navigate-to", "1,nan"]
     bad = subprocess.run(bad_cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
     assert bad.returncode != 0 and "--navigate-to wants 2" in bad.stderr
