@@ -1,7 +1,7 @@
-"""Encoders of a costmap for the API: an RGB PNG (+y up) and the npy of the uint8 costs.
+"""The RGB PNG encoder (services/api/render.py only writes greyscale ones) and the npy of a costmap's costs.
 
-services/api/render.py only writes greyscale PNGs, so the RGB one is here (same chunk layout, filter 0,
-same zlib levels). Both are pure and deterministic, so the costmap route can hand out strong ETags.
+Same chunk layout, filter 0 and zlib levels as the grey encoder; pure and deterministic, so the routes can
+hand out strong ETags. The costmap's picture is drawn by services/api/map_pictures.py.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import zlib
 
 import numpy as np
 
-from services.planning.costmap import Costmap, costmap_to_rgb
+from services.planning.costmap import Costmap
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _ZLIB_LEVEL_SMALL = 3
@@ -45,11 +45,6 @@ def encode_png_rgb(image: np.ndarray) -> bytes:
         _chunk(b"IDAT", zlib.compress(raw.tobytes(), level)),
         _chunk(b"IEND", b""),
     ))  # fmt: skip
-
-
-def costmap_png(costmap: Costmap) -> bytes:
-    """The costmap in costmap_to_rgb's colours, rows flipped so +y is up (like the grid PNG)."""
-    return encode_png_rgb(np.ascontiguousarray(costmap_to_rgb(costmap.cost)[::-1]))
 
 
 def costmap_npy(costmap: Costmap) -> bytes:

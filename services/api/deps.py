@@ -15,6 +15,7 @@ from fastapi import Depends, Path, Query, Request
 from schemas.keys import ID_PATTERN
 from services.api.backend import MapBackend
 from services.api.cache import Bbox, RenderCache
+from services.api.picture import MAX_SCALE, PictureOptions
 from services.errors import BadRequestError
 
 _BBOX_MAX_CHARS = 200
@@ -61,7 +62,18 @@ async def get_bbox(
     return parse_bbox(bbox)
 
 
+async def get_picture_options(
+    scale: Annotated[int, Query(ge=1, le=MAX_SCALE, description="png: pixels per map cell (nearest neighbour)")] = 1,
+    legend: Annotated[bool, Query(description="png: a legend of the palette beside the map")] = False,
+    scalebar: Annotated[bool, Query(description="png: a metric scale bar below the map")] = False,
+    axes: Annotated[bool, Query(description="png: axes in metres round the map, the origin's axes dotted")] = False,
+    title: Annotated[bool, Query(description="png: a title line (map id, version, picture, UTC time)")] = False,
+) -> PictureOptions:
+    return PictureOptions(scale, legend, scalebar, axes, title)
+
+
 BackendDep = Annotated[MapBackend, Depends(get_backend)]
+PictureDep = Annotated[PictureOptions, Depends(get_picture_options)]
 RenderCacheDep = Annotated[RenderCache, Depends(get_render_cache)]
 BboxDep = Annotated[Bbox | None, Depends(get_bbox)]
 MapIdPath = Annotated[str, Path(pattern=ID_PATTERN, description="map id")]

@@ -2,24 +2,22 @@
 
 JSON (segments with endpoints in the map frame, (rho, theta) with their covariance, support and the
 contributing robots), GeoJSON (a FeatureCollection of LineStrings in map metres), or a PNG of the map
-with the segments drawn over it in red.
+with the segments drawn over it in red (services/api/map_pictures.py, with the grid's png options).
 """
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter, Query
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import JSONResponse, Response
 
 from schemas.api import Problem, WallLines
-from services.api import render
 from services.api.backend import MapBackend
-from services.api.costmap_render import encode_png_rgb
-from services.api.deps import BackendDep, MapIdPath
+from services.api.deps import BackendDep, MapIdPath, PictureDep
+from services.api.map_pictures import lines_png, title_text
+from services.api.picture import PictureOptions
 from services.errors import BadRequestError
 
 router = APIRouter(prefix="/v1/maps", tags=["lines"])
@@ -29,45 +27,34 @@ _PROBLEMS: dict[int | str, dict[str, Any]] = {
     422: {"model": Problem, "description": "bad format, or no map data to draw on"},
     503: {"model": Problem, "description": "backend unavailable"},
 }
-LINE_RGB = (220, 30, 30)
 
 
-def _draw(backend: MapBackend, map_id: str, segments: list[dict[str, Any]]) -> bytes:
+def _draw(backend: MapBackend, map_id: str, segments: list[dict[str, Any]], picture: PictureOptions) -> bytes:
     region = backend.read_region(map_id, None)
     if region.log_odds.size == 0:
         msg = "the map holds no data yet"
         raise BadRequestError(msg)
-    grey = render.grey_shades(region.log_odds)  # row 0 = highest y
-    image = np.repeat(grey[:, :, None], 3, axis=2)
-    h, w = grey.shape
-    res = region.resolution_m
-    for seg in segments:
-        x1, y1, x2, y2 = seg["x1_m"], seg["y1_m"], seg["x2_m"], seg["y2_m"]
-        n = max(2, math.ceil(2.0 * math.hypot(x2 - x1, y2 - y1) / res) + 1)
-        xs = np.linspace(x1, x2, n)
-        ys = np.linspace(y1, y2, n)
-        cols = np.floor((xs - region.origin_x_m) / res).astype(np.int64)
-        rows = h - 1 - np.floor((ys - region.origin_y_m) / res).astype(np.int64)
-        keep = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-        image[rows[keep], cols[keep]] = LINE_RGB
-    return encode_png_rgb(np.ascontiguousarray(image))
+    return lines_png(region, segments, picture, title_text(map_id, region.version, "wall lines"))
 
 
 @router.get("/{map_id}/lines", response_model=WallLines, responses={
     200: {"content": {"application/json": {}, "application/geo+json": {}, "image/png": {}}}, **_PROBLEMS,
 }, summary="Wall segments found by the Hough transform over sonar returns")
 async def get_lines(
+    *,
     map_id: MapIdPath,
     backend: BackendDep,
     fmt: Annotated[Literal["json", "geojson", "png"], Query(alias="format")] = "json",
+    picture: PictureDep,
 ) -> Response:
     """Segments are extracted per 3 m cell from every robot's sonar returns (arc voting over each
     beam's width, ALGORITHMS.md 7), refitted by least squares, split at gaps and free space, and
     merged across cells; kept up to date as scans arrive. Units: metres and radians in the map frame;
-    theta is the normal's direction, rho >= 0 its distance from the origin."""
+    theta is the normal's direction, rho >= 0 its distance from the origin. The png takes the grid route's
+    options (scale, legend, scalebar, axes, title); its lines are at least 3 pixels wide."""
     segments, version = await run_in_threadpool(backend.lines, map_id)
     if fmt == "png":
-        body = await run_in_threadpool(_draw, backend, map_id, segments)
+        body = await run_in_threadpool(_draw, backend, map_id, segments, picture)
         return Response(body, media_type="image/png", headers={"Cache-Control": "no-store"})
     if fmt == "geojson":
         features = [{

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request
@@ -21,7 +22,9 @@ from schemas.api import ContributionChange, Contributions, MapList, MapSummary, 
 from services.api import render
 from services.api.backend import MAX_REGION_CELLS, MapBackend, Region
 from services.api.cache import Bbox, RenderCache, Rendered, RenderKey
-from services.api.deps import BackendDep, BboxDep, MapIdPath, RenderCacheDep, RobotIdPath
+from services.api.deps import BackendDep, BboxDep, MapIdPath, PictureDep, RenderCacheDep, RobotIdPath
+from services.api.map_pictures import dynamic_png, grid_png, title_text
+from services.api.picture import PictureOptions
 from services.errors import BadRequestError, RegionTooLargeError
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
@@ -116,19 +119,30 @@ async def _serve(
     map_id: str,
     fmt: str,
     bbox: Bbox | None,
+    picture: PictureOptions | None = None,
 ) -> Response:
     """Answer from the cache on the event loop; only a miss goes to the threadpool to render.
 
     The backend's summary and region_version are lock-protected reads of a few fields, cheap enough
-    for the loop; reading and encoding a region is not.
+    for the loop; reading and encoding a region is not. A png ``picture`` (scale, decorations) is cached
+    under its own format key; one with a title (it shows the time) is rendered per request.
     """
     summary = backend.map_summary(map_id)
     if bbox is not None:
         _check_region_size(bbox, summary.resolution_m)
+    encode, media_type, filename = _ENCODERS[fmt]
+    if picture is not None and not picture.plain:
+        if picture.title:
+            region = await run_in_threadpool(backend.read_region, map_id, bbox)
+            title = title_text(map_id, region.version, "grid")
+            body = await run_in_threadpool(grid_png, region, picture, title)
+            return Response(body, media_type=media_type, headers={"Cache-Control": "no-store",
+                                                                  **dict(_region_headers(region))})
+        fmt = f"{fmt}-{picture.key()}"
+        encode = partial(grid_png, options=picture)
     key = RenderKey(map_id, backend.region_version(map_id, bbox), fmt, bbox)
     if if_none_match(request.headers.get("if-none-match"), etag_of(key)):
         return Response(status_code=304, headers={"ETag": etag_of(key), "Cache-Control": CACHE_CONTROL})
-    encode, media_type, filename = _ENCODERS[fmt]
 
     def produce() -> Rendered:
         region = backend.read_region(map_id, bbox)
@@ -181,6 +195,7 @@ async def get_grid(
     bbox: BboxDep,
     fmt: Annotated[GridFormat, Query(alias="format")] = "png",
     resolution_m: Annotated[float | None, Query(gt=0, le=100, description=_RES_HELP)] = None,
+    picture: PictureDep,
 ) -> Response:
     """Cells intersecting bbox (default: the map's bounds).
 
@@ -188,7 +203,10 @@ async def get_grid(
     at that resolution (an integer multiple of the local cells; ALGORITHMS.md 10.5) and served uncached.
 
     - **png**: 8-bit greyscale, +y up (top row = highest y), shade round(255 * (1 - p)), so
-      occupied is dark; cells never observed (log-odds exactly 0) are 205.
+      occupied is dark; cells never observed (log-odds exactly 0) are 205. **scale** (1-16) draws each
+      cell as scale x scale pixels; **legend**, **scalebar**, **axes** (metres, the origin's axes dotted
+      blue) and **title** (map id, version, UTC time) add them on white margins round the map (RGB then).
+      A picture with a title is not cached (it shows the time).
     - **npy**: `np.save` of (height, width) float32 probabilities p = 1 / (1 + exp(-L)), row 0 at the
       lowest y. Headers X-Origin-X-M, X-Origin-Y-M (lower-left corner of cell [0, 0]),
       X-Resolution-M, X-Map-Version.
@@ -200,10 +218,15 @@ async def get_grid(
             _check_region_size(bbox, resolution_m)
         region = await run_in_threadpool(backend.read_region_at, map_id, resolution_m, bbox)
         encode, media_type, _ = _ENCODERS[fmt]
-        body = await run_in_threadpool(encode, region)
+        if fmt == "png":
+            title = title_text(map_id, region.version, f"grid at {resolution_m:g} m")
+            body = await run_in_threadpool(grid_png, region, picture, title)
+        else:
+            body = await run_in_threadpool(encode, region)
         return Response(body, media_type=media_type, headers={"Cache-Control": "no-store",
                                                               **dict(_region_headers(region))})
-    return await _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=fmt, bbox=bbox)
+    return await _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=fmt, bbox=bbox,
+                        picture=picture if fmt == "png" else None)
 
 
 @router.get(
@@ -249,14 +272,19 @@ def get_dynamic(
     backend: BackendDep,
     bbox: BboxDep,
     fmt: Annotated[Literal["png", "npy"], Query(alias="format")] = "png",
+    picture: PictureDep,
 ) -> Response:
     """Moving obstacles seen recently (log-odds clamped to +-3.5, decaying with T_d = 30 s of scan time);
-    never fused into the static map. Same encodings as the grid route; served uncached (it decays)."""
+    never fused into the static map. Same encodings and png options as the grid route; served uncached (it
+    decays)."""
     summary = backend.map_summary(map_id)
     if bbox is not None:
         _check_region_size(bbox, summary.resolution_m)
     region = backend.read_dynamic(map_id, bbox)
-    body = render.render_png(_nonempty(region)) if fmt == "png" else render.render_npy(region)
+    if fmt == "png":
+        body = dynamic_png(_nonempty(region), picture, title_text(map_id, region.version, "dynamic layer"))
+    else:
+        body = render.render_npy(region)
     media = "image/png" if fmt == "png" else "application/octet-stream"
     headers = {"Cache-Control": "no-store", **dict(_region_headers(region))}
     return Response(content=body, media_type=media, headers=headers)

@@ -23,8 +23,9 @@ from schemas.api import (
     SteerResponse,
     UnknownPolicyName,
 )
-from services.api.costmap_render import costmap_npy, costmap_png
-from services.api.deps import BboxDep, MapIdPath, RobotIdPath
+from services.api.costmap_render import costmap_npy
+from services.api.deps import BboxDep, MapIdPath, PictureDep, RobotIdPath
+from services.api.map_pictures import costmap_png, title_text
 from services.api.planning_service import PlanningService
 from services.api.routes_maps import CACHE_CONTROL, if_none_match
 from services.planning.cache import CostmapKey, CostmapParams
@@ -76,33 +77,46 @@ def get_costmap(
     robot_radius_m: Annotated[float, Query(gt=0.0, le=5.0)] = 0.25,
     unknown: Annotated[UnknownPolicyName, Query()] = "penalise",
     inflation_m: Annotated[float, Query(ge=0.0, le=10.0)] = 0.5,
+    picture: PictureDep,
 ) -> Response:
     """Nav2 cost values (services/planning/costmap.py): 0 free, 1-252 graded by distance to the nearest
     obstacle, 253 inscribed (within robot_radius_m), 254 lethal, 255 unknown under unknown=forbid. Cells
     the map's dynamic layer (if it keeps one) holds occupied are lethal.
 
     - **npy**: (height, width) uint8 costs, row 0 at the lowest y.
-    - **png**: RGB, +y up: white (free) through yellow to red (252), maroon inscribed, black lethal, grey
-      no information.
+    - **png**: RGB, +y up: white (free) through yellow to red (252), maroon inscribed, black lethal; cells
+      the map does not know (neither free nor occupied) neutral grey whatever their cost under the unknown
+      policy. The grid route's png options (scale, legend, scalebar, axes, title) apply; one with a title is
+      not cached (it shows the time).
 
     Headers X-Origin-X-M, X-Origin-Y-M, X-Resolution-M, X-Map-Version as the grid route; strong ETag and
     304 on If-None-Match while the region and the parameters are unchanged.
     """
     key = service.costmap_key(map_id, bbox, CostmapParams(robot_radius_m, unknown, inflation_m))
     headers = {"Cache-Control": CACHE_CONTROL}
-    if if_none_match(request.headers.get("if-none-match"), costmap_etag(key, fmt)):
-        return Response(status_code=304, headers={"ETag": costmap_etag(key, fmt), **headers})
+    # The picture's options are part of the rendering: its own ETag (none with a title: it shows the time).
+    variant = f"{fmt}-{picture.key()}" if fmt == "png" and not picture.plain else fmt
+    conditional = not (fmt == "png" and picture.title)
+    if conditional and if_none_match(request.headers.get("if-none-match"), costmap_etag(key, variant)):
+        return Response(status_code=304, headers={"ETag": costmap_etag(key, variant), **headers})
     built = service.costmap(key)
     costmap = built.costmap
-    body, media = (costmap_png(costmap), "image/png") if fmt == "png" else (costmap_npy(costmap),
-                                                                             "application/octet-stream")
+    if fmt == "png":
+        title = title_text(map_id, built.key.static_version, "costmap")
+        body, media = costmap_png(costmap, picture, title), "image/png"
+    else:
+        body, media = costmap_npy(costmap), "application/octet-stream"
+    if not conditional:
+        headers["Cache-Control"] = "no-store"
     headers.update({
-        "ETag": costmap_etag(built.key, fmt),
+        "ETag": costmap_etag(built.key, variant),
         "X-Origin-X-M": repr(costmap.origin_x_m),
         "X-Origin-Y-M": repr(costmap.origin_y_m),
         "X-Resolution-M": repr(costmap.resolution_m),
         "X-Map-Version": str(built.key.static_version),
     })  # fmt: skip
+    if not conditional:
+        del headers["ETag"]
     return Response(content=body, media_type=media, headers=headers)
 
 

@@ -87,6 +87,9 @@ class Costmap:
     origin_y_m: float = 0.0
     robot_radius_m: float = 0.0
     unknown: UnknownPolicy = "penalise"
+    # (h, w) bool: the cells of neither class (free nor lethal) in the grid it was built from, which the cost
+    # alone cannot tell from graded ones under "penalise"; pictures draw them neutral. None: not known.
+    unknown_cells: np.ndarray | None = field(default=None, repr=False)
     padded: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -186,7 +189,7 @@ def build_costmap(
     cls = cell_classes(grid if grid.dtype in (np.float32, np.float64) else grid.astype(np.float32))
     d2 = kc._edt_sq(np.ascontiguousarray(cls == kc.CLASS_LETHAL).view(np.uint8))
     cost = kc._inflate(cls, d2, res, radius, inflation, scaling, _UNKNOWN_MODES[unknown], int(unknown_cost))
-    return Costmap(cost, res, float(origin_x_m), float(origin_y_m), radius, unknown)
+    return Costmap(cost, res, float(origin_x_m), float(origin_y_m), radius, unknown, cls == kc.CLASS_UNKNOWN)
 
 
 def _palette() -> np.ndarray:
