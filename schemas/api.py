@@ -446,6 +446,8 @@ class PlanIn(PlanRequest):
     """POST /v1/maps/{map_id}/plans: a plan request (as POST .../plan) that is also published to viewers."""
 
     label: Annotated[str, Field(max_length=80)] | None = None
+    goal_yaw_rad: Annotated[float, Field(ge=-100.0, le=100.0, description="the heading wanted at the goal "
+                                         "(the viewer's drag on the goal); published, not planned for")] | None = None
 
 
 class PublishedPlan(ApiModel):
@@ -456,6 +458,7 @@ class PublishedPlan(ApiModel):
     label: str | None
     start: tuple[float, float]
     goal: tuple[float, float]
+    goal_yaw_rad: float | None = None
     robot_radius_m: float
     created_unix_s: float
     plan: PlanResponse

@@ -53,7 +53,8 @@ class ApiSettings:
 
 
 def create_app(settings: ApiSettings, backend: MapBackend) -> FastAPI:
-    app = FastAPI(title=settings.title, version=settings.version, docs_url="/docs", redoc_url=None)
+    # /docs is served by routes_viewer from vendored Swagger UI files (FastAPI's own loads them from a CDN).
+    app = FastAPI(title=settings.title, version=settings.version, docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.backend = backend
     app.state.render_cache = RenderCache(settings.render_cache_entries, settings.render_cache_bytes)

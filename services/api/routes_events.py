@@ -288,11 +288,13 @@ async def events(
 
 @router.post("/{map_id}/plans", responses=_PROBLEMS, summary="Plan a path and publish it to the map's viewers")
 def post_plan(map_id: MapIdPath, body: PlanIn, service: PlanningDep, board: PlanBoardDep) -> PublishedPlan:
-    """As POST /v1/maps/{map_id}/plan (same body, plus an optional label); the answer is also sent as a
-    ``plan`` event to every stream of the map on this replica."""
+    """As POST /v1/maps/{map_id}/plan (same body, plus an optional label and the heading wanted at the goal,
+    which is published with the plan and not planned for); the answer is also sent as a ``plan`` event to
+    every stream of the map on this replica."""
     result = service.plan(map_id, body)
     plan = PublishedPlan(plan_id=uuid.uuid4().hex[:16], map_id=map_id, label=body.label,
                          start=(body.start.x_m, body.start.y_m), goal=(body.goal.x_m, body.goal.y_m),
+                         goal_yaw_rad=body.goal_yaw_rad,
                          robot_radius_m=body.robot_radius_m, created_unix_s=time.time(), plan=result)
     board.publish(plan)
     return plan

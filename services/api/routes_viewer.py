@@ -27,7 +27,9 @@ MEDIA_TYPES = {
     ".js": "text/javascript; charset=utf-8",
     ".css": "text/css; charset=utf-8",
     ".png": "image/png",
+    ".txt": "text/plain; charset=utf-8",
     "LICENSE": "text/plain; charset=utf-8",
+    "NOTICE": "text/plain; charset=utf-8",
 }
 # Leaflet positions its panes with inline styles; everything else comes from this origin.
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
@@ -108,6 +110,14 @@ async def viewer_page(request: Request, assets: ViewerAssetsDep) -> Response:
     their covariance ellipses and trails, click-to-plan and a measure tool, live over GET
     /v1/maps/{map_id}/events. ``?map=ID`` picks the map (default: the first)."""
     return _serve(request, assets.get("index.html"))
+
+
+@router.get("/docs", response_class=Response, summary="The API's interactive documentation (Swagger UI)",
+            responses={200: {"content": {"text/html": {}}}, 304: {"description": "If-None-Match matched"}})
+async def docs_page(request: Request, assets: ViewerAssetsDep) -> Response:
+    """Swagger UI over /openapi.json, from vendored, pinned files (vendor/swagger-ui: swagger-ui-dist 5.36.0),
+    so it works offline and under the viewer's Content-Security-Policy: nothing is loaded from elsewhere."""
+    return _serve(request, assets.get("docs.html"))
 
 
 @router.get("/viewer/{asset_path:path}", response_class=Response, summary="A static file of the viewer",

@@ -207,6 +207,10 @@ class MapState:
     def flush_changes(self) -> None:
         """Close the batch's change record (caller holds the lock)."""
         if self._pending_changes:
+            # A batch's changes are published together at its final version: its tiles take that version, so
+            # a follower that read a tile after the batch (X-Tile-Version) knows the record at it is no news.
+            for key in self._pending_changes:
+                self.tile_versions[key] = self.version
             if len(self.changes) == self.changes.maxlen:
                 # The oldest record goes: followers behind its version can no longer be served.
                 self.changes_floor = self.changes[0][0]

@@ -148,25 +148,35 @@ def test_bad_ids_and_unknown_maps_are_problems(served: Served) -> None:
 def post_plan(served: Served, body: dict[str, object]) -> PublishedPlan:
     req = urllib.request.Request(f"{served.base_url}/v1/maps/{MAP}/plans", data=json.dumps(body).encode(),
                                  headers={"Content-Type": "application/json"}, method="POST")
-    with urllib.request.urlopen(req, timeout=20) as resp:
+    with urllib.request.urlopen(req, timeout=120) as resp:
         return PublishedPlan.model_validate_json(resp.read())
 
 
 def test_published_plans_reach_every_stream(served: Served) -> None:
     got: list[Event] = []
+    subscribed = threading.Event()
     path = f"/v1/maps/{MAP}/events?max_events=2"
-    reader = threading.Thread(target=lambda: got.extend(read_events(served.base_url, path)))
+
+    def first_then_plan(event: Event) -> bool:
+        subscribed.set()  # the stream is open: a plan published from now on reaches it as an event
+        return event.kind == "plan"
+
+    # Generous limits, never waits: each returns as soon as its event has happened (a loaded machine may take
+    # long for the first plan, which loads the planner's kernels).
+    reader = threading.Thread(target=lambda: got.extend(read_events(served.base_url, path, timeout_s=120.0,
+                                                                    stop=first_then_plan)))
     reader.start()
-    time.sleep(0.5)
+    assert subscribed.wait(60.0), "the stream sent no snapshot"
     body: dict[str, object] = {"start": {"x_m": 1.0, "y_m": 2.0}, "goal": {"x_m": 24.0, "y_m": 10.0},
                                "label": "to the yard"}
     plan = post_plan(served, body)
-    reader.join(timeout=20)
+    reader.join(timeout=120.0)
+    assert not reader.is_alive()
     assert plan.label == "to the yard" and plan.start == (1.0, 2.0) and plan.plan.length_m > 23.0
     assert [e.kind for e in got] == ["snapshot", "plan"] and got[1].id == "1.1"
     assert PublishedPlan.model_validate(got[1].data) == plan
     # A page opened later gets the newest plan too.
-    later = read_events(served.base_url, f"/v1/maps/{MAP}/events?max_events=2")
+    later = read_events(served.base_url, f"/v1/maps/{MAP}/events?max_events=2", timeout_s=120.0)
     assert [e.kind for e in later] == ["snapshot", "plan"]
     assert later[1].data["plan_id"] == plan.plan_id
 

@@ -30,6 +30,17 @@ LEAFLET_SHA256 = {
     "images/marker-shadow.png": "264f5c640339f042dd729062cfc04c17f8ea0f29882b538e3848ed8f10edb4da",
 }
 
+# swagger-ui-dist@5.36.0 from the npm registry (tarball sha512 Lt6/Kb0gXmLdiabLhvso4VdJP9V7qJWB0zh0gzeXUV3+CMOTzMm
+# vpJRSXN7EAjfwixwmoi9ezDbLHiexC7lA9A==): the files /docs needs, with their licence notices, unchanged.
+SWAGGER_UI_SHA256 = {
+    "swagger-ui-bundle.js": "b164c5a22535e40dae08c00271674a67e437ec195098c55fcedf8ffac7ac3c88",
+    "swagger-ui.css": "7eb9f5a125e4bc9b3f0b71869b66d1a3d7c501f972f53d44ef91c2ae6c5bda5e",
+    "swagger-ui-bundle.js.LICENSE.txt": "37eb6e7e59aed57b2c1acf076574b818ea07b74265717e0bd67b59e0baf9abbb",
+    "favicon-32x32.png": "3ed612f41e050ca5e7000cad6f1cbe7e7da39f65fca99c02e99e6591056e5837",
+    "LICENSE": "cfc7749b96f63bd31c3c42b5c471bf756814053e847c10f3eb003417bc523d30",
+    "NOTICE": "0d20d1adef18aee3f40dd258172155521ce702ac445cb5f7b7d60ed32dad2fb2",
+}
+
 
 def app() -> object:
     backend = MemoryBackend()
@@ -45,6 +56,21 @@ def test_vendored_leaflet_is_pinned() -> None:
         assert hashlib.sha256((vendor / name).read_bytes()).hexdigest() == digest, name
     assert (vendor / "LICENSE").read_text().startswith("BSD 2-Clause License")
     assert b'version="1.9.4"' in (vendor / "leaflet.js").read_bytes()
+
+
+def test_vendored_swagger_ui_is_pinned_and_served() -> None:
+    vendor = VIEWER / "vendor" / "swagger-ui"
+    assert {p.name for p in vendor.iterdir() if p.is_file()} == set(SWAGGER_UI_SHA256)
+    for name, digest in SWAGGER_UI_SHA256.items():
+        assert hashlib.sha256((vendor / name).read_bytes()).hexdigest() == digest, name
+    with open_client(app()) as client:
+        docs = client.get("/docs")
+        assert docs.status_code == 200 and docs.headers["content-type"].startswith("text/html")
+        assert docs.headers["content-security-policy"] == CSP
+        refs = re.findall(r'(?:src|href)="([^"]+)"', docs.text)
+        assert refs and all(r.startswith("viewer/") for r in refs), refs
+        for ref in refs:
+            assert client.get(f"/{ref}").status_code == 200, ref
 
 
 def test_page_and_files_are_served_with_etag_and_csp() -> None:

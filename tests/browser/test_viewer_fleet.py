@@ -42,18 +42,25 @@ def auth_of(srv: ServeProcess) -> dict[str, str]:
     return {"Authorization": f"Bearer {key}"} if key else {}
 
 
+# Limits of the waits on the page's states: generous, since each wait returns as soon as its state is reached
+# (a loaded machine maps and paints slower; the states still come).
+LIMIT_S = 120.0
+
+
 def open_live(browser: BrowserPage, srv: ServeProcess, **params: object) -> None:
     browser.open_viewer(srv.base_url, key=key_of(srv), **params)
-    browser.wait("() => window.sonarmapViewer.stats.firstFullMapMs !== null", 30.0)
+    browser.wait("() => window.sonarmapViewer.stats.firstFullMapMs !== null", LIMIT_S)
 
 
 def test_the_page_stays_on_loopback_and_the_fleets_tiles_appear(browser: BrowserPage, fleet: ServeProcess) -> None:
     open_live(browser, fleet)
-    browser.wait("() => Object.keys(window.sonarmapViewer.robots.describe()).length === 3", 15.0)
-    paints = browser.js("() => window.sonarmapViewer.stats.tilePaints")
-    browser.wait("(n) => window.sonarmapViewer.stats.tilePaints > n + 3", 20.0, paints)  # live tile updates
+    browser.wait("() => Object.keys(window.sonarmapViewer.robots.describe()).length === 3", LIMIT_S)
+    # Live tile updates: tile events arrive and the changed tiles on screen are painted again.
+    seen = browser.js("() => [window.sonarmapViewer.stats.events.tiles || 0, window.sonarmapViewer.stats.tilePaints]")
+    browser.wait("([e, p]) => { const s = window.sonarmapViewer.stats; return (s.events.tiles || 0) > e + 3"
+                 " && s.tilePaints > p + 3; }", LIMIT_S, seen)
     # The fleet maps the office as we watch: walls (dark cells) and free space appear on the canvases.
-    browser.wait(f"() => {{ const [dark, free] = ({_COUNT})(); return dark > 100 && free > 1000; }}", 60.0)
+    browser.wait(f"() => {{ const [dark, free] = ({_COUNT})(); return dark > 100 && free > 1000; }}", LIMIT_S)
     drawn = browser.js(_CANVASES)
     assert len(drawn) >= 2, drawn
     stats = browser.js("() => window.sonarmapViewer.stats")
@@ -65,6 +72,26 @@ def test_the_page_stays_on_loopback_and_the_fleets_tiles_appear(browser: Browser
     assert browser.non_loopback() == [], browser.non_loopback()
     assert not browser.page_errors, browser.page_errors
     browser.screenshot("fleet")
+
+
+def test_unchanged_tiles_are_never_fetched_again_while_the_fleet_maps(browser: BrowserPage,
+                                                                     fleet: ServeProcess) -> None:
+    """Tiles are fetched when the event stream says they changed since the version held, never otherwise: no
+    304s, no 200s of a version already held, over a window of live mapping with the view moved about."""
+    open_live(browser, fleet)
+    start = browser.js("() => ({ ...window.sonarmapViewer.stats, events: { ...window.sonarmapViewer.stats.events } })")
+    # Pan and zoom about, so tiles leave the screen and come back (from the page's cache, not the server).
+    for dx, dy, zoom in ((8.0, 0.0, -1), (-8.0, 3.0, 0), (0.0, 0.0, -2)):
+        browser.js("([dx, dy, z]) => { const v = window.sonarmapViewer;"
+                   " const c = v.frame.fromLatLng(v.map.getCenter());"
+                   " v.map.setView(v.frame.toLatLng(c.x_m + dx, c.y_m + dy), z, { animate: false }); }",
+                   [dx, dy, zoom])
+        browser.wait("(n) => (window.sonarmapViewer.stats.events.tiles || 0) > n + 5", LIMIT_S,
+                     browser.js("() => window.sonarmapViewer.stats.events.tiles || 0"))
+    stats = browser.js("() => window.sonarmapViewer.stats")
+    assert stats["events"]["tiles"] - start["events"].get("tiles", 0) >= 15, dumps(stats)
+    assert stats["tileRequests"] > start["tileRequests"], dumps(stats)
+    assert stats["tileUnchanged"] == 0 and stats["tile304"] == 0 and stats["tileErrors"] == 0, dumps(stats)
 
 
 def overlay(browser: BrowserPage, name: str, on: bool) -> None:

@@ -24,7 +24,8 @@ export function setKey(key) {
   else sessionStorage.removeItem(STORE);
 }
 
-/** listener(status) on every 401 or 403. */
+/** listener(status, write) on every 401 or 403; write: the request was not a GET (an open-read server still
+ * wants a key for plans). */
 export function onAuthProblem(listener) {
   authListener = listener;
 }
@@ -33,6 +34,7 @@ export async function apiFetch(url, init = {}) {
   const headers = new Headers(init.headers || {});
   if (apiKey) headers.set('Authorization', `Bearer ${apiKey}`);
   const resp = await fetch(url, { ...init, headers });
-  if ((resp.status === 401 || resp.status === 403) && authListener) authListener(resp.status);
+  const write = (init.method || 'GET').toUpperCase() !== 'GET';
+  if ((resp.status === 401 || resp.status === 403) && authListener) authListener(resp.status, write);
   return resp;
 }

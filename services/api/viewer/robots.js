@@ -1,5 +1,9 @@
 // Robots: position and heading, the 2 x 2 position covariance as an ellipse at a stated confidence, the
 // yaw uncertainty as a wedge, the trail, and a stale mark once a robot has stopped reporting.
+//
+// The ellipse is drawn above the body disc (a localised robot's 2 cm ellipse would hide under its disc),
+// and an ellipse smaller on screen than MIN_ELLIPSE_PX is drawn scaled up to it, dashed, with the factor in
+// the robot's label. The disc is the robot's footprint: the radius the panel plans with.
 
 /* global L */
 import { frame } from './frame.js';
@@ -7,6 +11,7 @@ import { frame } from './frame.js';
 const TRAIL_POINTS = 2000;
 const TRAIL_STEP_M = 0.02;
 const BODY_RADIUS_M = 0.2;
+const MIN_ELLIPSE_PX = 8; // semi-major axis on screen below which the ellipse is drawn enlarged
 const HEADING_M = 0.5;
 const WEDGE_M = 0.8;
 // Two-sided standard normal quantiles: the yaw wedge spans yaw +- z sigma_yaw at the same confidence.
@@ -71,13 +76,22 @@ export function yawWedge(x, y, yaw, varYaw, confidence, n = 24) {
 const ll = (pts) => pts.map(([x, y]) => frame.toLatLng(x, y));
 
 export class RobotsLayer {
-  constructor(map, { pane, confidence = 0.9 }) {
+  constructor(map, { pane, confidence = 0.9, radiusM = BODY_RADIUS_M }) {
     this.map = map;
     this.confidence = confidence;
+    this.radiusM = radiusM;
     this.group = L.layerGroup([], { pane }); // bodies, headings, ellipses, wedges
     this.trails = L.layerGroup([], { pane });
     this.pane = pane;
     this.robots = new Map(); // robot_id -> drawn robot
+    map.on('zoomend', () => { for (const robot of this.robots.values()) this._draw(robot); });
+  }
+
+  /** The body disc's radius: the robot's footprint (metres). */
+  setRadius(radiusM) {
+    if (!(radiusM > 0)) return;
+    this.radiusM = radiusM;
+    for (const robot of this.robots.values()) this._draw(robot);
   }
 
   /** A poses event: robots whose pose or stale state changed, and robots that left the map. */
@@ -109,14 +123,16 @@ export class RobotsLayer {
         trailPoints: [],
         ellipse: null,
         wedge: null,
-        ellipseLayer: L.polygon([], { ...opts, smoothFactor: 0, className: 'sm-ellipse', color: '#1565c0', weight: 1.5, fillOpacity: 0.15 }),
+        ellipseLayer: L.polygon([], { ...opts, smoothFactor: 0, className: 'sm-ellipse', color: '#d81b60', weight: 2,
+          fillColor: '#f48fb1', fillOpacity: 0.35 }),
         wedgeLayer: L.polygon([], { ...opts, smoothFactor: 0, className: 'sm-wedge', color: '#ef6c00', weight: 1, fillOpacity: 0.25 }),
-        body: L.circle(frame.toLatLng(state.x_m, state.y_m), { ...opts, radius: BODY_RADIUS_M, className: 'sm-robot',
-          color: '#0d47a1', weight: 2, fillColor: '#42a5f5', fillOpacity: 0.9 }),
+        body: L.circle(frame.toLatLng(state.x_m, state.y_m), { ...opts, radius: this.radiusM, className: 'sm-robot',
+          color: '#0d47a1', weight: 2, fillColor: '#42a5f5', fillOpacity: 0.6 }),
         heading: L.polyline([], { ...opts, className: 'sm-heading', color: '#0d47a1', weight: 3 }),
         trail: L.polyline([], { ...opts, className: 'sm-trail', color: '#2e7d32', weight: 2, opacity: 0.7 }),
       };
-      robot.layers = [robot.ellipseLayer, robot.wedgeLayer, robot.body, robot.heading];
+      // Drawn in this order: the ellipse last, above the disc.
+      robot.layers = [robot.wedgeLayer, robot.body, robot.heading, robot.ellipseLayer];
       for (const layer of robot.layers) this.group.addLayer(layer);
       this.trails.addLayer(robot.trail);
       robot.body.bindTooltip('', { permanent: true, direction: 'right', className: 'sm-robot-label', offset: [8, 0] });
@@ -136,16 +152,25 @@ export class RobotsLayer {
     const s = robot.state;
     const cov = s.pose_covariance;
     robot.body.setLatLng(frame.toLatLng(s.x_m, s.y_m));
+    robot.body.setRadius(this.radiusM);
     robot.heading.setLatLngs(ll([[s.x_m, s.y_m],
       [s.x_m + HEADING_M * Math.cos(s.yaw_rad), s.y_m + HEADING_M * Math.sin(s.yaw_rad)]]));
     if (cov && cov.length === 9) {
       robot.ellipse = covarianceEllipse(cov, this.confidence);
-      robot.ellipsePoints = ellipsePoints(s.x_m, s.y_m, robot.ellipse);
+      // Too small to see at this zoom: drawn enlarged (dashed), the factor in the label.
+      const pxPerM = this.map.project(frame.toLatLng(1, 0)).x - this.map.project(frame.toLatLng(0, 0)).x;
+      const majorPx = robot.ellipse.semi_major_m * pxPerM;
+      robot.ellipseScale = majorPx > 0 && majorPx < MIN_ELLIPSE_PX ? MIN_ELLIPSE_PX / majorPx : 1;
+      const drawn = { ...robot.ellipse, semi_major_m: robot.ellipse.semi_major_m * robot.ellipseScale,
+        semi_minor_m: robot.ellipse.semi_minor_m * robot.ellipseScale };
+      robot.ellipsePoints = ellipsePoints(s.x_m, s.y_m, drawn);
       robot.ellipseLayer.setLatLngs(ll(robot.ellipsePoints));
+      robot.ellipseLayer.setStyle({ dashArray: robot.ellipseScale > 1 ? '4 3' : null });
       robot.wedge = yawWedge(s.x_m, s.y_m, s.yaw_rad, cov[8], this.confidence);
       robot.wedgeLayer.setLatLngs(ll(robot.wedge.points));
     } else {
       robot.ellipse = null;
+      robot.ellipseScale = 1;
       robot.wedge = null;
       robot.ellipseLayer.setLatLngs([]);
       robot.wedgeLayer.setLatLngs([]);
@@ -158,7 +183,14 @@ export class RobotsLayer {
     const el = robot.body.getElement();
     if (el) el.classList.toggle('sm-stale', stale);
     const seen = s.last_seen_unix_s ? new Date(s.last_seen_unix_s * 1000).toLocaleTimeString() : 'never';
-    robot.body.setTooltipContent(stale ? `${robot.id} \u00b7 stale (last seen ${seen})` : robot.id);
+    let label = robot.id;
+    if (robot.ellipse) {
+      const size = robot.ellipse.semi_major_m;
+      const text = size < 1 ? `${(100 * size).toFixed(1)} cm` : `${size.toFixed(2)} m`;
+      label += ` \u00b7 ${Math.round(100 * this.confidence)}% ${text}`;
+      if (robot.ellipseScale > 1) label += ` (ellipse drawn \u00d7${robot.ellipseScale.toFixed(robot.ellipseScale < 10 ? 1 : 0)})`;
+    }
+    robot.body.setTooltipContent(stale ? `${label} \u00b7 stale (last seen ${seen})` : label);
     const tip = robot.body.getTooltip();
     if (tip && tip.getElement()) tip.getElement().classList.toggle('sm-stale-label', stale);
   }
@@ -168,7 +200,8 @@ export class RobotsLayer {
     const out = {};
     for (const [id, r] of this.robots) {
       out[id] = { x_m: r.state.x_m, y_m: r.state.y_m, yaw_rad: r.state.yaw_rad, stale: r.stale,
-        ellipse: r.ellipse, ellipse_points: r.ellipsePoints || null, wedge: r.wedge, trail_points: r.trailPoints.length };
+        ellipse: r.ellipse, ellipse_points: r.ellipsePoints || null, ellipse_scale: r.ellipseScale ?? 1,
+        body_radius_m: r.body.getRadius(), wedge: r.wedge, trail_points: r.trailPoints.length };
     }
     return out;
   }

@@ -109,11 +109,18 @@ export const NpyTileLayer = L.GridLayer.extend({
     this._checkSettled();
   },
 
-  /** A tiles event: these tiles changed; the ones on screen are refetched. */
-  applyChanges(tiles) {
+  /**
+   * A tiles event of map version `version`: these tiles changed at it; the ones on screen are refetched,
+   * unless the tile we hold is that version already (fetched after the change: refetching it is no news).
+   */
+  applyChanges(tiles, version) {
     for (const t of tiles) {
       const entry = this._entry(t.tx, t.ty);
       entry.known = true;
+      if (entry.data && entry.version !== null && version !== undefined && entry.version >= version) {
+        this.stats.tileSkips += 1;
+        continue;
+      }
       entry.dirty = true;
       if (entry.el) this._fetch(entry);
     }
@@ -158,6 +165,7 @@ export const NpyTileLayer = L.GridLayer.extend({
       this.stats.tileRequests += 1;
       if (resp.status === 304) {
         this.stats.tile304 += 1;
+        this.stats.tileUnchanged += 1;
       } else if (resp.status === 404) {
         this.stats.tile404 += 1;
         entry.data = null;
@@ -168,9 +176,11 @@ export const NpyTileLayer = L.GridLayer.extend({
         this.stats.tileBytes += body.byteLength;
         const npy = parseNpy(body);
         if (npy.shape[0] !== this.cells || npy.shape[1] !== this.cells) throw new Error(`tile shape ${npy.shape}`);
+        const had = entry.data ? entry.version : null;
         entry.data = quantise(npy.data, entry.data || undefined);
         entry.etag = resp.headers.get('ETag');
         entry.version = Number(resp.headers.get('X-Tile-Version'));
+        if (had !== null && had === entry.version) this.stats.tileUnchanged += 1; // fetched for nothing
         this._paint(entry);
       } else {
         throw new Error(`tile answered HTTP ${resp.status}`);

@@ -13,7 +13,9 @@ import { costmapLut, dynamicLut } from './palette.js';
 import { RobotsLayer } from './robots.js';
 import { EventStream } from './stream.js';
 import { NpyTileLayer } from './tiles.js';
+import { Legend } from './legend.js';
 import { Tools } from './tools.js';
+import { ViewControl } from './view.js';
 
 const STREAM_PARAMS = ['max_events', 'max_s', 'pose_interval_s', 'stale_after_s'];
 const $ = (id) => document.getElementById(id);
@@ -37,17 +39,13 @@ async function firstMap(wanted) {
   }
 }
 
-function boundsOf(summary) {
-  const b = summary.bounds;
-  if (!(b.x_max_m > b.x_min_m && b.y_max_m > b.y_min_m)) return null;
-  return frame.bounds(b.x_min_m, b.y_min_m, b.x_max_m, b.y_max_m);
-}
-
 function keyForm() {
   const form = $('key-form');
-  onAuthProblem((status) => {
+  onAuthProblem((status, write) => {
     form.hidden = false;
-    $('key-status').textContent = status === 401 ? 'this server needs an API key' : 'the key lacks a scope (read, plan)';
+    // An open-read server answers reads without a key: a 401 on a write asks for a key for that write only.
+    if (status === 401) $('key-status').textContent = write ? 'planning needs an API key (plan scope)' : 'this server needs an API key';
+    else $('key-status').textContent = write ? 'the key lacks the plan scope' : 'the key lacks the read scope';
   });
   form.addEventListener('submit', (e) => {
     e.preventDefault();
@@ -70,15 +68,20 @@ async function boot() {
   });
 
   const stats = { startedMs: performance.now(), firstSnapshotMs: null, firstFullMapMs: null, tileRequests: 0,
-    tile304: 0, tile404: 0, tileErrors: 0, tileBytes: 0, tilePaints: 0, overlayBytes: 0, events: {} };
+    tile304: 0, tileUnchanged: 0, tileSkips: 0, tile404: 0, tileErrors: 0, tileBytes: 0, tilePaints: 0, overlayBytes: 0, events: {} };
   const map = L.map('map', { crs: makeCrs(summary.resolution_m), minZoom: -4, maxZoom: 5, zoomSnap: 0.25,
     zoomDelta: 0.5, attributionControl: false });
   for (const [name, z] of [['costmap', 350], ['dynamic', 360], ['walls', 420], ['plans', 440], ['robots', 450]]) {
     map.createPane(name).style.zIndex = String(z);
   }
-  const initial = boundsOf(summary);
-  if (initial) map.fitBounds(initial, { animate: false });
-  else map.setView(frame.toLatLng(0, 0), 0, { animate: false });
+  map.setView(frame.toLatLng(0, 0), 0, { animate: false });
+  const viewState = (s) => {
+    $('view-fit').classList.toggle('active', s.autoFit);
+    if ($('follow').value !== (s.following || '')) $('follow').value = s.following || '';
+  };
+  const view = new ViewControl(map, { summaryUrl: `v1/maps/${encodeURIComponent(mapId)}`, fetchJson: getJson,
+    onChange: viewState });
+  const initial = view.fitSummary(summary);
 
   const tiles = new NpyTileLayer(mapId, summary.tile_cells, stats, {
     scheme: $('scheme').value, minIntervalMs: Number(params.get('tile_interval_ms') || 1000),
@@ -96,7 +99,8 @@ async function boot() {
     url: () => `v1/maps/${encodeURIComponent(mapId)}/dynamic?format=npy`,
   });
   const walls = new WallsOverlay(map, { mapId, pane: 'walls', intervalMs: 3000, stats });
-  const robots = new RobotsLayer(map, { pane: 'robots', confidence: Number($('confidence').value) });
+  const robots = new RobotsLayer(map, { pane: 'robots', confidence: Number($('confidence').value),
+    radiusM: Number($('radius').value) || 0.25 });
   const toolStatus = (text) => { $('tool-status').textContent = text; };
   const tools = new Tools(map, { mapId, pane: 'plans', options: planOptions, onStatus: toolStatus });
   walls.layer.addTo(map);
@@ -108,8 +112,16 @@ async function boot() {
     robots: robots.group, trails: robots.trails, plans: tools.plans,
   }, { collapsed: false, position: 'topright' }).addTo(map);
   L.control.scale({ imperial: false, position: 'bottomleft' }).addTo(map);
+  const legend = new Legend(map, { walls: walls.layer, costmap: costmap.layer, dynamic: dynamic.layer,
+    robots: robots.group, trails: robots.trails, plans: tools.plans }, $('legend'));
+  $('view-fit').addEventListener('click', () => view.fitMap());
+  $('follow').addEventListener('change', () => view.follow($('follow').value));
+  $('clear-plans').addEventListener('click', () => tools.clearPlans());
 
-  $('scheme').addEventListener('change', () => tiles.setScheme($('scheme').value));
+  $('scheme').addEventListener('change', () => {
+    tiles.setScheme($('scheme').value);
+    legend.setScheme($('scheme').value);
+  });
   $('confidence').addEventListener('change', () => robots.setConfidence(Number($('confidence').value)));
   for (const [id, mode] of [['tool-plan', 'plan'], ['tool-measure', 'measure']]) {
     $(id).addEventListener('click', (e) => {
@@ -120,13 +132,14 @@ async function boot() {
     });
   }
   for (const id of ['radius', 'unknown']) $(id).addEventListener('change', () => { costmap.etag = null; costmap.refresh(); });
+  $('radius').addEventListener('change', () => robots.setRadius(Number($('radius').value)));
   map.on('mousemove', (e) => {
     const p = frame.fromLatLng(e.latlng);
     $('cursor').textContent = `x ${p.x_m.toFixed(2)} m, y ${p.y_m.toFixed(2)} m`;
   });
 
   let version = summary.version;
-  let fitted = Boolean(initial);
+  let fitted = initial;
   let resolveReady;
   const ready = new Promise((resolve) => { resolveReady = resolve; });
   tiles.onSettled = () => {
@@ -143,20 +156,22 @@ async function boot() {
     stats.events[kind] = (stats.events[kind] || 0) + 1;
     if (kind === 'snapshot' || kind === 'resync') {
       version = data.version;
-      if (!fitted && boundsOf(data.summary)) {
-        map.fitBounds(boundsOf(data.summary), { animate: false });
-        fitted = true;
-      }
+      if (!fitted && view.autoFit) fitted = view.fitSummary(data.summary);
       tiles.applySnapshot(data.tiles);
       if (stats.firstSnapshotMs === null) stats.firstSnapshotMs = performance.now();
       overlaysChanged();
       resolveReady();
     } else if (kind === 'tiles') {
       version = data.version;
-      tiles.applyChanges(data.tiles);
+      tiles.applyChanges(data.tiles, data.version);
       overlaysChanged();
+      view.mapChanged();
     } else if (kind === 'poses') {
       robots.apply(data);
+      for (const r of data.robots) {
+        if (![...$('follow').options].some((o) => o.value === r.robot_id)) $('follow').add(new Option(r.robot_id, r.robot_id));
+        view.robotMoved(r.robot_id, r.x_m, r.y_m);
+      }
     } else if (kind === 'plan') {
       tools.show(data);
     }
@@ -177,7 +192,7 @@ async function boot() {
   }, 1000);
 
   window.sonarmapViewer = { L, map, frame, mapId, summary, tiles, costmap, dynamic, walls, robots, tools, stream, stats,
-    ready, CanvasOverlay, version: () => version };
+    ready, CanvasOverlay, view, legend, version: () => version };
 }
 
 boot().catch((err) => {
