@@ -12,7 +12,7 @@ import zlib
 
 import numpy as np
 
-from services.planning.costmap import Costmap
+from services.planning.costmap import COST_INSCRIBED, COST_NO_INFORMATION, Costmap
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _ZLIB_LEVEL_SMALL = 3
@@ -47,8 +47,14 @@ def encode_png_rgb(image: np.ndarray) -> bytes:
     ))  # fmt: skip
 
 
-def costmap_npy(costmap: Costmap) -> bytes:
-    """``np.save`` bytes of the (h, w) uint8 costs, row 0 at the lowest y."""
+def costmap_npy(costmap: Costmap, *, mark_unknown: bool = False) -> bytes:
+    """``np.save`` bytes of the (h, w) uint8 costs, row 0 at the lowest y; ``mark_unknown``: the cells the map
+    does not know (Costmap.unknown_cells) below inscribed as 255 (no information), so a display can draw them
+    neutral instead of in the colour of their penalty cost."""
+    cost = costmap.cost
+    if mark_unknown and costmap.unknown_cells is not None:
+        cost = cost.copy()
+        cost[costmap.unknown_cells & (cost < COST_INSCRIBED)] = COST_NO_INFORMATION
     buffer = io.BytesIO()
-    np.save(buffer, np.ascontiguousarray(costmap.cost), allow_pickle=False)
+    np.save(buffer, np.ascontiguousarray(cost), allow_pickle=False)
     return buffer.getvalue()

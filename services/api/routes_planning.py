@@ -77,13 +77,16 @@ def get_costmap(
     robot_radius_m: Annotated[float, Query(gt=0.0, le=5.0)] = 0.25,
     unknown: Annotated[UnknownPolicyName, Query()] = "penalise",
     inflation_m: Annotated[float, Query(ge=0.0, le=10.0)] = 0.5,
+    mark_unknown: Annotated[bool, Query(description="npy: unknown cells as 255 (no information)")] = False,
     picture: PictureDep,
 ) -> Response:
     """Nav2 cost values (services/planning/costmap.py): 0 free, 1-252 graded by distance to the nearest
     obstacle, 253 inscribed (within robot_radius_m), 254 lethal, 255 unknown under unknown=forbid. Cells
     the map's dynamic layer (if it keeps one) holds occupied are lethal.
 
-    - **npy**: (height, width) uint8 costs, row 0 at the lowest y.
+    - **npy**: (height, width) uint8 costs, row 0 at the lowest y; with **mark_unknown** the cells the map
+      does not know (neither free nor occupied) below inscribed are 255 whatever their cost (the viewer draws
+      them neutral).
     - **png**: RGB, +y up: white (free) through yellow to red (252), maroon inscribed, black lethal; cells
       the map does not know (neither free nor occupied) neutral grey whatever their cost under the unknown
       policy. The grid route's png options (scale, legend, scalebar, axes, title) apply; one with a title is
@@ -96,6 +99,8 @@ def get_costmap(
     headers = {"Cache-Control": CACHE_CONTROL}
     # The picture's options are part of the rendering: its own ETag (none with a title: it shows the time).
     variant = f"{fmt}-{picture.key()}" if fmt == "png" and not picture.plain else fmt
+    if fmt == "npy" and mark_unknown:
+        variant = "npy-u"
     conditional = not (fmt == "png" and picture.title)
     if conditional and if_none_match(request.headers.get("if-none-match"), costmap_etag(key, variant)):
         return Response(status_code=304, headers={"ETag": costmap_etag(key, variant), **headers})
@@ -105,7 +110,7 @@ def get_costmap(
         title = title_text(map_id, built.key.static_version, "costmap")
         body, media = costmap_png(costmap, picture, title), "image/png"
     else:
-        body, media = costmap_npy(costmap), "application/octet-stream"
+        body, media = costmap_npy(costmap, mark_unknown=mark_unknown), "application/octet-stream"
     if not conditional:
         headers["Cache-Control"] = "no-store"
     headers.update({

@@ -135,6 +135,20 @@ def test_unknown_is_neutral_in_the_grid_and_in_the_costmap(client: SyncClient) -
     assert tuple(cost[H - 30, 40]) == (255, 255, 255)  # free inside the box: free colour
 
 
+def test_the_costmap_npy_can_mark_unknown_cells_for_displays(client: SyncClient) -> None:
+    import io
+
+    def costs(**params: object) -> np.ndarray:
+        response = client.get("/v1/maps/lab/costmap", params={"format": "npy", "unknown": "penalise", **params})
+        assert response.status_code == 200, response.text
+        return np.load(io.BytesIO(response.content))
+
+    plain, marked = costs(), costs(mark_unknown="true")
+    assert plain[H - 1, 1] == 128 and marked[H - 1, 1] == 255  # the penalty cost; no information
+    assert plain[30, 40] == marked[30, 40] == 0  # free stays free
+    assert (marked[plain >= 253] == plain[plain >= 253]).all()  # inscribed and lethal as they are
+
+
 @pytest.mark.parametrize("route", ROUTES)
 def test_legend_scalebar_axes_and_title_are_drawn_on_margins(client: SyncClient, route: str) -> None:
     path, _, query = route.partition("?")

@@ -13,7 +13,7 @@ const TILE_LEGENDS = {
 const LAYER_LEGENDS = {
   walls: [['#d01c1c', 'wall line (Hough)', 'line']],
   costmap: [['#ffff00', 'inflation cost (yellow to red near obstacles)'], ['#800000', 'inscribed (robot radius)'],
-    ['#000000', 'lethal']],
+    ['#000000', 'lethal'], ['#cdcdcd', 'unknown (not costed in colour)']],
   dynamic: [['#e600c8', 'moving or new obstacle (recent)']],
   robots: [['#42a5f5', 'robot (footprint disc)'], ['#f48fb1', 'position ellipse (dashed: drawn enlarged)'],
     ['#ef6c00', 'heading uncertainty']],

@@ -91,7 +91,8 @@ async function boot() {
     name: 'costmap', pane: 'costmap', intervalMs: 3000, stats, table: costmapLut(), indices: costmapIndices,
     url: () => {
       const o = planOptions();
-      return `v1/maps/${encodeURIComponent(mapId)}/costmap?format=npy&robot_radius_m=${o.robot_radius_m}&unknown=${o.unknown}`;
+      return `v1/maps/${encodeURIComponent(mapId)}/costmap?format=npy&mark_unknown=true&robot_radius_m=${o.robot_radius_m}`
+        + `&unknown=${o.unknown}`;
     },
   });
   const dynamic = new RasterOverlay(map, {
