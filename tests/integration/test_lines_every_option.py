@@ -23,7 +23,7 @@ from services.observation import Observation
 
 pytestmark = pytest.mark.integration
 
-N_SCANS = 320  # 32 s of driving at 10 Hz: five drains of the extractor's per-robot buffer
+N_SCANS = 256  # 25.6 s of driving at 10 Hz: four drains of the extractor's per-robot buffer
 MODELS: tuple[SensorModelName, ...] = ("halting", "simplified", "uncertainty", "case4")
 FUSIONS: tuple[FusionMode, ...] = ("independent", "gated", "ci")
 

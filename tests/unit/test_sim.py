@@ -883,3 +883,13 @@ def test_world_type_is_exported() -> None:
     assert isinstance(get_world("office"), World)
     with pytest.raises(ValueError, match="unknown world"):
         get_world("nowhere")
+
+
+def test_each_simulator_run_names_its_robots_apart() -> None:
+    import re
+
+    from clients.fleet import run_robot_prefix
+
+    prefixes = {run_robot_prefix() for _ in range(20)}
+    assert len(prefixes) == 20 and all(re.fullmatch(r"sim-[0-9a-f]{6}-", p) for p in prefixes)
+    assert run_robot_prefix("nav").startswith("nav-")
