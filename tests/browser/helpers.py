@@ -76,9 +76,9 @@ class Served:
 
 
 @contextlib.contextmanager
-def serve_backend(backend: MemoryBackend) -> Iterator[Served]:
-    """create_app(ApiSettings(), backend) on a free loopback port in a thread; stopped by should_exit."""
-    app = create_app(ApiSettings(), backend)
+def serve_backend(backend: MemoryBackend, settings: ApiSettings | None = None) -> Iterator[Served]:
+    """create_app(settings or ApiSettings(), backend) on a free loopback port in a thread; stopped by should_exit."""
+    app = create_app(settings or ApiSettings(), backend)
     # Open event streams of a browser would hold a graceful shutdown forever: cut them after 2 s.
     config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="off", ws="none",
                             timeout_graceful_shutdown=2)

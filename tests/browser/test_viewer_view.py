@@ -5,10 +5,14 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from services.api.app import ApiSettings
+from services.api.auth import AuthSettings
+from services.api.keys import ensure_store
 from tests.browser.conftest import BrowserPage
 from tests.browser.helpers import LoggedMemoryBackend, serve_backend
 from tests.browser.test_viewer_memory import _SET_VIEW, MAP, T, plan_map, robot
@@ -184,3 +188,23 @@ def test_measure_counts_the_segments_drawn(browser: BrowserPage) -> None:
         metres = 400 * 0.0625  # 400 px at zoom 0 (one pixel per cell)
         assert status == f"measure: {metres:.1f} m over 2 segments", status
         assert not browser.page_errors, browser.page_errors
+
+
+def test_an_open_read_server_asks_for_a_key_only_to_plan(browser: BrowserPage, tmp_path: Path) -> None:
+    store, _ = ensure_store(tmp_path / "api-keys.json")
+    backend = LoggedMemoryBackend()
+    backend.put(MAP, plan_map(), 1, None)
+    settings = ApiSettings(auth=AuthSettings(store, open_read=True))
+    with serve_backend(backend, settings) as served:
+        browser.open_viewer(served.base_url)
+        browser.wait("() => window.sonarmapViewer.tiles.settled()", 30.0)
+        assert browser.page.locator("#key-form").is_hidden()  # every read worked without a key
+        browser.js(_SET_VIEW, [16.0, 8.0, 1])
+        box = browser.map_box()
+        browser.page.click("#tool-plan")
+        browser.page.mouse.click(box["x"] + 150, box["y"] + 330)
+        with browser.page.expect_response(lambda r: r.url.endswith(f"/v1/maps/{MAP}/plans")) as resp:
+            browser.page.mouse.click(box["x"] + 800, box["y"] + 480)
+        assert resp.value.status == 401
+        browser.wait("() => !document.getElementById('key-form').hidden", 10.0)
+        assert browser.page.locator("#key-status").inner_text() == "planning needs an API key (plan scope)"
