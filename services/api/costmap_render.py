@@ -1,7 +1,7 @@
-"""Encoders of a costmap for the API: an RGB PNG (+y up) and the npy of the uint8 costs.
+"""The RGB PNG encoder (services/api/render.py only writes greyscale ones) and the npy of a costmap's costs.
 
-services/api/render.py only writes greyscale PNGs, so the RGB one is here (same chunk layout, filter 0,
-same zlib levels). Both are pure and deterministic, so the costmap route can hand out strong ETags.
+Same chunk layout, filter 0 and zlib levels as the grey encoder; pure and deterministic, so the routes can
+hand out strong ETags. The costmap's picture is drawn by services/api/map_pictures.py.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import zlib
 
 import numpy as np
 
-from services.planning.costmap import Costmap, costmap_to_rgb
+from services.planning.costmap import COST_INSCRIBED, COST_NO_INFORMATION, Costmap
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _ZLIB_LEVEL_SMALL = 3
@@ -47,13 +47,14 @@ def encode_png_rgb(image: np.ndarray) -> bytes:
     ))  # fmt: skip
 
 
-def costmap_png(costmap: Costmap) -> bytes:
-    """The costmap in costmap_to_rgb's colours, rows flipped so +y is up (like the grid PNG)."""
-    return encode_png_rgb(np.ascontiguousarray(costmap_to_rgb(costmap.cost)[::-1]))
-
-
-def costmap_npy(costmap: Costmap) -> bytes:
-    """``np.save`` bytes of the (h, w) uint8 costs, row 0 at the lowest y."""
+def costmap_npy(costmap: Costmap, *, mark_unknown: bool = False) -> bytes:
+    """``np.save`` bytes of the (h, w) uint8 costs, row 0 at the lowest y; ``mark_unknown``: the cells the map
+    does not know (Costmap.unknown_cells) below inscribed as 255 (no information), so a display can draw them
+    neutral instead of in the colour of their penalty cost."""
+    cost = costmap.cost
+    if mark_unknown and costmap.unknown_cells is not None:
+        cost = cost.copy()
+        cost[costmap.unknown_cells & (cost < COST_INSCRIBED)] = COST_NO_INFORMATION
     buffer = io.BytesIO()
-    np.save(buffer, np.ascontiguousarray(costmap.cost), allow_pickle=False)
+    np.save(buffer, np.ascontiguousarray(cost), allow_pickle=False)
     return buffer.getvalue()
