@@ -59,7 +59,7 @@ def test_one_host_topology_in_one_command(tmp_path: Path) -> None:
     reader.start()
     try:
         assert ready.wait(180), "".join(lines[-30:])
-        urls = [line.split("listening on ")[1].strip() for line in lines if "listening on http" in line]
+        urls = [line.split("listening on ")[1].split(maxsplit=1)[0] for line in lines if "listening on http" in line]
         key = next(line.rsplit(": ", 1)[1].strip() for line in lines if "admin API key (shown once)" in line)
         assert len(urls) == 2
         result = run_sim(endpoint, "--robots", "2", "--duration", "5", "--speedup", "5")
