@@ -85,6 +85,7 @@ class RobotState(ApiModel):
     pose_covariance: list[float] | None = Field(
         default=None, description="row-major 3x3 covariance of (x, y, yaw) at the last integrated scan"
     )
+    footprint_radius_m: float | None = Field(default=None, description="the footprint its config gives, if any (m)")
     ellipse_90: Ellipse | None = Field(default=None, description="90% confidence ellipse of the position")
     # What became of the robot's readings (one range of one sensor in one scan), summed over its maps.
     readings_mapped: int = Field(
@@ -422,6 +423,8 @@ class ViewerRobot(ApiModel):
     y_m: float
     yaw_rad: float
     pose_covariance: list[float] | None = Field(description="row-major 3x3 covariance of (x, y, yaw)")
+    footprint_radius_m: float | None = Field(
+        default=None, description="the robot's footprint from its config (m); None: the viewer's robot radius")
     last_seen_unix_s: float | None
     stale: bool = Field(description="no scan for longer than the stream's stale_after_s")
 

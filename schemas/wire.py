@@ -97,6 +97,9 @@ class RobotConfig(WireModel):
     preset: Literal["p3dx16", "ring24"] | None = None
     sensors: Annotated[list[SensorSpec], Field(min_length=1, max_length=MAX_SENSORS)]
     motion_model: MotionModelSpec = Field(default_factory=MotionModelSpec)
+    footprint_radius_m: Annotated[float, Field(gt=0.0, le=5.0)] | None = Field(
+        None, description="radius (m) of a disc covering the robot's body, as the viewer draws it; optional"
+    )
 
     model_config = ConfigDict(
         extra="forbid", frozen=True, strict=True, allow_inf_nan=False, populate_by_name=True

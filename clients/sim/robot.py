@@ -60,6 +60,13 @@ def _sensor_list(
     return None, [s if isinstance(s, SensorSpec) else SensorSpec.model_validate(s) for s in sensors]
 
 
+def footprint_radius_m(sensors: Sequence[SensorSpec]) -> float:
+    """The simulated body: a disc through its outermost sensor mount (the rangers sit on the body's edge),
+    rounded up to the centimetre (0.26 m for the P3-DX ring, 0.30 m for ring24)."""
+    edge_cm = 100.0 * max(math.hypot(s.mount.x_m, s.mount.y_m) for s in sensors)
+    return max(0.05, math.ceil(round(edge_cm, 3)) / 100.0)
+
+
 class SimRobot:
     """One simulated robot in ``world`` (a World or a built-in name) driving ``route``.
 
@@ -156,7 +163,7 @@ class SimRobot:
     def config(self) -> RobotConfig:
         return RobotConfig(
             robot_id=self.robot_id, map_id=self.map_id, preset=self.preset,  # type: ignore[arg-type]
-            sensors=self.sensors,
+            sensors=self.sensors, footprint_radius_m=footprint_radius_m(self.sensors),
         )
 
     @property

@@ -138,6 +138,7 @@ def viewer_robot(state: RobotState, now_unix_s: float, stale_after_s: float) -> 
     cov = None if state.pose_covariance is None else [_sig(v) for v in state.pose_covariance]
     return ViewerRobot(robot_id=state.robot_id, x_m=round(pose.x_m, 3), y_m=round(pose.y_m, 3),
                        yaw_rad=round(pose.yaw_rad, 4), pose_covariance=cov, last_seen_unix_s=seen,
+                       footprint_radius_m=state.footprint_radius_m,
                        stale=seen is None or now_unix_s - seen > stale_after_s)
 
 

@@ -302,6 +302,7 @@ class IngestService:
                 counts=IngestCounts(accepted=rec.accepted, duplicates=rec.duplicates, refused=dict(rec.refused),
                                     overloaded=getattr(rec, "overloaded", 0)),  # older snapshots lack it
                 id_conflict=_conflict(rec.watch),
+                footprint_radius_m=rec.config.footprint_radius_m if rec.config else None,
             )
 
 

@@ -107,10 +107,15 @@ def test_a_tiny_ellipse_is_drawn_above_the_disc_enlarged_with_a_note(browser: Br
         browser.js(_SET_VIEW, [6.0, 6.0, 5])
         browser.wait("() => window.sonarmapViewer.robots.describe().r1.ellipse_scale === 1", 10.0)
         assert "drawn" not in browser.page.locator(".sm-robot-label").inner_text()
-        # The disc follows the footprint radius of the panel.
+        # A robot whose config gives its footprint is drawn with it; the others follow the panel's radius.
+        backend.add_robot(robot("r2", 8.0, 6.0, 0.0, cov=None, seen_s_ago=0.0).model_copy(
+            update={"footprint_radius_m": 0.31}))
+        browser.wait("() => Boolean(window.sonarmapViewer.robots.describe().r2)", 30.0)
+        assert browser.js("() => window.sonarmapViewer.robots.describe().r2.body_radius_m") == pytest.approx(0.31)
         browser.page.fill("#radius", "0.4")
         browser.page.locator("#radius").dispatch_event("change")
         browser.wait("() => window.sonarmapViewer.robots.describe().r1.body_radius_m === 0.4", 10.0)
+        assert browser.js("() => window.sonarmapViewer.robots.describe().r2.body_radius_m") == pytest.approx(0.31)
         assert not browser.page_errors, browser.page_errors
 
 

@@ -53,6 +53,8 @@ def test_simulated_fleet_maps_the_room(tmp_path: Path) -> None:
         robots = srv.get_json("/v1/robots")["robots"]
         assert {r["robot_id"] for r in robots} == {"sim1", "sim2", "sim3"}
         assert all(r["acked_seq"] == 599 and r["counts"]["accepted"] == 600 for r in robots), robots
+        # The simulated P3-DX's config gives its footprint (the disc through its outermost sonar).
+        assert all(r["footprint_radius_m"] == 0.26 for r in robots), robots
         assert wait_until(lambda: srv.get_json("/healthz")["mapper_lag"] == 0, 60)
         summary = srv.get_json("/v1/maps/default")
         assert summary["scans_integrated"] == 1800 and summary["robots"] == ["sim1", "sim2", "sim3"]

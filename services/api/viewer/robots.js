@@ -3,7 +3,8 @@
 //
 // The ellipse is drawn above the body disc (a localised robot's 2 cm ellipse would hide under its disc),
 // and an ellipse smaller on screen than MIN_ELLIPSE_PX is drawn scaled up to it, dashed, with the factor in
-// the robot's label. The disc is the robot's footprint: the radius the panel plans with.
+// the robot's label. The disc is the robot's footprint: its config's footprint_radius_m, else the radius the
+// panel plans with.
 
 /* global L */
 import { frame } from './frame.js';
@@ -126,7 +127,7 @@ export class RobotsLayer {
         ellipseLayer: L.polygon([], { ...opts, smoothFactor: 0, className: 'sm-ellipse', color: '#d81b60', weight: 2,
           fillColor: '#f48fb1', fillOpacity: 0.35 }),
         wedgeLayer: L.polygon([], { ...opts, smoothFactor: 0, className: 'sm-wedge', color: '#ef6c00', weight: 1, fillOpacity: 0.25 }),
-        body: L.circle(frame.toLatLng(state.x_m, state.y_m), { ...opts, radius: this.radiusM, className: 'sm-robot',
+        body: L.circle(frame.toLatLng(state.x_m, state.y_m), { ...opts, radius: this._bodyRadius(state), className: 'sm-robot',
           color: '#0d47a1', weight: 2, fillColor: '#42a5f5', fillOpacity: 0.6 }),
         heading: L.polyline([], { ...opts, className: 'sm-heading', color: '#0d47a1', weight: 3 }),
         trail: L.polyline([], { ...opts, className: 'sm-trail', color: '#2e7d32', weight: 2, opacity: 0.7 }),
@@ -148,11 +149,16 @@ export class RobotsLayer {
     this._draw(robot);
   }
 
+  /** The disc: the footprint the robot's config gives, else the radius the panel plans with. */
+  _bodyRadius(state) {
+    return state.footprint_radius_m > 0 ? state.footprint_radius_m : this.radiusM;
+  }
+
   _draw(robot) {
     const s = robot.state;
     const cov = s.pose_covariance;
     robot.body.setLatLng(frame.toLatLng(s.x_m, s.y_m));
-    robot.body.setRadius(this.radiusM);
+    robot.body.setRadius(this._bodyRadius(s));
     robot.heading.setLatLngs(ll([[s.x_m, s.y_m],
       [s.x_m + HEADING_M * Math.cos(s.yaw_rad), s.y_m + HEADING_M * Math.sin(s.yaw_rad)]]));
     if (cov && cov.length === 9) {
