@@ -44,7 +44,7 @@ export const NpyTileLayer = L.GridLayer.extend({
     let entry = this.entries.get(key);
     if (!entry) {
       entry = { key, tx, ty, el: null, canvas: null, ctx: null, image: null, data: null, etag: null,
-        version: null, known: false, dirty: false, inflight: false, again: false, timer: null,
+        version: null, wanted: null, known: false, dirty: false, inflight: false, again: false, timer: null,
         lastFetchMs: -Infinity, paints: 0, usedMs: 0 };
       this.entries.set(key, entry);
     }
@@ -95,6 +95,7 @@ export const NpyTileLayer = L.GridLayer.extend({
       listed.add(entry.key);
       entry.known = true;
       if (entry.version !== t.version || !entry.data) entry.dirty = true;
+      entry.wanted = Math.max(entry.wanted ?? t.version, t.version);
     }
     for (const entry of this.entries.values()) {
       if (!listed.has(entry.key) && entry.known) {
@@ -102,6 +103,7 @@ export const NpyTileLayer = L.GridLayer.extend({
         entry.data = null;
         entry.etag = null;
         entry.version = null;
+        entry.wanted = null;
         this._clear(entry);
       }
     }
@@ -122,6 +124,9 @@ export const NpyTileLayer = L.GridLayer.extend({
         continue;
       }
       entry.dirty = true;
+      // The newest version announced: a fetch in flight that answers with it (it left after the change)
+      // needs no second fetch.
+      if (version !== undefined) entry.wanted = Math.max(entry.wanted ?? version, version);
       if (entry.el) this._fetch(entry);
     }
   },
@@ -200,6 +205,12 @@ export const NpyTileLayer = L.GridLayer.extend({
       return;
     }
     entry.inflight = false;
+    if ((entry.again || entry.dirty) && entry.data && entry.wanted !== null && entry.version >= entry.wanted) {
+      // Changes announced while it was in flight, and the answer already holds them.
+      this.stats.tileSkips += 1;
+      entry.again = false;
+      entry.dirty = false;
+    }
     if (entry.el && (entry.again || entry.dirty)) {
       entry.again = false;
       entry.dirty = true;
