@@ -163,6 +163,47 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=cmd_sim)
 
 
+def _add_import(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("import", help="map recorded ROS bags (.bag, ROS 2 sqlite3 or mcap) through a running server",
+                       description="Read sensor_msgs/Range, nav_msgs/Odometry and /tf, /tf_static from ROS 1 and ROS 2 "
+                       "bags (rosbags, no ROS install), group the readings into firings (readings within --window-ms "
+                       "of a firing's first) with the pose interpolated at each firing, and send them like a robot "
+                       "(config, scans with epoch and seq, acks, resends). The epoch comes from the bags' content: "
+                       "importing the same bags again adds nothing. Exit status 0 when every firing is acked or "
+                       "refused, 1 when some stay unacked, 2 for a bag that cannot be read.")
+    p.add_argument("bags", nargs="+", type=Path, metavar="BAG",
+                   help="bag files (several: one recording, in time order)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"zenoh endpoint of the server or router (default {DEFAULT_SERVER_LISTEN})")
+    p.add_argument("--map-id", default="default", help="map the bag's robot writes into (default 'default')")
+    p.add_argument("--robot-id", default=None, help="robot id (default bag-NAME, from the first bag's file name)")
+    p.add_argument("--range-topics", action="append", metavar="T1,T2",
+                   help="sensor_msgs/Range topics to map (default: every Range topic in the bag)")
+    p.add_argument("--odom-topic", default=None,
+                   help="nav_msgs/Odometry topic of the pose (default: the one with the most messages)")
+    p.add_argument("--base-frame", default="base_link", help="the robot's frame in tf (default base_link)")
+    p.add_argument("--window-ms", type=float, default=50.0,
+                   help="readings within this many ms of a firing's first reading belong to it (default 50)")
+    p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    p.set_defaults(func=cmd_import)
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from clients.ros.bag_reader import ReadSettings
+    from clients.ros.import_cli import ImportSettings, main, parse_topics
+
+    setup_logging(False)
+    if not args.window_ms > 0:
+        raise SystemExit("sonarmap import: --window-ms must be positive")
+    settings = ImportSettings(
+        bags=tuple(args.bags), connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), map_id=args.map_id,
+        robot_id=args.robot_id, key_prefix=args.key_prefix, window_ns=int(args.window_ms * 1e6),
+        read=ReadSettings(range_topics=parse_topics(args.range_topics), odom_topic=args.odom_topic,
+                          base_frame=args.base_frame),
+    )
+    return main(settings, lambda line: print(f"sonarmap import: {line}", flush=True))
+
+
 def _add_schema(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("schema", help="print the JSON Schemas of the wire messages",
                        description="Print the JSON Schema of every wire message (or one: config, scan, ack, reject).")
@@ -219,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_serve(sub)
     _add_sim(sub)
+    _add_import(sub)
     _add_schema(sub)
     _add_groundtruth(sub)
     _add_reproduce(sub)

@@ -1,0 +1,178 @@
+"""``sonarmap import BAG...``: map recorded ROS bags through the normal robot protocol.
+
+The bags are read and grouped first (clients/ros/bag_reader.py, firings.py), then sent by a RobotClient:
+the config, then one scan per firing with the epoch derived from the bags' content, seq 0, 1, ... So the
+server journals, acks and deduplicates them like live scans, and importing the same bags again adds
+nothing. The client keeps at most ``window`` scans unacked (resending what stays unacked).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from clients.robot import RobotClient
+from clients.ros.bag_reader import BagContents, ReadSettings, read_bags
+from clients.ros.firings import DEFAULT_WINDOW_NS, Plan, plan_firings
+from schemas.keys import ID_PATTERN, KeySpace
+from schemas.wire import Pose2D, RobotConfig
+from schemas.zenoh_conf import zenoh_config_json5
+
+Say = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class ImportSettings:
+    bags: tuple[Path, ...]
+    connect: tuple[str, ...]
+    map_id: str = "default"
+    robot_id: str | None = None  # None: from the first bag's name
+    key_prefix: str = "sonarmap"
+    read: ReadSettings = field(default_factory=ReadSettings)
+    window_ns: int = DEFAULT_WINDOW_NS
+    unacked_window: int = 5000
+    # Give up when the ack does not move for this long (the server is gone or refuses everything).
+    stall_timeout_s: float = 60.0
+    resend_after_s: float = 2.0
+
+
+@dataclass
+class ImportSummary:
+    messages_read: int = 0
+    firings: int = 0
+    sent: int = 0
+    acked: int = 0
+    unacked: int = 0
+    refused: Counter[str] = field(default_factory=Counter)
+    skipped: Counter[str] = field(default_factory=Counter)
+    nulls: Counter[str] = field(default_factory=Counter)
+    reordered: int = 0
+    epoch: int = 0
+    read_s: float = 0.0
+    send_s: float = 0.0
+
+    def lines(self) -> list[str]:
+        def counts(c: Counter[str]) -> str:
+            return ", ".join(f"{k} {v}" for k, v in sorted(c.items()) if v) or "none"
+        rate = self.messages_read / self.read_s if self.read_s > 0 else 0.0
+        return [
+            f"messages read {self.messages_read} in {self.read_s:.1f} s ({rate:,.0f} msg/s); epoch {self.epoch}",
+            f"firings {self.firings}: sent {self.sent}, acked {self.acked}, unacked {self.unacked}, "
+            f"refused {sum(self.refused.values())} ({counts(self.refused)})",
+            f"skipped: {counts(self.skipped)}",
+            f"readings sent as no echo: {counts(self.nulls)}; readings out of stamp order (sorted): {self.reordered}",
+        ]
+
+
+def default_robot_id(bag: Path) -> str:
+    """``bag-<name>``, the bag's name cut to the id pattern (a robot id is a zenoh key chunk)."""
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", bag.name.removesuffix(".bag").removesuffix(".mcap").removesuffix(".db3"))
+    robot_id = f"bag-{stem}"[:64]
+    return robot_id if re.fullmatch(ID_PATTERN, robot_id) else "bag"
+
+
+def read_plan(settings: ImportSettings, say: Say) -> tuple[BagContents, Plan]:
+    """Read and group the bags (BagError if one cannot be read)."""
+    def progress(done: int, total: int) -> None:
+        elapsed = max(time.monotonic() - started, 1e-9)
+        say(f"reading {done}/{total} messages ({done / elapsed:,.0f} msg/s)")
+    started = time.monotonic()
+    contents = read_bags(settings.bags, settings.read, progress)
+    return contents, plan_firings(contents, settings.read, settings.window_ns)
+
+
+def send_plan(plan: Plan, config: RobotConfig, epoch: int, settings: ImportSettings, *, say: Say,
+              summary: ImportSummary) -> None:
+    conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(settings.connect)))
+    with zenoh.open(conf) as session:
+        client = RobotClient(session, config, keys=KeySpace(settings.key_prefix), epoch=epoch,
+                             outbox_capacity=settings.unacked_window + 1, resend_after_s=settings.resend_after_s)
+        try:
+            next_report = time.monotonic() + 1.0
+            for firing in plan.firings:
+                _wait_below(client, settings.unacked_window, settings.stall_timeout_s)
+                client.send(Pose2D(x_m=firing.pose.x_m, y_m=firing.pose.y_m, yaw_rad=firing.pose.yaw_rad),
+                            firing.ranges_m, firing.stamp_ns, firing.covariance)
+                summary.sent += 1
+                if time.monotonic() >= next_report:
+                    say(f"sent {summary.sent}/{len(plan.firings)} firings, acked up to seq {client.acked_seq}")
+                    next_report = time.monotonic() + 1.0
+            _wait_below(client, 1, settings.stall_timeout_s)
+        finally:
+            summary.unacked = client.unacked
+            for reject in client.rejects:
+                summary.refused[reject.reason.value] += 1
+            summary.acked = summary.sent - summary.unacked - sum(summary.refused.values())
+            client.close()
+
+
+class ImportStalledError(RuntimeError):
+    """The server acked nothing for ``stall_timeout_s``."""
+
+
+def _wait_below(client: RobotClient, limit: int, stall_timeout_s: float) -> None:
+    """Block until fewer than ``limit`` scans are unacked; raise if the ack stops moving."""
+    last, since = client.unacked, time.monotonic()
+    while (unacked := client.unacked) >= limit:
+        if unacked != last:
+            last, since = unacked, time.monotonic()
+        elif time.monotonic() - since > stall_timeout_s:
+            msg = f"{unacked} scans unacked and no ack for {stall_timeout_s:.0f} s: is the server running?"
+            raise ImportStalledError(msg)
+        time.sleep(0.01)
+
+
+def run_import(settings: ImportSettings, say: Say) -> ImportSummary:
+    """Read, group and send; return the summary. Raises BagError, ImportStalledError."""
+    summary = ImportSummary()
+    started = time.monotonic()
+    contents, plan = read_plan(settings, say)
+    summary.read_s = time.monotonic() - started
+    summary.messages_read = contents.messages_read
+    summary.epoch = contents.epoch
+    summary.skipped = contents.skipped + plan.skipped
+    summary.nulls = plan.nulls
+    summary.reordered = plan.reordered
+    summary.firings = len(plan.firings)
+    say(f"range topics {', '.join(contents.range_topics) or '(none)'}; pose from {plan.pose_source}; "
+        f"{len(plan.sensors)} sensors" + (f"; no tf to {settings.read.base_frame} for frames "
+                                          f"{', '.join(plan.unknown_frames)}" if plan.unknown_frames else ""))
+    if not plan.sensors or not plan.firings:
+        say("nothing to send (no sensor with a mount, or no firing with a pose)")
+        return summary
+    robot_id = settings.robot_id or default_robot_id(settings.bags[0])
+    config = RobotConfig(robot_id=robot_id, map_id=settings.map_id, sensors=plan.sensors)
+    started = time.monotonic()
+    send_plan(plan, config, contents.epoch, settings, say=say, summary=summary)
+    summary.send_s = time.monotonic() - started
+    return summary
+
+
+def main(settings: ImportSettings, say: Say) -> int:
+    """The command: 0 when every firing is acked or refused, 1 when some stay unacked, 2 for an unreadable bag."""
+    from clients.ros.errors import BagError
+
+    try:
+        summary = run_import(settings, say)
+    except BagError as error:
+        say(f"error: {error}")
+        return 2
+    except ImportStalledError as error:
+        say(f"error: {error}")
+        return 1
+    for line in summary.lines():
+        say(line)
+    return 0 if summary.unacked == 0 else 1
+
+
+def parse_topics(values: Sequence[str] | None) -> tuple[str, ...] | None:
+    """``--range-topics /a,/b`` (repeatable) into a tuple, None when not given."""
+    if not values:
+        return None
+    return tuple(t for v in values for t in v.split(",") if t)
