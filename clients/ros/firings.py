@@ -100,10 +100,20 @@ class PoseTrack:
         return PoseSample(t_ns, interpolate(a.pose, b.pose, f), cov)
 
 
+class FixedTrack:
+    """A transform that holds at every stamp (map -> odom on /tf_static)."""
+
+    def __init__(self, pose: Pose2) -> None:
+        self.pose = pose
+
+    def at(self, t_ns: int) -> PoseSample | str:
+        return PoseSample(t_ns, self.pose, None)
+
+
 class TfPoseTrack:
     """map -> odom -> base from /tf: the localiser's pose when a bag has it."""
 
-    def __init__(self, map_to_odom: PoseTrack, odom_to_base: PoseTrack) -> None:
+    def __init__(self, map_to_odom: PoseTrack | FixedTrack, odom_to_base: PoseTrack) -> None:
         self.map_to_odom = map_to_odom
         self.odom_to_base = odom_to_base
 
@@ -118,14 +128,14 @@ class TfPoseTrack:
 
 def pose_track(contents: BagContents, settings: ReadSettings) -> tuple[PoseTrack | TfPoseTrack, str]:
     """map -> odom -> base_link from /tf when both are there, else the odometry topic; and its name."""
-    m2o = contents.dynamic_tf.get((settings.map_frame, settings.odom_frame), [])
-    if not m2o and settings.odom_frame in contents.static_tf:
-        parent, pose = contents.static_tf[settings.odom_frame]
-        if parent == settings.map_frame:  # a fixed map -> odom holds at every stamp
-            m2o = [PoseSample(0, pose, None), PoseSample(2**63 - 1, pose, None)]
+    samples = contents.dynamic_tf.get((settings.map_frame, settings.odom_frame), [])
+    m2o: PoseTrack | FixedTrack | None = PoseTrack(samples) if samples else None
+    link = contents.static_tf.get(settings.odom_frame)
+    if m2o is None and link is not None and link[0] == settings.map_frame:
+        m2o = FixedTrack(link[1])
     o2b = contents.dynamic_tf.get((settings.odom_frame, settings.base_frame), [])
-    if m2o and o2b:
-        return TfPoseTrack(PoseTrack(m2o), PoseTrack(o2b)), f"tf {settings.map_frame} -> {settings.odom_frame} -> " \
+    if m2o is not None and o2b:
+        return TfPoseTrack(m2o, PoseTrack(o2b)), f"tf {settings.map_frame} -> {settings.odom_frame} -> " \
             f"{settings.base_frame}"
     return PoseTrack(contents.odometry), f"odometry {contents.odom_topic or '(none)'}"
 
