@@ -27,6 +27,7 @@ INFRARED = 1  # sensor_msgs/Range.radiation_type (ULTRASOUND is 0)
 # The epoch hashes this many messages (topic, bag time, raw bytes) and the bag's message count: the same
 # bag gives the same epoch, so a second import is deduplicated by the server scan by scan.
 EPOCH_MESSAGES = 1000
+MAX_COVARIANCE = 1e6  # the wire's bound on a pose_covariance element
 # x, y and yaw rows/columns of ROS's 6x6 (x, y, z, rot x, rot y, rot z) pose covariance.
 _XY_YAW = (0, 1, 5)
 
@@ -81,9 +82,11 @@ def frame(name: str) -> str:
 
 def covariance_block(cov36: Sequence[float]) -> tuple[float, ...] | None:
     """The (x, y, yaw) 3x3 block of a 6x6 covariance, or None when it is no covariance at all: all zeros
-    (unknown, the common default), a -1 first element (ROS's "not given"), or a non-finite value."""
+    (unknown, the common default), a -1 first element (ROS's "not given"), a non-finite or huge value
+    (some drivers write 1e9 for "unknown"), or not symmetric positive semi-definite."""
     block = tuple(float(cov36[6 * i + j]) for i in _XY_YAW for j in _XY_YAW)
-    if not all(math.isfinite(v) for v in block) or all(v == 0.0 for v in block) or block[0] < 0.0:
+    if not all(math.isfinite(v) and abs(v) <= MAX_COVARIANCE for v in block) or all(v == 0.0 for v in block) \
+            or block[0] < 0.0:
         return None
     return block if _is_covariance(block) else None
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from clients.ros.bag_reader import BagContents, PoseSample, ReadSettings, SensorInfo, SensorKey
 from clients.ros.geometry import Pose2, compose, interpolate
-from schemas.wire import MAX_RANGE_M, MountPose, SensorSpec
+from schemas.wire import MAX_COORD_M, MAX_RANGE_M, MountPose, SensorSpec
 
 DEFAULT_WINDOW_NS = 50_000_000
 # Two pose samples further apart than this do not bracket a firing: the robot may have done anything.
@@ -217,6 +217,10 @@ def plan_firings(contents: BagContents, settings: ReadSettings,
         pose = track.at(t0)
         if isinstance(pose, str):
             skipped[pose] += 1
+            continue
+        p = pose.pose
+        if not all(math.isfinite(v) and abs(v) <= MAX_COORD_M for v in p):
+            skipped["invalid_pose"] += 1  # NaN or beyond the wire's 1000 km: the server would refuse it
             continue
         plan.firings.append(Firing(t0, pose.pose, tuple(ranges), pose.covariance))
     return plan

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
+from pydantic import ValidationError
 
 from clients.robot import RobotClient
 from clients.ros.bag_reader import BagContents, ReadSettings, read_bags
@@ -128,8 +129,16 @@ def _wait_below(client: RobotClient, limit: int, stall_timeout_s: float) -> None
         time.sleep(0.01)
 
 
+class ImportConfigError(ValueError):
+    """The robot's config cannot be built (a bad --robot-id or --map-id, more sensors than the wire takes)."""
+
+
 def run_import(settings: ImportSettings, say: Say) -> ImportSummary:
-    """Read, group and send; return the summary. Raises BagError, ImportStalledError."""
+    """Read, group and send; return the summary. Raises BagError, ImportConfigError, ImportStalledError."""
+    for name, value in (("--robot-id", settings.robot_id), ("--map-id", settings.map_id)):
+        if value is not None and not re.fullmatch(ID_PATTERN, value):
+            msg = f"{name} {value!r} is not an id ([A-Za-z0-9][A-Za-z0-9_.-]{{0,63}})"
+            raise ImportConfigError(msg)
     summary = ImportSummary()
     started = time.monotonic()
     contents, plan = read_plan(settings, say)
@@ -147,7 +156,11 @@ def run_import(settings: ImportSettings, say: Say) -> ImportSummary:
         say("nothing to send (no sensor with a mount, or no firing with a pose)")
         return summary
     robot_id = settings.robot_id or default_robot_id(settings.bags[0])
-    config = RobotConfig(robot_id=robot_id, map_id=settings.map_id, sensors=plan.sensors)
+    try:
+        config = RobotConfig(robot_id=robot_id, map_id=settings.map_id, sensors=plan.sensors)
+    except ValidationError as error:
+        msg = f"no robot config from the bag's {len(plan.sensors)} sensors: {error.errors()[0]['msg']}"
+        raise ImportConfigError(msg) from None
     started = time.monotonic()
     send_plan(plan, config, contents.epoch, settings, say=say, summary=summary)
     summary.send_s = time.monotonic() - started
@@ -155,12 +168,13 @@ def run_import(settings: ImportSettings, say: Say) -> ImportSummary:
 
 
 def main(settings: ImportSettings, say: Say) -> int:
-    """The command: 0 when every firing is acked or refused, 1 when some stay unacked, 2 for an unreadable bag."""
+    """The command: 0 when every firing is acked or refused, 1 when some stay unacked, 2 for an unreadable bag
+    or a bad id."""
     from clients.ros.errors import BagError
 
     try:
         summary = run_import(settings, say)
-    except BagError as error:
+    except (BagError, ImportConfigError) as error:
         say(f"error: {error}")
         return 2
     except ImportStalledError as error:

@@ -171,6 +171,20 @@ def test_an_unreadable_bag_is_a_clear_error_with_status_2(tmp_path: Path) -> Non
         assert len(said) == 1 and said[0].startswith(f"error: cannot read {path}"), said
 
 
+def test_a_pose_the_wire_refuses_is_skipped_not_sent() -> None:
+    contents = _contents([(10, 0, 1.0), (500_000_000, 0, 1.0)])
+    contents.odometry = [PoseSample(0, Pose2(math.nan, 0, 0), None), PoseSample(500_000_000, Pose2(2e6, 0, 0), None)]
+    plan = plan_firings(contents, ReadSettings())
+    assert plan.firings == [] and plan.skipped == Counter(invalid_pose=2)
+
+
+def test_a_bad_robot_id_is_a_clear_error_with_status_2(tmp_path: Path) -> None:
+    said: list[str] = []
+    settings = ImportSettings(bags=(tmp_path / "x.bag",), connect=("tcp/127.0.0.1:9",), robot_id="a/b")
+    assert main(settings, said.append) == 2
+    assert said == ["error: --robot-id 'a/b' is not an id ([A-Za-z0-9][A-Za-z0-9_.-]{0,63})"]
+
+
 def test_default_robot_id_is_a_valid_key_chunk() -> None:
     assert default_robot_id(Path("/x/run 1.bag")) == "bag-run_1"
     assert default_robot_id(Path("/x/rosbag2_2024_05_01-10_00_00")) == "bag-rosbag2_2024_05_01-10_00_00"
