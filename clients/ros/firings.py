@@ -127,7 +127,8 @@ class TfPoseTrack:
 
 
 def pose_track(contents: BagContents, settings: ReadSettings) -> tuple[PoseTrack | TfPoseTrack, str]:
-    """map -> odom -> base_link from /tf when both are there, else the odometry topic; and its name."""
+    """map -> odom -> base_link from /tf when both are there, else the odometry topic, else odom -> base_link
+    from /tf; and its name."""
     samples = contents.dynamic_tf.get((settings.map_frame, settings.odom_frame), [])
     m2o: PoseTrack | FixedTrack | None = PoseTrack(samples) if samples else None
     link = contents.static_tf.get(settings.odom_frame)
@@ -137,6 +138,8 @@ def pose_track(contents: BagContents, settings: ReadSettings) -> tuple[PoseTrack
     if m2o is not None and o2b:
         return TfPoseTrack(m2o, PoseTrack(o2b)), f"tf {settings.map_frame} -> {settings.odom_frame} -> " \
             f"{settings.base_frame}"
+    if not contents.odometry and o2b:  # no odometry topic: the odometry frame's pose from /tf, better than none
+        return PoseTrack(o2b), f"tf {settings.odom_frame} -> {settings.base_frame}"
     return PoseTrack(contents.odometry), f"odometry {contents.odom_topic or '(none)'}"
 
 

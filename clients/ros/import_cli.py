@@ -57,6 +57,7 @@ class ImportSummary:
     epoch: int = 0
     read_s: float = 0.0
     send_s: float = 0.0
+    stalled: str | None = None  # why sending stopped early (no server, no acks)
 
     def lines(self) -> list[str]:
         def counts(c: Counter[str]) -> str:
@@ -91,7 +92,12 @@ def read_plan(settings: ImportSettings, say: Say) -> tuple[BagContents, Plan]:
 def send_plan(plan: Plan, config: RobotConfig, epoch: int, settings: ImportSettings, *, say: Say,
               summary: ImportSummary) -> None:
     conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(settings.connect)))
-    with zenoh.open(conf) as session:
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as error:
+        msg = f"cannot connect to {', '.join(settings.connect)}: {error}"
+        raise ImportStalledError(msg) from None
+    with session:
         client = RobotClient(session, config, keys=KeySpace(settings.key_prefix), epoch=epoch,
                              outbox_capacity=settings.unacked_window + 1, resend_after_s=settings.resend_after_s)
         try:
@@ -105,6 +111,8 @@ def send_plan(plan: Plan, config: RobotConfig, epoch: int, settings: ImportSetti
                     say(f"sent {summary.sent}/{len(plan.firings)} firings, acked up to seq {client.acked_seq}")
                     next_report = time.monotonic() + 1.0
             _wait_below(client, 1, settings.stall_timeout_s)
+        except ImportStalledError as error:
+            summary.stalled = str(error)
         finally:
             summary.unacked = client.unacked
             for reject in client.rejects:
@@ -168,8 +176,8 @@ def run_import(settings: ImportSettings, say: Say) -> ImportSummary:
 
 
 def main(settings: ImportSettings, say: Say) -> int:
-    """The command: 0 when every firing is acked or refused, 1 when some stay unacked, 2 for an unreadable bag
-    or a bad id."""
+    """The command: 0 when every firing is acked or refused, 1 when some stay unacked (no server, no acks),
+    2 for an unreadable bag or a bad id."""
     from clients.ros.errors import BagError
 
     try:
@@ -177,12 +185,14 @@ def main(settings: ImportSettings, say: Say) -> int:
     except (BagError, ImportConfigError) as error:
         say(f"error: {error}")
         return 2
-    except ImportStalledError as error:
+    except ImportStalledError as error:  # the server cannot be reached at all
         say(f"error: {error}")
         return 1
+    if summary.stalled is not None:
+        say(f"error: stopped sending: {summary.stalled}")
     for line in summary.lines():
         say(line)
-    return 0 if summary.unacked == 0 else 1
+    return 0 if summary.unacked == 0 and summary.stalled is None else 1
 
 
 def parse_topics(values: Sequence[str] | None) -> tuple[str, ...] | None:

@@ -162,6 +162,15 @@ def test_the_pose_from_tf_when_the_bag_has_map_odom_base_link(tmp_path: Path,
         assert f.covariance is None
 
 
+def test_without_map_odom_or_odometry_the_pose_is_odom_base_link_from_tf(
+        tmp_path: Path, run: tuple[RobotConfig, list[Scan]]) -> None:
+    config, scans = run
+    contents = read_bags([write_bag(tmp_path, "mcap", config, scans, BagOptions(tf_pose=True))], ReadSettings())
+    del contents.static_tf["odom"]  # no map -> odom
+    plan = plan_firings(contents, ReadSettings())
+    assert plan.pose_source == "tf odom -> base_link" and len(plan.firings) == N_SCANS
+
+
 def test_an_unreadable_bag_is_a_clear_error_with_status_2(tmp_path: Path) -> None:
     garbage = tmp_path / "garbage.bag"
     garbage.write_bytes(b"not a bag at all")
@@ -183,6 +192,17 @@ def test_a_bad_robot_id_is_a_clear_error_with_status_2(tmp_path: Path) -> None:
     settings = ImportSettings(bags=(tmp_path / "x.bag",), connect=("tcp/127.0.0.1:9",), robot_id="a/b")
     assert main(settings, said.append) == 2
     assert said == ["error: --robot-id 'a/b' is not an id ([A-Za-z0-9][A-Za-z0-9_.-]{0,63})"]
+
+
+def test_no_server_is_a_clear_error_with_status_1(tmp_path: Path, run: tuple[RobotConfig, list[Scan]]) -> None:
+    from tests.integration.procs import free_port
+
+    config, scans = run
+    bag = write_bag(tmp_path, "mcap", config, scans[:5])
+    said: list[str] = []
+    settings = ImportSettings(bags=(bag,), connect=(f"tcp/127.0.0.1:{free_port()}",), stall_timeout_s=0.5)
+    assert main(settings, said.append) == 1
+    assert any(line.startswith(f"error: cannot connect to {settings.connect[0]}") for line in said), said
 
 
 def test_default_robot_id_is_a_valid_key_chunk() -> None:
