@@ -102,7 +102,8 @@ class _Msgs:
 
 def write_bag(directory: Path, fmt: str, config: RobotConfig, scans: Sequence[Scan],
               options: BagOptions = BagOptions()) -> Path:
-    """Write the bag in ``fmt`` (ros1, sqlite3, mcap) under ``directory``; return its path."""
+    """Write the bag in ``fmt`` (ros1, sqlite3, mcap) under ``directory`` (made if need be); return its path."""
+    directory.mkdir(parents=True, exist_ok=True)
     path = directory / file_name(fmt)
     m = _Msgs(fmt)
     if fmt == "ros1":

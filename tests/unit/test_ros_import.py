@@ -54,6 +54,16 @@ def test_every_bag_format_gives_back_the_recorded_scans_exactly(
     assert plan.nulls == Counter(inf=sum(r is None for s in scans for r in s.ranges_m))
 
 
+def test_a_recording_split_over_two_bags_reads_as_one(tmp_path: Path, run: tuple[RobotConfig, list[Scan]]) -> None:
+    config, scans = run
+    half = N_SCANS // 2
+    first = write_bag(tmp_path / "a", "ros1", config, scans[:half])
+    second = write_bag(tmp_path / "b", "ros1", config, scans[half:])
+    settings = ReadSettings()
+    plan = plan_firings(read_bags([first, second], settings), settings)
+    _assert_firings_are(plan, as_recorded(scans))
+
+
 def test_the_epoch_is_the_bags_content(tmp_path: Path, run: tuple[RobotConfig, list[Scan]]) -> None:
     config, scans = run
     a = read_bags([write_bag(tmp_path / "a", "mcap", config, scans)], ReadSettings()).epoch
