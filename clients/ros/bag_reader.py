@@ -65,6 +65,7 @@ class BagContents:
     # (parent, child) -> samples of the moving transforms (map -> odom, odom -> base)
     dynamic_tf: dict[tuple[str, str], list[PoseSample]] = field(default_factory=dict)
     messages_read: int = 0
+    not_read: Counter[str] = field(default_factory=Counter)  # "topic (type)" -> messages left unread
     skipped: Counter[str] = field(default_factory=Counter)
     range_topics: tuple[str, ...] = ()
     odom_topic: str | None = None
@@ -185,6 +186,7 @@ def read_bags(paths: Sequence[Path], settings: ReadSettings,
                     reason = "unknown_message_type" if c.msgtype not in (RANGE_TYPE, ODOMETRY_TYPE, TF_TYPE) \
                         else "topic_not_selected"
                     contents.skipped[reason] += c.msgcount
+                    contents.not_read[f"{c.topic} ({c.msgtype})"] += c.msgcount
             contents.range_topics = tuple(sorted({c.topic for c in ranges}))
             contents.odom_topic = odom_topic
             total = sum(c.msgcount for c in wanted)
@@ -197,7 +199,7 @@ def read_bags(paths: Sequence[Path], settings: ReadSettings,
                 contents.messages_read += 1
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
-                except Exception:
+                except Exception:  # one damaged message is skipped and counted; it does not end the import
                     contents.skipped["undecodable"] += 1
                     continue
                 if conn.msgtype == RANGE_TYPE:

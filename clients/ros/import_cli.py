@@ -107,6 +107,10 @@ def send_plan(plan: Plan, config: RobotConfig, epoch: int, settings: ImportSetti
                 client.send(Pose2D(x_m=firing.pose.x_m, y_m=firing.pose.y_m, yaw_rad=firing.pose.yaw_rad),
                             firing.ranges_m, firing.stamp_ns, firing.covariance)
                 summary.sent += 1
+                if summary.sent == 1:
+                    # The config and the first scan may race to the server (a scan before the config is
+                    # refused unknown_robot and resent 2 s later): let the first ack show it knows us.
+                    _wait_below(client, 1, settings.stall_timeout_s)
                 if time.monotonic() >= next_report:
                     say(f"sent {summary.sent}/{len(plan.firings)} firings, acked up to seq {client.acked_seq}")
                     next_report = time.monotonic() + 1.0
@@ -160,6 +164,8 @@ def run_import(settings: ImportSettings, say: Say) -> ImportSummary:
     say(f"range topics {', '.join(contents.range_topics) or '(none)'}; pose from {plan.pose_source}; "
         f"{len(plan.sensors)} sensors" + (f"; no tf to {settings.read.base_frame} for frames "
                                           f"{', '.join(plan.unknown_frames)}" if plan.unknown_frames else ""))
+    if contents.not_read:
+        say("not read: " + ", ".join(f"{name} {n}" for name, n in sorted(contents.not_read.items())))
     if not plan.sensors or not plan.firings:
         say("nothing to send (no sensor with a mount, or no firing with a pose)")
         return summary

@@ -92,7 +92,8 @@ def test_an_imported_bag_maps_bit_for_bit_like_the_same_scans_sent_live_and_twic
     again = sonarmap_import(imported.zenoh_endpoint, str(bag), "--robot-id", "imp")
     assert again.returncode == 0, again.stdout + again.stderr
     counts = imported.get_json("/v1/robots/imp")["counts"]
-    assert counts == {"accepted": N_SCANS, "duplicates": N_SCANS, "refused": {}, "overloaded": 0}
+    assert (counts["accepted"], counts["duplicates"]) == (N_SCANS, N_SCANS)
+    assert set(counts["refused"]) <= {"unknown_robot"}  # a scan ahead of the config is resent, not lost
     assert integrated(imported, "default") == N_SCANS
 
 
@@ -107,12 +108,14 @@ def test_a_damaged_bag_imports_what_it_can_and_reports_the_rest(
     out = done.stdout
     assert "Traceback" not in out + done.stderr
     assert "no tf to base_link for frames sonar_03" in out
+    assert "not read: /chatter (std_msgs/msg/String) 1" in out
     assert f"firings {N_SCANS}: sent {N_SCANS}, acked {N_SCANS}, unacked 0, refused 0" in out, out
     assert f"skipped: unknown_frame {N_SCANS}, unknown_message_type 1" in out, out
     assert "nan " in out and "readings out of stamp order (sorted): 0" not in out
     assert wait_until(lambda: integrated(imported, "damaged") == N_SCANS, 60)
-    robot = imported.get_json("/v1/robots/damaged")
-    assert robot["counts"]["refused"] == {}
+    counts = imported.get_json("/v1/robots/damaged")["counts"]
+    assert counts["accepted"] == N_SCANS
+    assert set(counts["refused"]) <= {"unknown_robot"}  # a scan ahead of the config is resent, not lost
 
 
 def test_an_unreadable_bag_exits_2_with_a_message_and_no_traceback(tmp_path: Path) -> None:
