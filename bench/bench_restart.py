@@ -57,13 +57,13 @@ def restart(data_dir: Path, *, with_snapshot: bool) -> tuple[float, int]:
     from services.ingest.journal import Journal
     from services.ingest.service import IngestService
     from services.mapper.service import MapperService
-    from services.snapshot import SnapshotStore, restore
+    from services.snapshot import SnapshotStore, choose, restore
 
     t0 = time.monotonic()
     journal = Journal(data_dir / "journal.sqlite3")
     mapper = MapperService()
     ingest = IngestService(mock.MagicMock(spec=zenoh.Session), KeySpace(), journal, mapper.submit)
-    base = restore(ingest, mapper, SnapshotStore(data_dir / "snapshots")) if with_snapshot else 0
+    base = restore(ingest, mapper, choose(SnapshotStore(data_dir / "snapshots"), journal)) if with_snapshot else 0
     mapper.start()
     replayed = ingest.replay(after_jseq=base)
     mapper.wait_idle(timeout_s=7200.0)

@@ -47,11 +47,11 @@ class EmbeddedServer:
         # The newest snapshot first (checked against the journal before anything listens), then only the
         # journal rows after it.
         store = SnapshotStore(self.settings.snapshot_dir)
-        choose(store, self.journal)
+        t0 = time.monotonic()
+        found = choose(store, self.journal)  # StartupError on a mismatch; read and checked once
         self.session = zenoh.open(conf)
         self.ingest = IngestService(self.session, self.keys, self.journal, self.mapper.submit)
-        t0 = time.monotonic()
-        base = restore(self.ingest, self.mapper, store, self.journal)  # StartupError on a mismatch
+        base = restore(self.ingest, self.mapper, found)
         if base:
             log.info("loaded the snapshot at journal position %d in %.1f s", base, time.monotonic() - t0)
         self.mapper.start()

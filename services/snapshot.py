@@ -178,9 +178,8 @@ def take(ingest: IngestService, mapper: MapperService, journal: Journal, store: 
     return SnapshotInfo(jseq, path, path.stat().st_size, time.monotonic() - t0)
 
 
-def restore(ingest: IngestService, mapper: MapperService, store: SnapshotStore, journal: Journal) -> int:
-    """Load the newest consistent snapshot into fresh services; returns its journal position (0: none)."""
-    found = choose(store, journal)
+def restore(ingest: IngestService, mapper: MapperService, found: tuple[int, dict[str, Any]] | None) -> int:
+    """Load the snapshot ``choose`` found into fresh services; returns its journal position (0: none)."""
     if found is None:
         return 0
     jseq, data = found

@@ -42,8 +42,8 @@ class RefusalLog:
             if pair not in self._seen and len(self._seen) < self._max_pairs:
                 self._seen.add(pair)
                 first = not quiet
+                self.lines += first  # under the lock: zenoh's callbacks and the worker both count
         if first:
-            self.lines += 1
             self._log.warning("refused %s from %s: %s (further refusals are summed every %.0f s)", reason, robot_id,
                               detail, self.every_s, extra={"robot_id": robot_id, "reason": reason})  # fmt: skip
 
@@ -56,11 +56,11 @@ class RefusalLog:
             window, self._window = self._window, Counter()
             elapsed = now - self._window_start
             self._window_start = now
+            self.lines += 1
         top = window.most_common(SHOWN)
         parts = [f"{robot} {reason} x{n}" for (robot, reason), n in top]
         more = len(window) - len(top)
         line = (f"refused {sum(window.values())} messages in the last {elapsed:.1f} s: {', '.join(parts)}"
                 + (f" and {more} more (robot, reason) pairs" if more > 0 else ""))
-        self.lines += 1
         self._log.warning(line, extra={"refusals": {f"{r}/{c}": n for (r, c), n in top}})
         return line
