@@ -149,9 +149,13 @@ class RobotClient:
 
     def flush(self, timeout_s: float) -> bool:
         """Wait until every sent scan is acked or refused; False on timeout."""
+        return self.wait_unacked_below(1, timeout_s)
+
+    def wait_unacked_below(self, limit: int, timeout_s: float) -> bool:
+        """Wait until fewer than ``limit`` sent scans are unacked (acked or refused); False on timeout."""
         deadline = time.monotonic() + timeout_s
         with self._changed:
-            while self._outbox:
+            while len(self._outbox) >= limit:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False

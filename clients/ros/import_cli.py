@@ -131,14 +131,11 @@ class ImportStalledError(RuntimeError):
 
 def _wait_below(client: RobotClient, limit: int, stall_timeout_s: float) -> None:
     """Block until fewer than ``limit`` scans are unacked; raise if the ack stops moving."""
-    last, since = client.unacked, time.monotonic()
     while (unacked := client.unacked) >= limit:
-        if unacked != last:
-            last, since = unacked, time.monotonic()
-        elif time.monotonic() - since > stall_timeout_s:
+        # Any progress (one fewer unacked) restarts the stall clock.
+        if not client.wait_unacked_below(unacked, stall_timeout_s):
             msg = f"{unacked} scans unacked and no ack for {stall_timeout_s:.0f} s: is the server running?"
             raise ImportStalledError(msg)
-        time.sleep(0.01)
 
 
 class ImportConfigError(ValueError):
