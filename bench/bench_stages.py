@@ -46,6 +46,8 @@ class Stopwatch:
         self._undo: list[tuple[Any, str, Any]] = []
 
     def wrap(self, owner: Any, name: str, label: str) -> None:
+        if not hasattr(owner, name):  # another version of the code (the bench runs on older commits too)
+            return
         original = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
         is_static = isinstance(original, staticmethod)
         fn = original.__func__ if is_static else original
@@ -168,7 +170,9 @@ MAPPER_STAGES: list[tuple[str, str, str]] = [
     ("services.mapper.service:MapperService", "_relative_cov", "pose tracking"),
     ("services.mapper.service", "sensor_covariances", "pose tracking"),
     ("services.mapper.service", "prepare_scan", "scan prep"),
+    ("services.mapper.service", "uncertain_scan", "scan prep"),  # also the sensor covariances
     ("services.mapper.service", "integrate_readings_uncertain", "kernel wrapper"),
+    ("services.mapper.service", "integrate_mapper_readings", "kernel wrapper"),
     ("services.mapper.service", "integrate_readings", "kernel wrapper"),
     ("services.mapper.kernels_uncertain", "_update_uncertain", "kernel"),
     ("services.mapper.kernels", "_update_halting", "kernel"),
@@ -194,8 +198,11 @@ def _owner(path: str) -> Any:
     import importlib
 
     module, _, cls = path.partition(":")
-    mod = importlib.import_module(module)
-    return getattr(mod, cls) if cls else mod
+    try:
+        mod = importlib.import_module(module)
+    except ImportError:
+        return None
+    return getattr(mod, cls, None) if cls else mod
 
 
 def mapper_stages(released: list[Any], model: str, batch: int, dynamic: bool) -> dict[str, int]:

@@ -132,6 +132,37 @@ def _covariances_plainly_valid(covs: np.ndarray, out: np.ndarray) -> bool:
 
 
 @_kernel
+def _terms_and_reach(
+    case4: bool, covs: np.ndarray, kappa: float, k2_90: float, ranges: np.ndarray, echo: np.ndarray,
+    rmax: np.ndarray, sigma_r_rel: float, sigma_r_abs_m: float, window_sigmas: float, res_m: float,
+    max_reach_m: float, unc: np.ndarray,
+) -> bool:
+    """update_uncertain.uncertainty_terms into ``unc`` (n, N_UNC), zeroed by the caller, element by element
+    in numpy's order; False if an echo's expanded footprint reaches beyond ``max_reach_m`` (the public
+    wrapper's check). One call instead of some twenty small numpy operations per kernel call."""
+    k2 = kappa * kappa
+    ok = True
+    for k in range(covs.shape[0]):
+        pxx, pxy, pyy = covs[k, 0, 0], covs[k, 0, 1], covs[k, 1, 1]
+        unc[k, U_PXX], unc[k, U_PXY], unc[k, U_PYY] = pxx, pxy, pyy
+        if case4:
+            lam = 0.5 * (pxx + pyy) + math.hypot(0.5 * (pxx - pyy), pxy)
+            unc[k, U_V0] = k2_90 * max(lam, 0.0)
+        else:
+            sxx, sxy, syy = k2 * pxx, k2 * pxy, k2 * pyy
+            unc[k, U_SXX], unc[k, U_SXY], unc[k, U_SYY] = sxx, sxy, syy
+            unc[k, U_STT] = k2 * max(covs[k, 2, 2], 0.0)
+            lam = 0.5 * (sxx + syy) + math.hypot(0.5 * (sxx - syy), sxy)
+            unc[k, U_LAM] = max(lam, 0.0)
+        near = min(ranges[k], rmax[k])
+        sig_r = sigma_r_rel * near + sigma_r_abs_m
+        reach = near + window_sigmas * math.sqrt(sig_r * sig_r + unc[k, U_V0] + unc[k, U_LAM]) + res_m
+        if echo[k] != 0 and ranges[k] < rmax[k] and reach > max_reach_m:
+            ok = False
+    return ok
+
+
+@_kernel
 def _atan_pos(t: float) -> float:
     """atan(t) for t >= 0 (Cephes range reduction onto the rational atan of the conventional kernel)."""
     big = t > _TAN_3PI_8

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from services.errors import BadRequestError
-from services.mapper.scan_prep import random_walk_step
+from services.mapper.scan_prep import random_walk_update
 
 # chi-square quantile, 2 dof, 0.90: the 90% ellipse is d^T C^-1 d <= K2_90 (1.6).
 K2_90 = -2.0 * math.log(0.10)
@@ -236,19 +236,15 @@ class PoseTracker:
                 self._x = o.copy()
             self._start_segment(self._o_prev)
             return self.pose, self.covariance
-        step = _step_scalar(self._o_prev, o)
         if self.model.kind == "random_walk":
-            self._random_walk(step)
+            # Increment, arc length and propagation in one jitted call (the mapper's per-scan hot path).
+            m = self.model
+            assert self._x is not None
+            self._x, self._c = random_walk_update(self._x, self._c, self._o_prev, o, m.c_move, m.c_turn)
         else:
-            self._segment(step, o)
+            self._segment(_step_scalar(self._o_prev, o), o)
         self._o_prev = o.copy()
         return self.pose, self.covariance
-
-    def _random_walk(self, step: np.ndarray) -> None:
-        # x (+) u and J1 C J1^T + J2 C_u J2^T with C_u = ds C_M + |dtheta| C_T, in one jitted call.
-        m = self.model
-        assert self._x is not None
-        self._x, self._c = random_walk_step(self._x, self._c, step, m.c_move, m.c_turn, _path_length(step))
 
     def _step_kind(self, step: np.ndarray) -> str | None:
         m = self.model

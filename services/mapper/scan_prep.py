@@ -162,3 +162,79 @@ def sensor_covariances_jit(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses
         j[1, 2] = sensor_poses[k, 0] - robot_pose[0]
         out[k] = _sandwich(j, cov)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def uncertain_scan(  # noqa: PLR0917 (the arrays of one scan and one sensor table)
+    pose: np.ndarray,
+    cov: np.ndarray,
+    mounts: np.ndarray,
+    last_pose: np.ndarray,
+    ranges: np.ndarray,
+    is_sonar: np.ndarray,
+    beam: np.ndarray,
+    rmin: np.ndarray,
+    rmax: np.ndarray,
+    min_move_m: float,
+    min_turn_rad: float,
+    no_echo_free: bool,
+    max_ellipse_m: float,
+    max_heading_var: float,
+    k2_90: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, float, np.ndarray, np.ndarray, np.ndarray,
+           np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One scan of an uncertainty-aware map in one call: ``prepare_scan``, the too-uncertain test of the
+    pose error ``cov`` (3, 3), the used readings compacted as the kernel takes them, with their sensor
+    covariances, and ``last_pose`` moved on for the readings used (not for those dropped as too uncertain).
+
+    Returns (poses (m, 3), use (m,), ir (m,), echo (m,), the number of fresh sonar readings before the
+    test, the 90% semi-major axis of ``cov`` (m; NaN when there was none, so the test did not run), then
+    the used readings: poses (n, 3), ranges (0 for no echo), echo, beam, rmin, rmax (n,) and covariances
+    (n, 3, 3)). ``use`` is all False when the pose
+    is too uncertain (major axis > ``max_ellipse_m`` or heading variance > ``max_heading_var``).
+    """
+    poses, use, ir, echo = prepare_scan(pose, mounts, last_pose, ranges, is_sonar, min_move_m, min_turn_rad,
+                                        no_echo_free, False)
+    m = mounts.shape[0]
+    n = 0
+    for j in range(m):
+        if use[j]:
+            n += 1
+    n_fresh = n
+    major = np.nan
+    if n:
+        major = major_axis_90(cov, k2_90)
+        if not (major <= max_ellipse_m and cov[2, 2] <= max_heading_var):
+            use[:] = False
+            n = 0
+    sel = np.empty((n, 3))
+    r_out, e_out = np.empty(n), np.empty(n, dtype=np.bool_)
+    b_out, lo_out, hi_out = np.empty(n), np.empty(n), np.empty(n)
+    k = 0
+    for j in range(m):
+        if use[j]:
+            sel[k] = poses[j]
+            r_out[k] = ranges[j] if echo[j] else 0.0
+            e_out[k] = echo[j]
+            b_out[k], lo_out[k], hi_out[k] = beam[j], rmin[j], rmax[j]
+            k += 1
+        if use[j] or ir[j]:
+            last_pose[j, 0], last_pose[j, 1], last_pose[j, 2] = poses[j, 0], poses[j, 1], poses[j, 2]
+    covs = sensor_covariances_jit(pose, cov, sel)
+    return poses, use, ir, echo, n_fresh, major, sel, r_out, e_out, b_out, lo_out, hi_out, covs
+
+
+@numba.njit(cache=True, nogil=True)
+def random_walk_update(  # noqa: PLR0917 (the tracker's arrays)
+    x: np.ndarray, cov: np.ndarray, o_prev: np.ndarray, o: np.ndarray, c_move: np.ndarray, c_turn: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``PoseTracker.update`` of a random-walk model in one call: the odometry increment u = ((-)o_prev) (+) o
+    (pose._step_scalar), its arc length (pose._path_length), then ``random_walk_step``."""
+    c, s = math.cos(o_prev[2]), math.sin(o_prev[2])
+    dx, dy = o[0] - o_prev[0], o[1] - o_prev[1]
+    dth = o[2] - o_prev[2]
+    step = np.array([c * dx + s * dy, -s * dx + c * dy, math.atan2(math.sin(dth), math.cos(dth))])
+    half = 0.5 * abs(step[2])
+    chord = math.hypot(step[0], step[1])
+    path = chord if half < 1e-9 else chord * half / math.sin(half)
+    return random_walk_step(x, cov, step, c_move, c_turn, path)

@@ -15,6 +15,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -40,11 +41,17 @@ from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
 from services.mapper.map_state import MapState, atomic_write
 from services.mapper.pose import K2_90, MotionModel, PoseTracker
-from services.mapper.scan_prep import major_axis_90, prepare_scan, relative_covariance, sensor_covariances_jit
+from services.mapper.scan_prep import (
+    major_axis_90,
+    prepare_scan,
+    relative_covariance,
+    sensor_covariances_jit,
+    uncertain_scan,
+)
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings, sensor_world_poses
-from services.mapper.update_uncertain import integrate_readings_uncertain
+from services.mapper.update_uncertain import integrate_mapper_readings
 from services.observation import Observation
 from services.planning.topology import TopologyGraph
 
@@ -71,6 +78,9 @@ class MapperSettings:
     min_turn_deg: float = 5.0
     queue_capacity: int = 100_000
     batch_max: int = 512
+    # Robots' kernel calls of one batch run on this many threads (each writes its own local grid; the
+    # kernels release the GIL). 1: all on the mapper thread.
+    integrate_threads: int = 2
     # Per-map model overrides (map_id -> model); other maps use ``model``.
     map_models: tuple[tuple[str, SensorModelName], ...] = ()
     # Cell ordering of the uncertainty-aware update (ALGORITHMS.md 3.9: hard scored best).
@@ -111,6 +121,9 @@ class MapperSettings:
 
     def __post_init__(self) -> None:
         resolution_factor(self.resolution_m, self.local_res_m)  # refuse a bad pair at start, not per map
+        if not 1 <= self.integrate_threads <= 64:
+            msg = f"integrate_threads must be within [1, 64], got {self.integrate_threads}"
+            raise BadRequestError(msg)
         if not 20 <= self.local_size_cells <= 4000:
             msg = f"local_size_cells must be within [20, 4000], got {self.local_size_cells}"
             raise BadRequestError(msg)
@@ -214,6 +227,7 @@ class MapperService:
         # (robot, reason) already logged: each is logged once per process, not once per scan.
         self._told: set[tuple[str, str]] = set()
         self._localiser_timeout_ns = round(self.settings.localiser_timeout_s * 1e9)
+        self._pool: ThreadPoolExecutor | None = None  # made at the first batch with two robots to integrate
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -225,6 +239,9 @@ class MapperService:
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=30.0)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def submit(self, observations: list[Observation]) -> None:
         """Queue observations (blocks when the queue is full: backpressure to the ingest worker)."""
@@ -408,8 +425,13 @@ class MapperService:
                 self._apply_one(state, obs, groups)
                 self._time_scan(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            for robot_id, g in groups.items():  # first-seen order; the sums are order-free anyway
-                self._flush_group(state, state.locals[robot_id], g)
+            pending = [(state.locals[robot_id], g) for robot_id, g in groups.items()]
+            # Each robot's readings go into its own local grid: those kernel calls run side by side (they
+            # release the GIL); the fusions into the shared map follow one by one, in first-seen order (the
+            # fixed-point sums are order-free anyway).
+            self._integrate_groups(state, pending)
+            for grid, g in pending:
+                self._flush_group(state, grid, g)
             self.scan_seconds_total += time.perf_counter() - t0
             state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
@@ -435,7 +457,7 @@ class MapperService:
             "repeated_pose" if acc.repeated_pose(odom) else "rate_limit")
         pose = np.array(odom)
         state.trajectories.note(obs.robot_id, pose)
-        ranges = np.array([np.nan if r is None else r for r in scan.ranges_m], dtype=np.float64)
+        ranges = np.array(scan.ranges_m, dtype=np.float64)  # None (no echo) becomes NaN
         # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
         residual = None if uncertain else cov
         anchor_certain = state.anchor_is_certain(residual)
@@ -486,31 +508,38 @@ class MapperService:
             self._flush_group(state, grid, g)
             integrate_scan_layers(grid.tiles, state.dynamic, scan.stamp_ns, table.layout, pose, ranges, state.fusion,
                                   static_update=False)  # fmt: skip
-        # Sensor poses and the rate limit per sensor (moved at least one cell or turned at least min_turn
-        # since its last used reading), last_pose updated, in one jitted call.
-        poses, use, ir, echo = prepare_scan(pose, table.mounts, table.last_pose, ranges, table.is_sonar, min_move,
-                                            min_turn, no_echo_free, not uncertain)  # fmt: skip
-        n_use, n_ir = int(np.count_nonzero(use)), int(np.count_nonzero(ir))
-        n_stale = len(ranges) - n_use - n_ir - n_no_echo
-        self.readings_skipped += n_stale + n_no_echo
-        self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
-        self._skipped(acc, obs.robot_id, stale_reason, n_stale)
-        covs = None
-        if uncertain and scan.pose_covariance is None:
-            cov = self._relative_cov(table, pose, cov)
-        if uncertain and n_use:
-            # Too uncertain in position or heading: the expanded footprint would cover everything.
-            major_m = major_axis_90(cov, K2_90)
-            heading_var, cfg = cov[2, 2], self.settings
-            if not major_m <= cfg.max_position_ellipse_m or not heading_var <= cfg.max_heading_sigma_rad**2:
-                self.readings_too_uncertain += n_use
-                self._skipped(acc, obs.robot_id, "too_uncertain", n_use, major_m, math.sqrt(max(heading_var, 0.0)))
-                use[:] = False
-                n_use = 0
-            else:
-                covs = sensor_covariances(pose, cov, poses[use])
-        if uncertain:  # the readings dropped as too uncertain do not count for the rate limit
-            table.last_pose[use | ir] = poses[use | ir]
+        if uncertain:
+            if scan.pose_covariance is None:
+                cov = self._relative_cov(table, pose, cov)
+            # Sensor poses, the rate limit per sensor, the too-uncertain test, the used readings compacted with
+            # their sensor covariances and last_pose moved on, in one jitted call (scan_prep.uncertain_scan).
+            cfg = self.settings
+            part: list[np.ndarray | None]
+            poses, use, ir, echo, n_fresh, major_m, *part = uncertain_scan(
+                pose, cov, table.mounts, table.last_pose, ranges, table.is_sonar, table.beam_rad, table.rmin,
+                table.rmax, min_move, min_turn, no_echo_free, cfg.max_position_ellipse_m,
+                cfg.max_heading_sigma_rad**2, K2_90)  # fmt: skip
+            n_use, n_ir = int(np.count_nonzero(use)), int(np.count_nonzero(ir))
+            n_stale = len(ranges) - n_fresh - n_ir - n_no_echo
+            self.readings_skipped += n_stale + n_no_echo
+            self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
+            self._skipped(acc, obs.robot_id, stale_reason, n_stale)
+            if n_fresh and not n_use:  # too uncertain in position or heading: the footprint would cover everything
+                self.readings_too_uncertain += n_fresh
+                self._skipped(acc, obs.robot_id, "too_uncertain", n_fresh, major_m, math.sqrt(max(cov[2, 2], 0.0)))
+        else:
+            # Sensor poses and the rate limit per sensor (moved at least one cell or turned at least min_turn
+            # since its last used reading), last_pose updated, in one jitted call.
+            poses, use, ir, echo = prepare_scan(pose, table.mounts, table.last_pose, ranges, table.is_sonar,
+                                                min_move, min_turn, no_echo_free, True)  # fmt: skip
+            n_use, n_ir = int(np.count_nonzero(use)), int(np.count_nonzero(ir))
+            n_stale = len(ranges) - n_use - n_ir - n_no_echo
+            self.readings_skipped += n_stale + n_no_echo
+            self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
+            self._skipped(acc, obs.robot_id, stale_reason, n_stale)
+            if n_use:
+                part = [poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
+                        table.rmin[use], table.rmax[use], None]
         sonar_echo = table.is_sonar & echo
         if sonar_echo.any():
             self._feed_lines(state, obs.robot_id, poses, ranges, sonar_echo, table)
@@ -521,8 +550,7 @@ class MapperService:
             self._flush_group(state, grid, g)
         self._decided(state, acc, obs.robot_id, n_use + n_ir, residual, anchor_certain, hold)
         if n_use:
-            g.add((poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
-                   table.rmin[use], table.rmax[use], covs))
+            g.add(tuple(part))
         if n_ir:
             # On an uncertainty-aware map IR readings enter independently, with the IR ray model, in
             # the robot's order: its sonar readings so far go first.
@@ -650,12 +678,34 @@ class MapperService:
     def _integrate_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
         """The group's sonar readings into the robot's local grid, in one kernel call (same result as
         one call per scan: the kernels apply readings in order)."""
+        state.readings_integrated += self._integrate_parts(state, grid, g)
+
+    def _integrate_parts(self, state: MapState, grid: LocalGrid, g: _Group) -> int:
+        """_integrate_group without the count: touches the robot's own grid and group only (thread safe
+        across robots). Returns the number of readings integrated."""
         if not g.parts:
-            return
-        cat = [np.concatenate([p[k] for p in g.parts]) for k in range(6)]
-        covs = np.concatenate([p[6] for p in g.parts]) if g.parts[0][6] is not None else None
+            return 0
+        cat = [np.concatenate([p[k] for p in g.parts]) if len(g.parts) > 1 else g.parts[0][k] for k in range(6)]
+        covs = None
+        if g.parts[0][6] is not None:
+            covs = np.concatenate([p[6] for p in g.parts]) if len(g.parts) > 1 else g.parts[0][6]
         g.parts = []
-        self._integrate_sonar(state, grid, cat[0], cat[1], cat[2].astype(bool), cat[3], cat[4], cat[5], covs)
+        self._integrate_sonar(state, grid, cat[0], cat[1], np.asarray(cat[2], dtype=bool), cat[3], cat[4], cat[5], covs)
+        return len(cat[1])
+
+    def _integrate_groups(self, state: MapState, pending: list[tuple[LocalGrid, _Group]]) -> None:
+        """Integrate several robots' groups, on MapperSettings.integrate_threads threads when more than one
+        has readings (the kernels release the GIL); the first error is raised after all have run."""
+        work = [(grid, g) for grid, g in pending if g.parts]
+        threads = min(self.settings.integrate_threads, len(work))
+        if threads <= 1:
+            for grid, g in work:
+                self._integrate_group(state, grid, g)
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.settings.integrate_threads, thread_name_prefix="mapper-kernel")
+        futures = [self._pool.submit(self._integrate_parts, state, grid, g) for grid, g in work]
+        state.readings_integrated += sum(f.result() for f in futures)
 
     def _flush_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
         """Integrate the group and fuse it at its last scan's anchor."""
@@ -719,11 +769,10 @@ class MapperService:
         model = state.model
         if model == "uncertainty" or model == "case4":  # noqa: PLR1714 (== narrows the Literal for mypy)
             assert covs is not None
-            integrate_readings_uncertain(grid.tiles, model, poses, covs, ranges, echo, beam, rmin, rmax,
-                                         self.settings.params, ordering=self.settings.ordering)
+            integrate_mapper_readings(grid.tiles, model, poses, covs, ranges, echo, beam, rmin, rmax,
+                                      self.settings.params, self.settings.ordering)
         else:
             integrate_readings(grid.tiles, model, poses, ranges, echo, beam, rmin, rmax, self.settings.params)
-        state.readings_integrated += len(ranges)
 
     def _integrate_scan(  # noqa: PLR0917 (one call site)
         self, state: MapState, grid: LocalGrid, layout: SensorLayout, pose: np.ndarray, ranges: np.ndarray,

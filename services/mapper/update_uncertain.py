@@ -3,6 +3,7 @@ mapper.kernels_uncertain. Window planning and input checks are those of mapper.u
 
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import numpy as np
@@ -23,6 +24,9 @@ _ORDERINGS = {"hard": ku.ORDER_HARD, "soft": ku.ORDER_SOFT, "soft_pblk": ku.ORDE
 # 3.7.1: P_ord is fractional only within 1.5 cell diagonals; 3.3 item 3: the probit Pblk within 1 m.
 BAND_DIAGONALS = 1.5
 PBLK_NEAR_M = 1.0
+# 3.7.1's soft-order steepness and 3.4's footprint scale (option B): the defaults of every caller.
+K_ORD = 5.091
+KAPPA = 2.146
 
 
 def _covariances(sensor_covs: ArrayLike, n: int) -> np.ndarray:
@@ -89,8 +93,8 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
     params: SonarModelParams,
     *,
     ordering: Ordering = "hard",
-    k_ord: float = 5.091,
-    kappa: float = 2.146,
+    k_ord: float = K_ORD,
+    kappa: float = KAPPA,
 ) -> int:
     """Integrate n readings with uncertain sensor poses, in order, into ``tilemap``; return cell updates.
 
@@ -122,21 +126,57 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
     covs = _covariances(sensor_covs, rd.n)
     if rd.n == 0:
         return 0
-    res = tilemap.resolution_m
-    poses, ranges, echo_u8, beam, rmin, rmax = rd.poses, rd.ranges, rd.echo_u8, rd.beam, rd.rmin, rd.rmax
-    unc = uncertainty_terms(model, covs, float(kappa))
-    # An echo at or beyond r_max is no echo (its reach is not checked); clipping keeps a huge one finite.
-    near = np.minimum(ranges, rmax)
-    sig_r = params.sigma_r_rel * near + params.sigma_r_abs_m
-    reach = near + params.window_sigmas * np.sqrt(sig_r**2 + unc[:, ku.U_V0] + unc[:, ku.U_LAM]) + res
+    return _integrate(tilemap, model, rd.poses, covs, rd.ranges, rd.echo_u8, rd.beam, rd.rmin, rd.rmax, params,
+                      ordering, float(k_ord), float(kappa))
 
-    if (reach[(echo_u8 != 0) & (ranges < rmax)] > MAX_REACH_CELLS * res).any():
+
+def integrate_mapper_readings(  # noqa: PLR0917 (positional like integrate_readings_uncertain)
+    tilemap: TileMap,
+    model: UncertainModel,
+    sensor_poses: np.ndarray,
+    sensor_covs: np.ndarray,
+    ranges_m: np.ndarray,
+    echo: np.ndarray,
+    beam_width_rad: np.ndarray,
+    min_range_m: np.ndarray,
+    max_range_m: np.ndarray,
+    params: SonarModelParams,
+    ordering: Ordering = "hard",
+) -> int:
+    """``integrate_readings_uncertain`` for the mapper's own arrays, without its per-call input checks.
+
+    The mapper builds these from wire messages the ingest validated (finite poses, ranges within the
+    sensor's limits, beam widths and limits of a checked config): C-contiguous float64 (n, 3) poses,
+    (n,) ranges with 0 where ``echo`` (bool) is False, covariances (n, 3, 3) from ``sensor_covariances``.
+    The covariances are still checked (and symmetrised) in one jitted pass, falling back to the public
+    checks; the rest of the update is the same code as the public entry point, so the result is the
+    same bit for bit (tests/unit/test_uncertain_kernels.py).
+    """
+    n = sensor_poses.shape[0]
+    if n == 0:
+        return 0
+    covs = np.empty((n, 3, 3))
+    if not ku._covariances_plainly_valid(sensor_covs, covs):
+        covs = _covariances(sensor_covs, n)
+    return _integrate(tilemap, model, sensor_poses, covs, ranges_m, echo.view(np.uint8), beam_width_rad,
+                      min_range_m, max_range_m, params, ordering, K_ORD, KAPPA)
+
+
+def _integrate(  # noqa: PLR0917
+    tilemap: TileMap, model: UncertainModel, poses: np.ndarray, covs: np.ndarray, ranges: np.ndarray,
+    echo_u8: np.ndarray, beam: np.ndarray, rmin: np.ndarray, rmax: np.ndarray, params: SonarModelParams,
+    ordering: Ordering, k_ord: float, kappa: float,
+) -> int:
+    """The update proper of valid readings (n >= 1): terms, footprints, then the kernel per window."""
+    res = tilemap.resolution_m
+    unc = np.zeros((poses.shape[0], ku.N_UNC))
+    # uncertainty_terms and the footprint's reach check, in one jitted pass.
+    if not ku._terms_and_reach(model == "case4", covs, kappa, K2_90, ranges, echo_u8, rmax, params.sigma_r_rel,
+                               params.sigma_r_abs_m, params.window_sigmas, res, MAX_REACH_CELLS * res, unc):
         msg = f"sensor_covs too large: an expanded footprint reaches more than {MAX_REACH_CELLS} cells"
         raise BadRequestError(msg)
     packed = packed_params(params)
-    opts = np.zeros(ku.N_OPTS)
-    opts[ku.O_ORDER], opts[ku.O_K] = _ORDERINGS[ordering], float(k_ord)
-    opts[ku.O_BAND], opts[ku.O_NEAR] = BAND_DIAGONALS, PBLK_NEAR_M
+    opts = _opts(ordering, k_ord)
     boxes = ku._footprint_bboxes_unc(res, poses, ranges, echo_u8, beam, rmin, rmax, unc, packed)
     tc = tilemap.tile_cells
     total = 0
@@ -151,3 +191,12 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
         total += int(cells)
         tilemap.mark_touched(ix0, iy0, ix1, iy1)
     return total
+
+
+@functools.lru_cache(maxsize=64)
+def _opts(ordering: Ordering, k_ord: float) -> np.ndarray:
+    """The kernel's options array (cached: it depends on two settings only)."""
+    opts = np.zeros(ku.N_OPTS)
+    opts[ku.O_ORDER], opts[ku.O_K] = _ORDERINGS[ordering], k_ord
+    opts[ku.O_BAND], opts[ku.O_NEAR] = BAND_DIAGONALS, PBLK_NEAR_M
+    return opts  # writable, as the kernel's compiled signature has it: callers never write to it

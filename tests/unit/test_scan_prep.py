@@ -17,6 +17,7 @@ from services.mapper.scan_prep import (
     random_walk_step,
     relative_covariance,
     sensor_covariances_jit,
+    uncertain_scan,
 )
 from services.mapper.update import sensor_world_poses
 from services.mapper.update_uncertain import _covariances
@@ -177,3 +178,47 @@ def test_the_covariance_fast_check_accepts_only_what_the_exact_checks_accept() -
             with pytest.raises(BadRequestError):
                 _covariances(covs, 4)
     assert accepted > 50
+
+
+def _numpy_uncertain_scan(pose, cov, mounts, last_pose, ranges, is_sonar, beam, rmin, rmax):  # noqa: PLR0917
+    """MapperService's uncertainty-aware per-scan steps as they were written in numpy (before scan_prep
+    did them in one call): rate limit, too-uncertain test, compaction, sensor covariances, last_pose."""
+    poses, use, ir, echo, _ = _numpy_prepare(pose, mounts, last_pose, ranges, is_sonar, 0.05, math.radians(5.0),
+                                             False)  # fmt: skip
+    n_fresh = int(use.sum())
+    major = math.nan
+    if n_fresh:
+        major = float(ellipse90(cov[:2, :2])[0])
+        if not (major <= 1.0 and cov[2, 2] <= 0.5**2):
+            use[:] = False
+    new_last = last_pose.copy()
+    new_last[use | ir] = poses[use | ir]
+    sel = poses[use]
+    covs = sensor_covariances_jit(pose, cov, sel)
+    return (poses, use, ir, echo, n_fresh, major, sel, np.where(echo[use], ranges[use], 0.0), echo[use], beam[use],
+            rmin[use], rmax[use], covs, new_last)  # fmt: skip
+
+
+@pytest.mark.parametrize("sigma_m", [0.0, 0.05, 0.3, 2.0])
+def test_uncertain_scan_matches_the_numpy_steps(sigma_m: float) -> None:
+    rng = np.random.default_rng(7)
+    m = 16
+    mounts = np.column_stack([rng.uniform(-0.2, 0.2, m), rng.uniform(-0.2, 0.2, m), rng.uniform(-np.pi, np.pi, m)])
+    is_sonar = rng.random(m) < 0.8
+    beam, rmin, rmax = np.full(m, 0.5), np.full(m, 0.15), np.full(m, 5.0)
+    last = np.full((m, 3), np.nan)
+    for _ in range(30):
+        pose = rng.uniform(-3, 3, 3)
+        ranges = np.where(rng.random(m) < 0.3, np.nan, rng.uniform(0.2, 4.9, m))
+        a = rng.normal(size=(3, 3)) * sigma_m
+        cov = a @ a.T
+        want = _numpy_uncertain_scan(pose, cov, mounts, last, ranges, is_sonar, beam, rmin, rmax)
+        got_last = last.copy()
+        got = uncertain_scan(pose, cov, mounts, got_last, ranges, is_sonar, beam, rmin, rmax, 0.05,
+                             math.radians(5.0), False, 1.0, 0.5**2, K2_90)  # fmt: skip
+        assert got[4] == want[4]
+        np.testing.assert_allclose(got[5], want[5], rtol=1e-12)  # ellipse90 takes the eigenvalues otherwise
+        for k in (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12):
+            np.testing.assert_array_equal(got[k], want[k])
+        np.testing.assert_array_equal(got_last, want[13])
+        last = got_last

@@ -23,10 +23,13 @@ from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings
 from services.mapper.update_uncertain import (
     BAND_DIAGONALS,
+    KAPPA,
     PBLK_NEAR_M,
     Ordering,
     UncertainModel,
+    integrate_mapper_readings,
     integrate_readings_uncertain,
+    uncertainty_terms,
 )
 from tests.unit.test_kernels import twin_cell_terms, twin_free_weight, twin_range_weight
 
@@ -539,3 +542,34 @@ def test_wrapper_rejects_bad_model_and_accepts_empty_batches() -> None:
         integrate_readings_uncertain(TileMap(RES), "case4", params=SonarModelParams(), ordering="soft", **_ok())  # type: ignore[arg-type]
     empty = {**_ok(0), "beam_width_rad": np.zeros(0), "min_range_m": np.zeros(0), "max_range_m": np.ones(0)}
     assert integrate_readings_uncertain(TileMap(RES), "case4", params=SonarModelParams(), **empty) == 0  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("model", ["uncertainty", "case4"])
+def test_jitted_terms_match_the_numpy_uncertainty_terms(model: UncertainModel) -> None:
+    case = _random_case(21, 50)
+    _eccentric(case, 21)
+    covs = case["covs"]
+    want = uncertainty_terms(model, covs, KAPPA)
+    got = np.zeros((len(covs), ku.N_UNC))
+    p = SonarModelParams()
+    echo_u8 = case["echo"].view(np.uint8)
+    assert ku._terms_and_reach(model == "case4", covs, KAPPA, K2_90, case["ranges"], echo_u8, case["rmax"],
+                               p.sigma_r_rel, p.sigma_r_abs_m, p.window_sigmas, RES, 1e9, got)
+    np.testing.assert_array_equal(got, want)
+    # The footprint's reach check: the same limit the public wrapper states.
+    assert not ku._terms_and_reach(model == "case4", covs, KAPPA, K2_90, case["ranges"], echo_u8, case["rmax"],
+                                   p.sigma_r_rel, p.sigma_r_abs_m, p.window_sigmas, RES, 1.0, got)
+
+
+@pytest.mark.parametrize("model", ["uncertainty", "case4"])
+def test_the_mappers_entry_point_equals_the_public_one_bit_for_bit(model: UncertainModel) -> None:
+    for seed in (30, 31):
+        case = _random_case(seed, 40)
+        case["ranges"] = np.where(case["echo"], case["ranges"], 0.0)  # as the mapper passes no-echo readings
+        tm_public, _ = _maps(seed)
+        tm_mapper, _ = _maps(seed)
+        p = SonarModelParams()
+        n_public = integrate_readings_uncertain(tm_public, model, *_args(case), p)
+        n_mapper = integrate_mapper_readings(tm_mapper, model, *_args(case), p)
+        assert n_mapper == n_public > 0
+        np.testing.assert_array_equal(tm_mapper.read_cells(*BOX), tm_public.read_cells(*BOX))
