@@ -1,4 +1,8 @@
-"""An accepted scan as the mapper receives it: journal position, the robot's config and the scan."""
+"""An accepted scan as the mapper receives it: journal position, the robot's config and the scan.
+
+``scan_json`` is the scan's wire JSON as journaled, when the ingest has it: the multi-process topology
+forwards those bytes to the mapper instead of encoding the scan again (services/transport.py).
+"""
 
 from __future__ import annotations
 
@@ -14,3 +18,4 @@ class Observation:
     map_id: str
     config: RobotConfig
     scan: Scan
+    scan_json: bytes | None = None

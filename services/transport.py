@@ -175,11 +175,13 @@ def observation_blobs(
     obs: Observation, config_cache: dict[int, tuple[RobotConfig, bytes]]
 ) -> tuple[Observation, bytes, bytes]:
     """(obs, config JSON, scan JSON), with the config's encoding cached per config object (the cached
-    object is kept, so its id cannot be reused by another config)."""
+    object is kept, so its id cannot be reused by another config). The scan JSON is the journaled wire
+    bytes when the observation carries them (they decode to the same Scan): a scan is encoded once, by
+    its robot."""
     cached = config_cache.get(id(obs.config))
     if cached is None or cached[0] is not obs.config:
         cached = config_cache[id(obs.config)] = (obs.config, encode(obs.config))
-    return obs, cached[1], encode(obs.scan)
+    return obs, cached[1], obs.scan_json if obs.scan_json is not None else encode(obs.scan)
 
 
 # ---------------------------------------------------------------------------------------- query serving

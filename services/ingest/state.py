@@ -337,10 +337,29 @@ class IngestState:
 
 
 def _observation(h: _Held) -> Observation:
-    return Observation(h.slot.jseq, h.config.robot_id, h.config.map_id, h.config, h.scan)
+    return Observation(h.slot.jseq, h.config.robot_id, h.config.map_id, h.config, h.scan, h.slot.entry.payload)
+
+
+# (config, its sensors' min ranges, max ranges) by id(config): the per-scan check reads two tuples instead of
+# sixteen pydantic models (the config object is kept, so its id cannot be reused while cached).
+_LIMITS: dict[int, tuple[RobotConfig, tuple[float, ...], tuple[float, ...]]] = {}
+
+
+def _limits(config: RobotConfig) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    cached = _LIMITS.get(id(config))
+    if cached is None or cached[0] is not config:
+        if len(_LIMITS) > 10_000:  # configs replaced over a long run: start again
+            _LIMITS.clear()
+        cached = _LIMITS[id(config)] = (config, tuple(s.min_range_m for s in config.sensors),
+                                        tuple(s.max_range_m for s in config.sensors))
+    return cached[1], cached[2]
 
 
 def _check_against_config(scan: Scan, config: RobotConfig) -> tuple[RejectReason, str] | None:
+    lows, highs = _limits(config)
+    ranges = scan.ranges_m
+    if len(ranges) == len(lows) and all(r is None or lo <= r <= hi for r, lo, hi in zip(ranges, lows, highs, strict=True)):
+        return None  # the common case; the loop below names the first problem
     sensors = config.sensors
     if len(scan.ranges_m) != len(sensors):
         return RejectReason.WRONG_RANGE_COUNT, f"{len(scan.ranges_m)} ranges for {len(sensors)} sensors"

@@ -28,7 +28,7 @@ import numpy as np
 from schemas.grid import L_MAX
 from services.errors import BadRequestError
 from services.mapper.local_grid import Box, LocalGrid, union
-from services.mapper.tiles import TileMap
+from services.mapper.tiles import TileMap, add_to_both
 
 AnchorPolicy = Literal["auto", "hold", "insert"]
 
@@ -76,15 +76,15 @@ def fuse_box(  # noqa: PLR0917 (one call site)
     Returns the global tiles that changed.
     """
     if k == 1:
-        ix0, iy0, inc = local.take_increment(box)
+        # One pass takes the increment and finds its tiles, one adds it to both maps.
+        ix0, iy0, inc, changed = local.take_increment(box, contribution.tile_cells)
         if inc is None:
             return []
-        changed = contribution.add_cells(ix0, iy0, inc)
-        return global_tiles.add_cells(ix0, iy0, inc, weight=weight, changed=changed) if weight != 0.0 else []
+        return add_to_both(contribution, global_tiles if weight != 0.0 else None, ix0, iy0, inc, changed, weight)
     abox = _aligned(box, k)
     ax0, ay0, ax1, ay1 = abox
     w, h = ax1 - ax0 + 1, ay1 - ay0 + 1
-    ix0, iy0, inc = local.take_increment(abox)
+    ix0, iy0, inc, _ = local.take_increment(abox, contribution.tile_cells)
     if inc is None:
         return []
     before = reduce_cells(contribution.read_cells(ax0, ay0, w, h), k)

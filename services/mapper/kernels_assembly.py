@@ -38,10 +38,13 @@ def _nonzero_tiles(block: np.ndarray, ix0: int, iy0: int, tc: int, tx0: int, ty0
 
 @_kernel
 def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.ndarray, dst_lut: np.ndarray,
-                      tx0: int, ty0: int, tc: int, ix0: int, iy0: int, scale: float, out: np.ndarray) -> int:
+                      tx0: int, ty0: int, tc: int, ix0: int, iy0: int, scale: float, out: np.ndarray,
+                      ftc: int, flags: np.ndarray) -> int:
     """out = q(src) - q(dst) over the box, q(x) = rint(x * scale) (int64), then dst = src there (both maps
     share tile size and window; a missing src tile reads as 0, dst holds every tile src does). Tile by
-    tile, so the inner loops run over contiguous rows. Returns the non-zeros of out.
+    tile, so the inner loops run over contiguous rows. Returns the non-zeros of out, and marks in
+    ``flags`` (as _nonzero_tiles would of ``out``, for tiles of ``ftc`` cells from the box's first tile)
+    every tile holding one.
 
     Quantising the cumulative values, not the differences, makes the increments telescope: their sum
     over any sequence of fusions is q(now) - q(start) exactly, so the global map does not depend on
@@ -49,6 +52,7 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
     """
     h, w = out.shape
     ix1, iy1 = ix0 + w - 1, iy0 + h - 1
+    fx0, fy0 = ix0 // ftc, iy0 // ftc
     nnz = 0
     for ty in range(iy0 // tc, iy1 // tc + 1):
         cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
@@ -61,6 +65,7 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
             for iy in range(cy0, cy1 + 1):
                 ry = iy - ty * tc
                 oj = iy - iy0
+                fr = iy // ftc - fy0
                 for ix in range(cx0, cx1 + 1):
                     rx = ix - tx * tc
                     v = src_pool[s, ry, rx]
@@ -71,7 +76,34 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
                         if inc != 0:
                             out[oj, ix - ix0] = inc
                             nnz += 1
+                            flags[fr, ix // ftc - fx0] = 1
     return nnz
+
+
+@_kernel
+def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, pool_b: np.ndarray, lut_b: np.ndarray, tx0: int,
+                    ty0: int, tc: int, ix0: int, iy0: int, block: np.ndarray, weight_b: float) -> None:
+    """_add_block_int of ``block`` into two maps of one tile size and window in one pass: map a with weight
+    1, map b with ``weight_b`` (its lut all -1: not written)."""
+    h, w = block.shape
+    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
+    for ty in range(iy0 // tc, iy1 // tc + 1):
+        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
+        for tx in range(ix0 // tc, ix1 // tc + 1):
+            sa = lut_a[ty - ty0, tx - tx0]
+            sb = lut_b[ty - ty0, tx - tx0]
+            if sa < 0 and sb < 0:
+                continue
+            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            for iy in range(cy0, cy1 + 1):
+                ry = iy - ty * tc
+                for ix in range(cx0, cx1 + 1):
+                    v = block[iy - iy0, ix - ix0]
+                    if v != 0:
+                        if sa >= 0:
+                            pool_a[sa, ry, ix - tx * tc] += v
+                        if sb >= 0:
+                            pool_b[sb, ry, ix - tx * tc] += v if weight_b == 1.0 else np.int64(np.rint(weight_b * v))
 
 
 @_kernel

@@ -73,18 +73,26 @@ class LocalGrid:
         res = self.resolution_m
         self.centre_cell = (math.floor(pose[0] / res), math.floor(pose[1] / res))
 
-    def take_increment(self, box: Box) -> tuple[int, int, np.ndarray | None]:
+    def take_increment(self, box: Box, flag_tile_cells: int = 256) -> tuple[int, int, np.ndarray | None,
+                                                                          list[tuple[int, int]]]:
         """(ix0, iy0, q(cumulative) - q(fused)) over the box as int64 fixed point (None: no change), and
-        the snapshot moves to the cumulative (tiles.FIXED_SCALE)."""
+        the snapshot moves to the cumulative (tiles.FIXED_SCALE); last, the keys of the tiles of
+        ``flag_tile_cells`` cells that hold a non-zero of the increment, in row-major order (found in the
+        same pass: the contribution and global maps allocate exactly those)."""
         ix0, iy0, ix1, iy1 = box
         inc = np.zeros((iy1 - iy0 + 1, ix1 - ix0 + 1), np.int64)
         src_pool, src_lut, tx0, ty0 = self.tiles.window(ix0, iy0, ix1, iy1, allocate=False)
         # The snapshot needs a tile wherever the grid has one (and only there).
         self.fused.ensure_tiles([(tx0 + c, ty0 + r) for r, c in zip(*np.nonzero(src_lut >= 0), strict=True)])
         dst_pool, dst_lut, _, _ = self.fused.window(ix0, iy0, ix1, iy1, allocate=False)
+        ftc = flag_tile_cells
+        fx0, fy0 = ix0 // ftc, iy0 // ftc
+        flags = np.zeros((iy1 // ftc - fy0 + 1, ix1 // ftc - fx0 + 1), np.uint8)
         nnz = kernels_assembly._take_increment_q(src_pool, src_lut, dst_pool, dst_lut, tx0, ty0,
-                                                 self.tiles.tile_cells, ix0, iy0, FIXED_SCALE, inc)
-        return ix0, iy0, (inc if nnz else None)
+                                                 self.tiles.tile_cells, ix0, iy0, FIXED_SCALE, inc, ftc, flags)
+        if not nnz:
+            return ix0, iy0, None, []
+        return ix0, iy0, inc, [(int(fx0 + c), int(fy0 + r)) for r, c in zip(*np.nonzero(flags), strict=True)]
 
     def window_box(self) -> Box:
         half = self.size_cells // 2

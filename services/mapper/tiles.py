@@ -239,3 +239,40 @@ class TileMap:
         if touched is not None:
             tm.mark_touched(*touched)
         return tm
+
+
+def add_to_both(  # noqa: PLR0917 (one call site: assembly.fuse_box)
+    contribution: TileMap, global_tiles: TileMap | None, ix0: int, iy0: int, block: np.ndarray,
+    changed: list[tuple[int, int]], weight: float,
+) -> list[tuple[int, int]]:
+    """``contribution.add_cells(ix0, iy0, block)`` then ``global_tiles.add_cells(..., weight=weight,
+    changed=...)`` in one pass over the block: the same tiles allocated in the same order, the same sums.
+
+    ``changed``: the keys of the tiles holding a non-zero of ``block``, row-major (as add_cells finds
+    them); both maps have one tile size. ``global_tiles`` None: the robot's weight is 0 (only its
+    contribution changes). Returns the global tiles that changed, sorted.
+    """
+    if not changed:
+        return []
+    height, width = block.shape
+    ix1, iy1 = ix0 + width - 1, iy0 + height - 1
+    for key in changed:
+        contribution._allocate(key)
+    pool_c, lut_c, tx0, ty0 = contribution.window(ix0, iy0, ix1, iy1, allocate=False)
+    if global_tiles is None:
+        pool_g, lut_g = pool_c[:0], np.full_like(lut_c, -1)
+    else:
+        if global_tiles.tile_cells != contribution.tile_cells:
+            msg = "add_to_both needs maps of one tile size"
+            raise BadRequestError(msg)
+        changed = sorted(changed)  # the order add_cells(changed=...) allocates in
+        for key in changed:
+            global_tiles._allocate(key)
+        pool_g, lut_g, _, _ = global_tiles.window(ix0, iy0, ix1, iy1, allocate=False)
+    kernels_assembly._add_block_pair(pool_c, lut_c, pool_g, lut_g, tx0, ty0, contribution.tile_cells, ix0, iy0,
+                                     np.ascontiguousarray(block, dtype=np.int64), float(weight))  # fmt: skip
+    contribution.mark_touched(ix0, iy0, ix1, iy1)
+    if global_tiles is None:
+        return []
+    global_tiles.mark_touched(ix0, iy0, ix1, iy1)
+    return changed

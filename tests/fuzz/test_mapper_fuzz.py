@@ -59,10 +59,10 @@ def bounded_fusion_boxes(monkeypatch: pytest.MonkeyPatch) -> None:
     """Fail fast (instead of allocating gigabytes or terabytes) when a fusion's dense box is unbounded."""
     take = LocalGrid.take_increment
 
-    def guarded(self: LocalGrid, box: tuple[int, int, int, int]) -> Any:
+    def guarded(self: LocalGrid, box: tuple[int, int, int, int], *args: Any) -> Any:
         w, h = box[2] - box[0] + 1, box[3] - box[1] + 1
         assert w * h <= MAX_FUSED_CELLS, f"a fusion diffs a dense box of {w} x {h} cells"
-        return take(self, box)
+        return take(self, box, *args)
 
     monkeypatch.setattr(LocalGrid, "take_increment", guarded)
 coords = st.sampled_from([0.0, 1e5, -1e5, MAX_COORD_M, -MAX_COORD_M, 12.5]) | st.floats(-1e5, 1e5)

@@ -7,7 +7,8 @@ import pytest
 
 from schemas.grid import TILE_CELLS
 from services.errors import BadRequestError
-from services.mapper.tiles import TileMap
+from services.mapper import kernels_assembly
+from services.mapper.tiles import TileMap, add_to_both
 
 
 def _fill(tm: TileMap, ix0: int, iy0: int, values: np.ndarray) -> None:
@@ -130,3 +131,26 @@ def test_touched_bounds_union() -> None:
 def test_rejects_bad_geometry(res: float, tc: int) -> None:
     with pytest.raises(BadRequestError):
         TileMap(res, tc)
+
+
+@pytest.mark.parametrize("weight", [1.0, 0.37, 0.0])
+def test_add_to_both_equals_two_add_cells(weight: float) -> None:
+    """The assembly's one-pass add (tiles.add_to_both) against add_cells into each map, tiles and order."""
+    rng = np.random.default_rng(int(weight * 100))
+    block = np.where(rng.random((300, 520)) < 0.02, rng.integers(-10**9, 10**9, (300, 520)), 0).astype(np.int64)
+    block[:, 256:300] = 0  # a tile column with nothing: not allocated
+    ix0, iy0 = -137, 411
+    want_c, want_g = TileMap(0.05, dtype=np.int64), TileMap(0.05, dtype=np.int64)
+    got_c, got_g = TileMap(0.05, dtype=np.int64), TileMap(0.05, dtype=np.int64)
+    changed = want_c.add_cells(ix0, iy0, block)
+    want = want_g.add_cells(ix0, iy0, block, weight=weight, changed=changed) if weight != 0.0 else []
+    flags = np.zeros(((iy0 + 299) // 256 - iy0 // 256 + 1, (ix0 + 519) // 256 - ix0 // 256 + 1), np.uint8)
+    kernels_assembly._nonzero_tiles(block, ix0, iy0, 256, ix0 // 256, iy0 // 256, flags)
+    keys = [(ix0 // 256 + int(c), iy0 // 256 + int(r)) for r, c in zip(*np.nonzero(flags), strict=True)]
+    got = add_to_both(got_c, got_g if weight != 0.0 else None, ix0, iy0, block, keys, weight)
+    assert got == want
+    for a, b in ((want_c, got_c), (want_g, got_g)):
+        assert a.tile_keys() == b.tile_keys() and a._slots == b._slots
+        for key in a.tile_keys():
+            np.testing.assert_array_equal(a.get_tile(*key), b.get_tile(*key))
+        assert a.touched_cell_bounds() == b.touched_cell_bounds()
