@@ -358,7 +358,9 @@ def _limits(config: RobotConfig) -> tuple[tuple[float, ...], tuple[float, ...]]:
 def _check_against_config(scan: Scan, config: RobotConfig) -> tuple[RejectReason, str] | None:
     lows, highs = _limits(config)
     ranges = scan.ranges_m
-    if len(ranges) == len(lows) and all(r is None or lo <= r <= hi for r, lo, hi in zip(ranges, lows, highs, strict=True)):
+    if len(ranges) == len(lows) and all(
+        r is None or lo <= r <= hi for r, lo, hi in zip(ranges, lows, highs, strict=True)
+    ):
         return None  # the common case; the loop below names the first problem
     sensors = config.sensors
     if len(scan.ranges_m) != len(sensors):
