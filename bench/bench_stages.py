@@ -208,9 +208,11 @@ def _owner(path: str) -> Any:
 def mapper_stages(released: list[Any], model: str, batch: int, dynamic: bool) -> dict[str, int]:
     from services.mapper.service import MapperService, MapperSettings
 
-    settings = MapperSettings() if model == "default" else MapperSettings(model=model)  # type: ignore[arg-type]
+    # One thread: the table is what each stage costs, not how the kernel calls overlap.
+    settings = MapperSettings(integrate_threads=1) if model == "default" else MapperSettings(
+        model=model, integrate_threads=1)  # type: ignore[arg-type]
     if dynamic:
-        settings = MapperSettings(model=settings.model, dynamic_maps=("*",))
+        settings = MapperSettings(model=settings.model, dynamic_maps=("*",), integrate_threads=1)
     mapper = MapperService(settings)
     watch = Stopwatch()
     for path, attr, label in MAPPER_STAGES:
