@@ -5,7 +5,9 @@ simulator driving the office world) publish over zenoh with BLOCK for a fixed ti
 (ingest + SQLite journal + mapper, the embedded server's code) counts what it journaled and
 integrated and measures latency from publish (stamp_ns, same machine clock) to integrated.
 
-    .venv/bin/python bench/bench_e2e.py [--rates 1000,2000,3000] [--seconds 10] [--model halting]
+    .venv/bin/python bench/bench_e2e.py [--rates 1000,2000,3000] [--seconds 10] [--model uncertainty]
+
+The default model is the server's (MapperSettings.model).
 """
 
 from __future__ import annotations
@@ -158,7 +160,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rates", default="1000,2000,3000,4000")
     parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--model", default="halting", choices=["halting", "simplified", "uncertainty", "case4"])
+    from services.mapper.service import MapperSettings
+
+    parser.add_argument("--model", default=MapperSettings().model,
+                        choices=["halting", "simplified", "uncertainty", "case4"])
     parser.add_argument("--no-rate-limit", action="store_true", help="integrate every reading (worst case)")
     parser.add_argument("--switch-interval", type=float, help="sys.setswitchinterval of the server side (s)")
     parser.add_argument("--publisher", help=argparse.SUPPRESS)

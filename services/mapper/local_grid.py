@@ -83,8 +83,7 @@ class LocalGrid:
         inc = np.zeros((iy1 - iy0 + 1, ix1 - ix0 + 1), np.int64)
         src_pool, src_lut, tx0, ty0 = self.tiles.window(ix0, iy0, ix1, iy1, allocate=False)
         # The snapshot needs a tile wherever the grid has one (and only there).
-        self.fused.ensure_tiles([(tx0 + c, ty0 + r) for r, c in zip(*np.nonzero(src_lut >= 0), strict=True)])
-        dst_pool, dst_lut, _, _ = self.fused.window(ix0, iy0, ix1, iy1, allocate=False)
+        dst_pool, dst_lut = self.fused.window_where(tx0, ty0, src_lut)
         ftc = flag_tile_cells
         fx0, fy0 = ix0 // ftc, iy0 // ftc
         flags = np.zeros((iy1 // ftc - fy0 + 1, ix1 // ftc - fx0 + 1), np.uint8)

@@ -95,12 +95,23 @@ class TileMap:
         tc = self._tc
         tx0, tx1 = ix0 // tc, ix1 // tc
         ty0, ty1 = iy0 // tc, iy1 // tc
-        lut = np.full((max(ty1 - ty0 + 1, 0), max(tx1 - tx0 + 1, 0)), -1, dtype=np.int32)
-        for ty in range(ty0, ty1 + 1):
-            for tx in range(tx0, tx1 + 1):
-                slot = self._allocate((tx, ty)) if allocate else self._slots.get((tx, ty), -1)
-                lut[ty - ty0, tx - tx0] = slot
-        return self._pool, lut, tx0, ty0
+        if ty1 < ty0 or tx1 < tx0:
+            return self._pool, np.full((max(ty1 - ty0 + 1, 0), max(tx1 - tx0 + 1, 0)), -1, np.int32), tx0, ty0
+        # Rows built as lists and converted once: a numpy item assignment per tile cost more than the lookup.
+        if allocate:
+            rows = [[self._allocate((tx, ty)) for tx in range(tx0, tx1 + 1)] for ty in range(ty0, ty1 + 1)]
+        else:
+            get = self._slots.get
+            rows = [[get((tx, ty), -1) for tx in range(tx0, tx1 + 1)] for ty in range(ty0, ty1 + 1)]
+        return self._pool, np.array(rows, dtype=np.int32), tx0, ty0
+
+    def window_where(self, tx0: int, ty0: int, like: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pool, lut) of the tiles where another map's slot table ``like`` (from its ``window``, same tile
+        size and origin) has a tile, allocated here if missing (and only those: -1 elsewhere)."""
+        rows = like.tolist()
+        alloc = self._allocate
+        out = [[alloc((tx0 + c, ty0 + r)) if s >= 0 else -1 for c, s in enumerate(row)] for r, row in enumerate(rows)]
+        return self._pool, np.array(out, dtype=np.int32).reshape(like.shape)
 
     def read_cells(self, ix0: int, iy0: int, width: int, height: int) -> np.ndarray:
         """(height, width) copy (the map's dtype) of cells [ix0, ix0 + width) x [iy0, iy0 + height); 0 where no tile."""
