@@ -38,7 +38,7 @@ def wrap(angle_rad: float) -> float:
 
 
 def _pose(x: ArrayLike, name: str = "pose") -> np.ndarray:
-    if type(x) is tuple and len(x) == 3 and all(type(v) is float and math.isfinite(v) for v in x):
+    if isinstance(x, tuple) and len(x) == 3 and all(type(v) is float and math.isfinite(v) for v in x):
         return np.array(x)  # the mapper's per-scan odometry: three floats from a validated message
     arr = np.asarray(x, dtype=np.float64)
     if arr.shape != (3,) or not np.isfinite(arr).all():
