@@ -704,7 +704,15 @@ class MapperService:
             return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.settings.integrate_threads, thread_name_prefix="mapper-kernel")
-        futures = [self._pool.submit(self._integrate_parts, state, grid, g) for grid, g in work]
+
+        def run(share: list[tuple[LocalGrid, _Group]]) -> int:
+            return sum(self._integrate_parts(state, grid, g) for grid, g in share)
+
+        # One task per thread (robots dealt round-robin), not one per robot: a task costs tens of us.
+        futures = [self._pool.submit(run, work[t::threads]) for t in range(threads)]
+        errors = [e for f in futures if (e := f.exception()) is not None]  # waits for every task
+        if errors:
+            raise errors[0]
         state.readings_integrated += sum(f.result() for f in futures)
 
     def _flush_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:

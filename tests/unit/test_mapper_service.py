@@ -153,3 +153,26 @@ def test_an_uncertainty_map_feeds_its_dynamic_layer_too() -> None:
     a = with_layer.get_map("f").read_region(None, 10**8)[0]
     b = without.get_map("f").read_region(None, 10**8)[0]
     assert a.shape == b.shape and np.abs(a - b).max() < 1e-3
+
+
+@pytest.mark.parametrize("model", ["uncertainty", "halting"])
+def test_kernel_threads_give_the_serial_map_bit_for_bit(model: str) -> None:
+    """Robots' kernel calls of a batch run side by side (MapperSettings.integrate_threads); the map, each
+    robot's local grid and the counts are those of one thread."""
+    obs = [o for k in range(5) for o in observations("a", f"r{k}", 60, 10 + k)]
+    obs.sort(key=lambda o: (o.scan.seq, o.robot_id))  # five robots interleaved, so batches hold several
+    serial = MapperService(MapperSettings(model=model, integrate_threads=1))  # type: ignore[arg-type]
+    threaded = MapperService(MapperSettings(model=model, integrate_threads=2))  # type: ignore[arg-type]
+    for k in range(0, len(obs), 40):
+        serial.apply(obs[k : k + 40])
+        threaded.apply(obs[k : k + 40])
+    a, b = serial.get_map("a"), threaded.get_map("a")
+    assert a.tiles.digest() == b.tiles.digest()
+    assert sorted(a.locals) == sorted(b.locals) == [f"r{k}" for k in range(5)]
+    for robot_id in a.locals:
+        assert a.locals[robot_id].tiles.digest() == b.locals[robot_id].tiles.digest()
+    assert a.readings_integrated == b.readings_integrated > 0
+    assert threaded._pool is not None  # the threads did run
+    threaded.stop()
+    with pytest.raises(BadRequestError):
+        MapperSettings(integrate_threads=0)
