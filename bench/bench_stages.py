@@ -168,7 +168,7 @@ MAPPER_STAGES: list[tuple[str, str, str]] = [
     # (module or class path, attribute, label)
     ("services.mapper.service:MapperService", "_track", "pose tracking"),
     ("services.mapper.service:MapperService", "_relative_cov", "pose tracking"),
-    ("services.mapper.service", "sensor_covariances", "pose tracking"),
+    ("services.mapper.service", "sensor_covariances", "pose tracking"),  # older commits
     ("services.mapper.service", "prepare_scan", "scan prep"),
     ("services.mapper.service", "uncertain_scan", "scan prep"),  # also the sensor covariances
     ("services.mapper.service", "integrate_readings_uncertain", "kernel wrapper"),

@@ -153,7 +153,8 @@ def major_axis_90(cov: np.ndarray, k2_90: float) -> float:
 
 @numba.njit(cache=True, nogil=True)
 def sensor_covariances_jit(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
-    """(m, 3, 3) J1 C J1^T per sensor pose (MapperService's ``sensor_covariances``, ALGORITHMS.md 1.5)."""
+    """(m, 3, 3) J1 C J1^T per sensor pose x_s = x_r (+) mount, J1 = [[1, 0, -(y_s - y_r)], [0, 1, x_s - x_r],
+    [0, 0, 1]] (the lever arm of the heading error; pose.sensor_covariance for one, ALGORITHMS.md 1.5)."""
     m = sensor_poses.shape[0]
     out = np.empty((m, 3, 3))
     j = np.eye(3)

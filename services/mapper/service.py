@@ -45,7 +45,6 @@ from services.mapper.scan_prep import (
     major_axis_90,
     prepare_scan,
     relative_covariance,
-    sensor_covariances_jit,
     uncertain_scan,
 )
 from services.mapper.sensor_model import SonarModelParams
@@ -136,17 +135,6 @@ class MapperSettings:
 
     def dynamic_for(self, map_id: str) -> bool:
         return "*" in self.dynamic_maps or map_id in self.dynamic_maps
-
-
-def sensor_covariances(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
-    """(m, 3, 3) covariances of sensor poses x_s = x_r (+) mount: J1 C J1^T (ALGORITHMS.md 1.5), batched.
-
-    J1 = [[1, 0, -(y_s - y_r)], [0, 1, x_s - x_r], [0, 0, 1]]: the lever arm of the heading error. Jitted
-    (scan_prep.sensor_covariances_jit): an einsum per scan cost more than the arithmetic.
-    """
-    return sensor_covariances_jit(np.ascontiguousarray(robot_pose, dtype=np.float64),
-                                  np.ascontiguousarray(cov, dtype=np.float64),
-                                  np.ascontiguousarray(sensor_poses, dtype=np.float64).reshape(-1, 3))  # fmt: skip
 
 
 @dataclass
