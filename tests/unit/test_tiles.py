@@ -154,3 +154,16 @@ def test_add_to_both_equals_two_add_cells(weight: float) -> None:
         for key in a.tile_keys():
             np.testing.assert_array_equal(a.get_tile(*key), b.get_tile(*key))
         assert a.touched_cell_bounds() == b.touched_cell_bounds()
+
+
+def test_window_where_allocates_exactly_where_the_other_map_has_tiles() -> None:
+    src, dst = TileMap(0.05, 16), TileMap(0.05, 16)
+    src.window(0, 0, 15, 15)
+    src.window(40, 20, 50, 30)  # tiles (2, 1), (3, 1): a hole at (1, 1)
+    _, lut, tx0, ty0 = src.window(0, 0, 63, 31, allocate=False)
+    dst.window(48, 0, 63, 15)  # one tile dst has that src lacks: it stays, not in the table
+    _, got = dst.window_where(tx0, ty0, lut)
+    assert sorted(dst.tile_keys()) == [(0, 0), (2, 1), (3, 0), (3, 1)]
+    assert ((got >= 0) == (lut >= 0)).all()
+    _, want, _, _ = dst.window(0, 0, 63, 31, allocate=False)
+    np.testing.assert_array_equal(np.where(lut >= 0, want, -1), got)
