@@ -31,6 +31,8 @@ class MapSummary(ApiModel):
     robots: list[str]
     scans_integrated: int
     readings_integrated: int
+    last_stamp_ns: int = Field(0, description="stamp (ns since the Unix epoch) of the newest scan integrated, the "
+                               "map's time (the OccupancyGrid header stamp); 0 before the first")
 
 
 class MapList(ApiModel):
@@ -256,6 +258,56 @@ class PlanResponse(ApiModel):
     costmap_bbox_m: BboxOut = Field(description="extent of the costmap planned on")
     costmap_cached: bool = Field(description="the costmap came from the cache (unchanged map, same parameters)")
     dynamic_layer: bool = Field(description="the map's dynamic layer was merged into the costmap")
+
+
+class RosTime(ApiModel):
+    """builtin_interfaces/Time."""
+
+    sec: int
+    nanosec: int
+
+
+class RosHeader(ApiModel):
+    """std_msgs/Header."""
+
+    stamp: RosTime
+    frame_id: str
+
+
+class RosPoint(ApiModel):
+    x: float
+    y: float
+    z: float
+
+
+class RosQuaternion(ApiModel):
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class RosPose(ApiModel):
+    """geometry_msgs/Pose."""
+
+    position: RosPoint
+    orientation: RosQuaternion
+
+
+class RosPoseStamped(ApiModel):
+    """geometry_msgs/PoseStamped."""
+
+    header: RosHeader
+    pose: RosPose
+
+
+class NavPath(ApiModel):
+    """A plan as ROS nav_msgs/Path (POST .../plan?format=nav_path): frame "map", stamped with the map's time
+    (its newest integrated scan); one pose per path point, heading along the path (the last point keeps the
+    last segment's heading), z 0."""
+
+    header: RosHeader
+    poses: list[RosPoseStamped]
 
 
 class VfhOverrides(PlanningRequestModel):

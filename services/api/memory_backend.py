@@ -39,6 +39,7 @@ class _StoredMap:
     tiles: int
     scans_integrated: int
     readings_integrated: int
+    last_stamp_ns: int = 0
 
 
 def _data_extent(log_odds: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -84,6 +85,7 @@ class MemoryBackend:
         model: str = "simplified",
         scans_integrated: int = 0,
         readings_integrated: int = 0,
+        last_stamp_ns: int = 0,
     ) -> None:
         """Adds or replaces a map. log_odds: (height, width) finite floats, row 0 at the lowest y."""
         cells = np.array(log_odds, dtype=np.float32)
@@ -109,6 +111,7 @@ class MemoryBackend:
             tiles=_tile_count(cells, origin_x_m, origin_y_m, resolution_m),
             scans_integrated=scans_integrated,
             readings_integrated=readings_integrated,
+            last_stamp_ns=last_stamp_ns,
         )
         with self._lock:
             self._maps[map_id] = stored
@@ -149,6 +152,7 @@ class MemoryBackend:
             robots=robots,
             scans_integrated=stored.scans_integrated,
             readings_integrated=stored.readings_integrated,
+            last_stamp_ns=stored.last_stamp_ns,
         )
 
     def read_dynamic(self, map_id: str, bbox_m: Bbox | None) -> Region:

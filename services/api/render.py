@@ -118,7 +118,8 @@ def occupancy_values(log_odds: np.ndarray) -> np.ndarray:
 def occupancy_grid(region: Region, stamp_ns: int = 0) -> dict[str, object]:
     """A dict shaped like ROS nav_msgs/OccupancyGrid (frame "map"), data row-major from cell (0, 0).
 
-    stamp_ns defaults to 0: a region has no acquisition time, and ROS reads time 0 as "latest".
+    stamp_ns: the map's time (the routes pass the newest integrated scan's stamp); 0, the default, is what
+    ROS reads as "latest".
     """
     height, width = region.log_odds.shape
     stamp = {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}

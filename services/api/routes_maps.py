@@ -111,6 +111,14 @@ _ENCODERS: dict[str, tuple[Callable[[Region], bytes], str, str | None]] = {
 }
 
 
+def _encode(backend: MapBackend, fmt: str, encode: Callable[[Region], bytes], region: Region) -> bytes:
+    """The region's bytes; an OccupancyGrid is stamped with the map's time, read just after the region (so
+    it covers every scan in it), and cached with it: the same region version keeps the same bytes."""
+    if fmt == "occupancy_grid":
+        return render.render_occupancy_grid(region, backend.map_summary(region.map_id).last_stamp_ns)
+    return encode(region)
+
+
 async def _serve(
     request: Request,
     *,
@@ -150,7 +158,7 @@ async def _serve(
         if filename is not None:
             disposition = f'attachment; filename="{filename.format(map_id=map_id)}"'
             headers = (*headers, ("Content-Disposition", disposition))
-        return Rendered(encode(region), media_type, region.version, headers)
+        return Rendered(_encode(backend, fmt, encode, region), media_type, region.version, headers)
 
     rendered = cache.get(key)
     if rendered is None:
@@ -211,7 +219,9 @@ async def get_grid(
       lowest y. Headers X-Origin-X-M, X-Origin-Y-M (lower-left corner of cell [0, 0]),
       X-Resolution-M, X-Map-Version.
     - **occupancy_grid**: JSON shaped like ROS nav_msgs/OccupancyGrid; data row-major from the
-      origin cell, -1 unknown, else round(100 p). The stamp is 0 (ROS: "latest").
+      origin cell, -1 unknown, else round(100 p). header.stamp (and info.map_load_time) is the map's time:
+      the stamp of the newest scan integrated (the summary's last_stamp_ns; 0 before the first scan), as
+      `sonarmap ros2-bridge` publishes it on /map.
     """
     if resolution_m is not None and resolution_m != backend.map_summary(map_id).resolution_m:
         if bbox is not None:
@@ -222,7 +232,7 @@ async def get_grid(
             title = title_text(map_id, region.version, f"grid at {resolution_m:g} m")
             body = await run_in_threadpool(grid_png, region, picture, title)
         else:
-            body = await run_in_threadpool(encode, region)
+            body = await run_in_threadpool(_encode, backend, fmt, encode, region)
         return Response(body, media_type=media_type, headers={"Cache-Control": "no-store",
                                                               **dict(_region_headers(region))})
     return await _serve(request, backend=backend, cache=cache, map_id=map_id, fmt=fmt, bbox=bbox,

@@ -16,6 +16,7 @@ from starlette.responses import Response
 
 from schemas.api import (
     MapSteerRequest,
+    NavPath,
     PlanRequest,
     PlanResponse,
     Problem,
@@ -24,8 +25,9 @@ from schemas.api import (
     UnknownPolicyName,
 )
 from services.api.costmap_render import costmap_npy
-from services.api.deps import BboxDep, MapIdPath, PictureDep, RobotIdPath
+from services.api.deps import BackendDep, BboxDep, MapIdPath, PictureDep, RobotIdPath
 from services.api.map_pictures import costmap_png, title_text
+from services.api.nav_path import nav_path
 from services.api.planning_service import PlanningService
 from services.api.routes_maps import CACHE_CONTROL, if_none_match
 from services.planning.cache import CostmapKey, CostmapParams
@@ -127,16 +129,34 @@ def get_costmap(
     return Response(content=body, media_type=media, headers=headers)
 
 
+PlanFormat = Literal["json", "nav_path"]
+
+
 @router.post("/maps/{map_id}/plan", responses=_PROBLEMS, summary="A least-cost path between two map points")
-def post_plan(map_id: MapIdPath, body: PlanRequest, service: PlanningDep) -> PlanResponse:
+def post_plan(
+    map_id: MapIdPath,
+    body: PlanRequest,
+    service: PlanningDep,
+    backend: BackendDep,
+    fmt: Annotated[PlanFormat, Query(alias="format", description="json (PlanResponse) or nav_path (ROS "
+                                     "nav_msgs/Path)")] = "json",
+) -> PlanResponse | NavPath:
     """8-connected A* on the inflated costmap of bbox_m (default: the map's bounds plus 1 m). Steps cost
     their length times 1 + cost / 252; cells of cost >= 253 are impassable and diagonals never cut a
     corner. With smooth, smoothed_path_m is the line-of-sight shortcut of the path.
 
+    With **format=nav_path** the answer is the path (the smoothed one with smooth) as ROS nav_msgs/Path
+    JSON: header {stamp {sec, nanosec}, frame_id "map"}, stamped with the map's time (the stamp of its
+    newest integrated scan, as its OccupancyGrid export), and one geometry_msgs/PoseStamped per point with
+    the heading along the path as a quaternion about z (the last point keeps the last segment's heading).
+
     Problems: start or goal outside the costmap, on an impassable cell, or not connected (422); the
     search ran out of max_expansions or time_limit_s (503, Retry-After).
     """
-    return service.plan(map_id, body)
+    result = service.plan(map_id, body)
+    if fmt == "nav_path":
+        return nav_path(result, backend.map_summary(map_id).last_stamp_ns)
+    return result
 
 
 @router.post("/robots/{robot_id}/steer", responses=_PROBLEMS, summary="VFH steering of a robot toward a target")

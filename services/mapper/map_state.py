@@ -255,6 +255,7 @@ class MapState:
             map_id=self.map_id, resolution_m=res, tile_cells=self.tiles.tile_cells, model=self.model,
             version=self.version, bounds=bounds, tiles=self.tiles.n_tiles, robots=sorted(self.robots),
             scans_integrated=self.scans_integrated, readings_integrated=self.readings_integrated,
+            last_stamp_ns=self.last_stamp_ns,
         )
         self._published = (summary, dict(self.tile_versions), cb)
 

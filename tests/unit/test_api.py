@@ -24,6 +24,7 @@ from services.api.memory_backend import MemoryBackend
 RES_M = 0.25
 ORIGIN_M = (-4.0, -2.0)
 PROBLEM_JSON = "application/problem+json"
+LAB_STAMP_NS = 1_700_000_123_456_789_012  # the newest integrated scan's stamp
 
 from tests.asgi import SyncClient, open_client  # noqa: E402
 
@@ -53,7 +54,7 @@ def lab_cells() -> np.ndarray:
 @pytest.fixture
 def backend() -> MemoryBackend:
     memory = MemoryBackend()
-    memory.add_map("lab", lab_cells(), ORIGIN_M, RES_M, version=7)
+    memory.add_map("lab", lab_cells(), ORIGIN_M, RES_M, version=7, last_stamp_ns=LAB_STAMP_NS)
     memory.add_map("empty", np.zeros((4, 4)), (0.0, 0.0), RES_M)
     memory.add_robot(robot("r1", "lab"))
     memory.add_robot(robot("r2", None))
@@ -131,6 +132,12 @@ def test_grid_occupancy_grid(client: SyncClient) -> None:
     assert grid["info"]["origin"]["position"] == {"x": -1.0, "y": 5.5, "z": 0.0}
     expected = render.occupancy_values(lab_cells()[30:32, 12:22]).ravel().tolist()
     assert grid["data"] == expected and -1 in expected and 99 in expected
+    # the map's time: its newest scan's stamp, in the header and as the load time
+    stamp = {"sec": LAB_STAMP_NS // 10**9, "nanosec": LAB_STAMP_NS % 10**9}
+    assert grid["header"]["stamp"] == stamp and grid["info"]["map_load_time"] == stamp
+    assert client.get("/v1/maps/lab").json()["last_stamp_ns"] == LAB_STAMP_NS
+    empty = client.get("/v1/maps/empty/grid", params={"format": "occupancy_grid"}).json()
+    assert empty["header"]["stamp"] == {"sec": 0, "nanosec": 0}  # no scan yet
 
 
 def test_nav2_export(client: SyncClient) -> None:

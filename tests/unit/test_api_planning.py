@@ -12,11 +12,12 @@ import httpx
 import numpy as np
 import pytest
 
-from schemas.api import IngestCounts, PlanResponse, PoseOut, Problem, RobotState, SteerResponse
+from schemas.api import IngestCounts, NavPath, PlanResponse, PoseOut, Problem, RobotState, SteerResponse
 from services.api.app import ApiSettings, create_app
 from services.api.backend import LocalGridData, Region
 from services.api.cache import Bbox
 from services.api.memory_backend import MemoryBackend
+from services.api.nav_path import headings
 from services.errors import NotFoundError
 from services.planning.costmap import COST_INSCRIBED, COST_LETHAL, build_costmap, costmap_to_rgb
 from tests.asgi import SyncClient, open_client
@@ -24,6 +25,7 @@ from tests.asgi import SyncClient, open_client
 RES_M = 0.1
 PROBLEM_JSON = "application/problem+json"
 EXTENT = {"x_min_m": 0.0, "y_min_m": 0.0, "x_max_m": 8.0, "y_max_m": 6.0}
+LAB_STAMP_NS = 1_700_000_000_250_000_000
 
 
 def walled_cells() -> np.ndarray:
@@ -92,7 +94,7 @@ class PlanningBackend(MemoryBackend):
 @pytest.fixture
 def backend() -> PlanningBackend:
     memory = PlanningBackend()
-    memory.add_map("lab", walled_cells(), (0.0, 0.0), RES_M, version=3)
+    memory.add_map("lab", walled_cells(), (0.0, 0.0), RES_M, version=3, last_stamp_ns=LAB_STAMP_NS)
     memory.add_map("split", split_cells(), (0.0, 0.0), RES_M)
     memory.add_map("wall", wall_ahead_cells(), (0.0, 0.0), RES_M)
     memory.add_map("boxed", boxed_cells(), (0.0, 0.0), RES_M)
@@ -244,6 +246,34 @@ def test_plan_goes_round_the_wall_on_passable_cells(client: SyncClient, backend:
     backend.set_version("lab", 9)
     changed = PlanResponse.model_validate_json(plan(client, "lab", **body).content)
     assert not changed.costmap_cached and changed.map_version == 9
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+def test_plan_as_nav_path_is_the_path_with_headings_and_the_maps_stamp(client: SyncClient, smooth: bool) -> None:
+    body = {"start": point(1.0, 1.0), "goal": point(6.0, 1.0), "unknown": "forbid", "smooth": smooth}
+    plain = PlanResponse.model_validate_json(plan(client, "lab", **body).content)
+    response = client.request("POST", "/v1/maps/lab/plan", params={"format": "nav_path"}, json=body)
+    assert response.status_code == 200, response.text
+    path = NavPath.model_validate_json(response.content)
+    stamp = {"sec": LAB_STAMP_NS // 10**9, "nanosec": LAB_STAMP_NS % 10**9}
+    assert response.json()["header"] == {"stamp": stamp, "frame_id": "map"}
+    points = plain.smoothed_path_m if smooth else plain.path_m
+    assert points is not None and len(path.poses) == len(points)
+    for i, (pose, (x, y)) in enumerate(zip(path.poses, points, strict=True)):
+        assert pose.header == path.header
+        assert (pose.pose.position.x, pose.pose.position.y, pose.pose.position.z) == (x, y, 0.0)
+        q = pose.pose.orientation
+        assert (q.x, q.y) == (0.0, 0.0) and q.z**2 + q.w**2 == pytest.approx(1.0)
+        (ax, ay), (bx, by) = (points[i], points[i + 1]) if i + 1 < len(points) else (points[i - 1], points[i])
+        assert 2.0 * math.atan2(q.z, q.w) == pytest.approx(math.atan2(by - ay, bx - ax), abs=1e-12)
+    assert_problem(client.request("POST", "/v1/maps/lab/plan", params={"format": "yaml"}, json=body), 422)
+
+
+def test_path_headings_of_degenerate_paths() -> None:
+    assert headings([]) == [] and headings([(1.0, 1.0)]) == [0.0]
+    # a repeated point keeps the heading it had; the last point the last segment's
+    assert headings([(0.0, 0.0), (0.0, 1.0), (0.0, 1.0), (1.0, 1.0)]) == pytest.approx(
+        [math.pi / 2, math.pi / 2, 0.0, 0.0])
 
 
 def test_plan_through_unknown_margin_under_penalise(client: SyncClient) -> None:
