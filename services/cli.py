@@ -185,7 +185,22 @@ def _add_import(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument("--window-ms", type=float, default=50.0,
                    help="readings within this many ms of a firing's first reading belong to it (default 50)")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    add_robot_access_flags(p, "the import")
     p.set_defaults(func=cmd_import)
+
+
+def add_robot_access_flags(p: argparse.ArgumentParser, who: str) -> None:
+    """How a robot gets in on a secured deployment: its zenoh identity, and an HTTP key to read maps."""
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="the robot's zenoh client config (robots/<id>/zenoh.json5 from `sonarmap secure-config`: "
+                   "router address, user and password, or certificate), used instead of --connect; it is what "
+                   "lets the robot publish its config and scans on a secured router")
+    p.add_argument("--api-url", default=None, metavar="URL",
+                   help=f"the server's HTTP API, which {who} reads (default http://127.0.0.1:8080 for the bridge; "
+                   "the import reads nothing unless given)")
+    p.add_argument("--api-key", default=None, metavar="KEY",
+                   help="an HTTP API key with the read scope (`sonarmap keys create --scopes read`); HTTP only, "
+                   "it plays no part in zenoh")
 
 
 def cmd_import(args: argparse.Namespace) -> int:
@@ -200,8 +215,97 @@ def cmd_import(args: argparse.Namespace) -> int:
         robot_id=args.robot_id, key_prefix=args.key_prefix, window_ns=int(args.window_ms * 1e6),
         read=ReadSettings(range_topics=parse_topics(args.range_topics), odom_topic=args.odom_topic,
                           base_frame=args.base_frame),
+        zenoh_config=args.zenoh_config, api_url=args.api_url, api_key=args.api_key,
     )
     return main(settings, lambda line: print(f"sonarmap import: {line}", flush=True))
+
+
+def _add_ros2_bridge(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("ros2-bridge", help="map a live ROS 2 robot whose topics are on zenoh (zenoh-bridge-ros2dds, "
+                       "rmw_zenoh), and publish the map back as nav_msgs/OccupancyGrid",
+                       description="Subscribe to a ROS 2 robot's sensor_msgs/Range, nav_msgs/Odometry and /tf_static "
+                       "as zenoh-bridge-ros2dds or rmw_zenoh carry them, decode the CDR with rosbags, group the "
+                       "readings into firings like `sonarmap import` and send them like a robot (config with the "
+                       "mounts from /tf_static, scans with epoch and seq, acks, resends); publish the server's map "
+                       "on the layout's /map key (and answer queries for the latest). Key layouts: docs/ros2.md. "
+                       "Runs until SIGINT or SIGTERM; exit status 0, 2 for a bad id or zenoh config.")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"zenoh endpoint of the server or router (default {DEFAULT_SERVER_LISTEN})")
+    p.add_argument("--robot-id", required=True, help="the robot's id on the server")
+    p.add_argument("--map-id", default="default", help="map the robot writes into (default 'default')")
+    p.add_argument("--layout", choices=["ros2dds", "rmw_zenoh"], default="ros2dds",
+                   help="how the topics are keyed: zenoh-bridge-ros2dds (topic /ns/scan is key ns/scan) or rmw_zenoh "
+                   "(<domain>/<name>/<type>/<hash>); default ros2dds")
+    p.add_argument("--namespace", default="/", help="ROS namespace relative topic names are resolved in (default /)")
+    p.add_argument("--domain-id", type=int, default=None,
+                   help="rmw_zenoh: the ROS_DOMAIN_ID (default $ROS_DOMAIN_ID, else 0)")
+    p.add_argument("--bridge-namespace", default="/",
+                   help="ros2dds: the zenoh-bridge-ros2dds `namespace` setting, prefixed to every key (default /)")
+    p.add_argument("--range-topics", action="append", metavar="T1,T2",
+                   help="sensor_msgs/Range topics, `*` and `**` chunks allowed (default: every Range topic with "
+                   "rmw_zenoh, whose keys name the type; sonar/** with ros2dds, whose keys do not)")
+    p.add_argument("--odom-topic", default="odom", help="nav_msgs/Odometry topic of the pose (default odom)")
+    p.add_argument("--tf-static-topic", default="/tf_static", help="the static transforms (default /tf_static)")
+    p.add_argument("--base-frame", default="base_link", help="the robot's frame in tf (default base_link)")
+    p.add_argument("--window-ms", type=float, default=50.0,
+                   help="readings within this many ms of a firing's first reading belong to it (default 50)")
+    p.add_argument("--distro", choices=["humble", "jazzy"], default=None,
+                   help="message definitions tried first (both are tried: Jazzy's Range has a variance field) and, "
+                   "for rmw_zenoh, the type hash of the /map key: humble writes TypeHashNotSupported (default jazzy "
+                   "for rmw_zenoh, humble for ros2dds)")
+    p.add_argument("--ros-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint of the robot's ROS side when it is not the server's zenoh network "
+                   "(a secured router lets a robot's identity read no ROS topic), repeatable")
+    p.add_argument("--ros-zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="zenoh config of the ROS side's session, instead of --ros-connect")
+    p.add_argument("--no-publish-map", dest="publish_map", action="store_false",
+                   help="do not publish the map back (default: publish it)")
+    p.add_argument("--map-topic", default="map", help="topic the map is published on (default map)")
+    p.add_argument("--map-every", type=float, default=1.0, metavar="S",
+                   help="seconds between polls of the map over HTTP, 1 at least (default 1)")
+    p.add_argument("--status-every", type=float, default=10.0, help="seconds between summary lines (default 10)")
+    p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
+    add_robot_access_flags(p, "the bridge")
+    p.set_defaults(func=cmd_ros2_bridge)
+
+
+def cmd_ros2_bridge(args: argparse.Namespace) -> int:
+    import os
+
+    from clients.ros.bridge import BridgeSettings
+    from clients.ros.bridge_cli import BridgeCliSettings, main
+    from clients.ros.cdr import Distro
+    from clients.ros.import_cli import parse_topics
+    from clients.ros.live import LiveSettings
+    from clients.ros.zenoh_keys import KeyLayout
+
+    setup_logging(False)
+    if not args.window_ms > 0 or not args.status_every > 0:
+        raise SystemExit("sonarmap ros2-bridge: --window-ms and --status-every must be positive")
+    if args.map_every < 1.0:
+        raise SystemExit("sonarmap ros2-bridge: --map-every is 1 s at least")
+    domain = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+    keys = KeyLayout(args.layout, namespace=args.namespace, domain_id=domain, bridge_namespace=args.bridge_namespace)
+    distro: Distro = args.distro or ("jazzy" if args.layout == "rmw_zenoh" else "humble")
+    bridge = BridgeSettings(
+        robot_id=args.robot_id, keys=keys, map_id=args.map_id, range_topics=parse_topics(args.range_topics),
+        odom_topic=args.odom_topic, tf_static_topic=args.tf_static_topic, distro=distro, key_prefix=args.key_prefix,
+        live=LiveSettings(base_frame=args.base_frame, window_ns=int(args.window_ms * 1e6)),
+    )
+    settings = BridgeCliSettings(
+        bridge=bridge, connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), zenoh_config=args.zenoh_config,
+        ros_connect=tuple(args.ros_connect), ros_zenoh_config=args.ros_zenoh_config, publish_map=args.publish_map,
+        map_topic=args.map_topic, api_url=args.api_url or "http://127.0.0.1:8080", api_key=args.api_key,
+        map_every_s=args.map_every, status_every_s=args.status_every,
+    )
+    stop = threading.Event()
+
+    def on_signal(_sig: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return main(settings, lambda line: print(f"sonarmap ros2-bridge: {line}", flush=True), stop)
 
 
 def _add_schema(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -261,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_serve(sub)
     _add_sim(sub)
     _add_import(sub)
+    _add_ros2_bridge(sub)
     _add_schema(sub)
     _add_groundtruth(sub)
     _add_reproduce(sub)

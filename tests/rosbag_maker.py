@@ -41,7 +41,9 @@ def file_name(fmt: str) -> str:
     return {"ros1": "run.bag", "sqlite3": "run_db3", "mcap": "run_mcap"}[fmt]
 
 
-class _Msgs:
+class Msgs:
+    """Messages of one bag format (``ros1``, else ROS 2 CDR) built from the simulator's config and scans."""
+
     def __init__(self, fmt: str) -> None:
         from rosbags.typesys import Stores, get_typestore
 
@@ -100,12 +102,46 @@ class _Msgs:
         return bytes(self.ts.serialize_cdr(msg, msg.__msgtype__))
 
 
+def recorded_messages(m: Msgs, config: RobotConfig, scans: Sequence[Scan], options: BagOptions = BagOptions()
+                      ) -> tuple[list[tuple[str, Any]], list[list[tuple[str, Any]]]]:
+    """What the robot publishes, in order: (the latched /tf_static and, with unknown_type, /chatter; one batch
+    of (topic, message) per scan), the batches in recording order (swap_every applied)."""
+    t0 = scans[0].stamp_ns
+    mounts = [m.transform(t0, ("base_link", frame_of(i)), (s.mount.x_m, s.mount.y_m, math.radians(s.mount.yaw_deg)))
+              for i, s in enumerate(config.sensors) if i not in options.missing_tf]
+    if options.tf_pose:
+        mounts.append(m.transform(t0, ("map", "odom"), (0.0, 0.0, 0.0)))
+    first: list[tuple[str, Any]] = [("/tf_static", m.t["tf2_msgs/msg/TFMessage"](transforms=mounts))]
+    if options.unknown_type:
+        first.append(("/chatter", m.t["std_msgs/msg/String"](data="hello")))
+    batches: list[list[tuple[str, Any]]] = []
+    n = 0
+    for scan in scans:
+        batch: list[tuple[str, Any]] = []
+        if options.tf_pose:
+            pose = (scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad)
+            tf = m.transform(scan.stamp_ns, ("odom", "base_link"), pose)
+            batch.append(("/tf", m.t["tf2_msgs/msg/TFMessage"](transforms=[tf])))
+        else:
+            batch.append(("/odom", m.odometry(scan)))
+        for i, (spec, r) in enumerate(zip(config.sensors, scan.ranges_m, strict=True)):
+            n += 1
+            value = math.nan if options.nan_every and n % options.nan_every == 0 else (math.inf if r is None else r)
+            topic = f"/sonar/{frame_of(i)}" if options.per_sensor_topics else "/sonar"
+            batch.append((topic, m.range(scan.stamp_ns, frame_of(i), spec, value, spec.kind)))
+        batches.append(batch)
+    if options.swap_every:
+        for k in range(options.swap_every, len(batches), options.swap_every):
+            batches[k - 1], batches[k] = batches[k], batches[k - 1]
+    return first, batches
+
+
 def write_bag(directory: Path, fmt: str, config: RobotConfig, scans: Sequence[Scan],
               options: BagOptions = BagOptions()) -> Path:
     """Write the bag in ``fmt`` (ros1, sqlite3, mcap) under ``directory`` (made if need be); return its path."""
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / file_name(fmt)
-    m = _Msgs(fmt)
+    m = Msgs(fmt)
     if fmt == "ros1":
         from rosbags.rosbag1 import Writer as Writer1
 
@@ -123,32 +159,9 @@ def write_bag(directory: Path, fmt: str, config: RobotConfig, scans: Sequence[Sc
 
     with writer:
         t0 = scans[0].stamp_ns
-        mounts = [m.transform(t0, ("base_link", frame_of(i)), (s.mount.x_m, s.mount.y_m, math.radians(s.mount.yaw_deg)))
-                  for i, s in enumerate(config.sensors) if i not in options.missing_tf]
-        if options.tf_pose:
-            mounts.append(m.transform(t0, ("map", "odom"), (0.0, 0.0, 0.0)))
-        put("/tf_static", m.t["tf2_msgs/msg/TFMessage"](transforms=mounts), t0)
-        if options.unknown_type:
-            put("/chatter", m.t["std_msgs/msg/String"](data="hello"), t0)
-        batches: list[list[tuple[str, Any]]] = []
-        n = 0
-        for scan in scans:
-            batch: list[tuple[str, Any]] = []
-            if options.tf_pose:
-                pose = (scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad)
-                tf = m.transform(scan.stamp_ns, ("odom", "base_link"), pose)
-                batch.append(("/tf", m.t["tf2_msgs/msg/TFMessage"](transforms=[tf])))
-            else:
-                batch.append(("/odom", m.odometry(scan)))
-            for i, (spec, r) in enumerate(zip(config.sensors, scan.ranges_m, strict=True)):
-                n += 1
-                value = math.nan if options.nan_every and n % options.nan_every == 0 else (math.inf if r is None else r)
-                topic = f"/sonar/{frame_of(i)}" if options.per_sensor_topics else "/sonar"
-                batch.append((topic, m.range(scan.stamp_ns, frame_of(i), spec, value, spec.kind)))
-            batches.append(batch)
-        if options.swap_every:
-            for k in range(options.swap_every, len(batches), options.swap_every):
-                batches[k - 1], batches[k] = batches[k], batches[k - 1]
+        first, batches = recorded_messages(m, config, scans, options)
+        for topic, msg in first:
+            put(topic, msg, t0)
         bag_t = t0
         for batch in batches:
             for topic, msg in batch:

@@ -118,6 +118,28 @@ class ReadSettings:
     base_frame: str = "base_link"
 
 
+def range_sensor(topic: str, msg: Any) -> SensorInfo:
+    """What a sensor_msgs/Range message says about its sensor (a sensor is a (topic, frame_id))."""
+    kind = "ir" if int(msg.radiation_type) == INFRARED else "sonar"
+    return SensorInfo(topic, frame(msg.header.frame_id), kind, float(msg.field_of_view), float(msg.min_range),
+                      float(msg.max_range))
+
+
+def odometry_sample(msg: Any) -> PoseSample:
+    """A nav_msgs/Odometry as a planar pose with the x, y, yaw block of its covariance."""
+    p = msg.pose.pose
+    q = p.orientation
+    pose = Pose2(float(p.position.x), float(p.position.y),
+                 yaw_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w)))
+    return PoseSample(stamp_ns(msg.header), pose, covariance_block(msg.pose.covariance))
+
+
+def transforms(msg: Any) -> list[tuple[str, str, int, Pose2]]:
+    """(parent, child, stamp_ns, planar transform) of each transform of a tf2_msgs/TFMessage."""
+    return [(frame(t.header.frame_id), frame(t.child_frame_id), stamp_ns(t.header), _transform_pose(t.transform))
+            for t in msg.transforms]
+
+
 class _Reader:
     def __init__(self, settings: ReadSettings, contents: BagContents) -> None:
         self.s = settings
@@ -127,26 +149,18 @@ class _Reader:
     def on_range(self, topic: str, msg: Any) -> None:
         key = (topic, frame(msg.header.frame_id))
         if key not in self.c.sensors:
-            kind = "ir" if int(msg.radiation_type) == INFRARED else "sonar"
-            self.c.sensors[key] = SensorInfo(topic, key[1], kind, float(msg.field_of_view),
-                                             float(msg.min_range), float(msg.max_range))
+            self.c.sensors[key] = range_sensor(topic, msg)
         self.c.readings.append((stamp_ns(msg.header), key, float(msg.range)))
 
     def on_odometry(self, msg: Any) -> None:
-        p = msg.pose.pose
-        q = p.orientation
-        pose = Pose2(float(p.position.x), float(p.position.y),
-                     yaw_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w)))
-        self.c.odometry.append(PoseSample(stamp_ns(msg.header), pose, covariance_block(msg.pose.covariance)))
+        self.c.odometry.append(odometry_sample(msg))
 
     def on_tf(self, topic: str, msg: Any) -> None:
-        for t in msg.transforms:
-            parent, child = frame(t.header.frame_id), frame(t.child_frame_id)
+        for parent, child, stamp, pose in transforms(msg):
             if topic == "/tf" and (parent, child) in self._moving:
-                self.c.dynamic_tf.setdefault((parent, child), []).append(
-                    PoseSample(stamp_ns(t.header), _transform_pose(t.transform), None))
+                self.c.dynamic_tf.setdefault((parent, child), []).append(PoseSample(stamp, pose, None))
             elif topic == "/tf_static" or child not in self.c.static_tf:
-                self.c.static_tf[child] = (parent, _transform_pose(t.transform))
+                self.c.static_tf[child] = (parent, pose)
 
 
 def _open_error(paths: Sequence[Path], error: Exception) -> BagError:

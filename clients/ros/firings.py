@@ -165,7 +165,8 @@ class Plan:
     unknown_frames: tuple[str, ...] = ()
 
 
-def _range_value(value: float, spec: SensorSpec, nulls: Counter[str]) -> float | None:
+def range_value(value: float, spec: SensorSpec, nulls: Counter[str]) -> float | None:
+    """The reading as sent: None (no echo, counted in ``nulls`` by reason) for NaN, +-inf and out of limits."""
     if math.isnan(value):
         nulls["nan"] += 1
         return None
@@ -178,18 +179,37 @@ def _range_value(value: float, spec: SensorSpec, nulls: Counter[str]) -> float |
     return value
 
 
-def plan_firings(contents: BagContents, settings: ReadSettings,
-                 window_ns: int = DEFAULT_WINDOW_NS) -> Plan:
-    skipped: Counter[str] = Counter()
+def sensor_table(sensors: dict[SensorKey, SensorInfo], static_tf: dict[str, tuple[str, Pose2]], base_frame: str
+                 ) -> tuple[dict[SensorKey, SensorSpec], dict[SensorKey, str]]:
+    """The config's sensors in config order (natural_key), and the sensors left out with the reason
+    (unknown_frame: no tf to the base frame; invalid_sensor: figures outside the wire's limits)."""
     specs: dict[SensorKey, SensorSpec] = {}
-    left_out: dict[SensorKey, str] = {}  # sensors whose readings are skipped, and why
-    for key in sorted(contents.sensors, key=natural_key):
-        mount = mount_in_base(key[1], contents.static_tf, settings.base_frame)
-        spec = None if mount is None else sensor_spec(contents.sensors[key], mount)
+    left_out: dict[SensorKey, str] = {}
+    for key in sorted(sensors, key=natural_key):
+        mount = mount_in_base(key[1], static_tf, base_frame)
+        spec = None if mount is None else sensor_spec(sensors[key], mount)
         if spec is not None:
             specs[key] = spec
         else:
             left_out[key] = "unknown_frame" if mount is None else "invalid_sensor"
+    return specs, left_out
+
+
+def make_firing(track: PoseTrack | TfPoseTrack, t0: int, ranges: Sequence[float | None]) -> Firing | str:
+    """The firing with the pose at its stamp, or why it has none (PoseTrack.at's reasons, invalid_pose:
+    NaN or beyond the wire's 1000 km, which the server would refuse)."""
+    pose = track.at(t0)
+    if isinstance(pose, str):
+        return pose
+    if not all(math.isfinite(v) and abs(v) <= MAX_COORD_M for v in pose.pose):
+        return "invalid_pose"
+    return Firing(t0, pose.pose, tuple(ranges), pose.covariance)
+
+
+def plan_firings(contents: BagContents, settings: ReadSettings,
+                 window_ns: int = DEFAULT_WINDOW_NS) -> Plan:
+    skipped: Counter[str] = Counter()
+    specs, left_out = sensor_table(contents.sensors, contents.static_tf, settings.base_frame)
     keys = list(specs)
     index = {k: i for i, k in enumerate(keys)}
     track, source = pose_track(contents, settings)
@@ -213,17 +233,13 @@ def plan_firings(contents: BagContents, settings: ReadSettings,
                 break  # the sensor fires again: a new firing
             else:
                 seen.add(k)
-                ranges[k] = _range_value(value, plan.sensors[k], plan.nulls)
+                ranges[k] = range_value(value, plan.sensors[k], plan.nulls)
             i += 1
         if not seen:
             continue
-        pose = track.at(t0)
-        if isinstance(pose, str):
-            skipped[pose] += 1
+        firing = make_firing(track, t0, ranges)
+        if isinstance(firing, str):
+            skipped[firing] += 1
             continue
-        p = pose.pose
-        if not all(math.isfinite(v) and abs(v) <= MAX_COORD_M for v in p):
-            skipped["invalid_pose"] += 1  # NaN or beyond the wire's 1000 km: the server would refuse it
-            continue
-        plan.firings.append(Firing(t0, pose.pose, tuple(ranges), pose.covariance))
+        plan.firings.append(firing)
     return plan

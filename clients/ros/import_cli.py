@@ -41,6 +41,9 @@ class ImportSettings:
     # Give up when the ack does not move for this long (the server is gone or refuses everything).
     stall_timeout_s: float = 60.0
     resend_after_s: float = 2.0
+    zenoh_config: Path | None = None  # the robot's own zenoh.json5 (secured router), instead of ``connect``
+    api_url: str | None = None  # with it, the server's account of the robot is read back and printed
+    api_key: str | None = None  # HTTP only: a key with the read scope
 
 
 @dataclass
@@ -91,11 +94,13 @@ def read_plan(settings: ImportSettings, say: Say) -> tuple[BagContents, Plan]:
 
 def send_plan(plan: Plan, config: RobotConfig, epoch: int, settings: ImportSettings, *, say: Say,
               summary: ImportSummary) -> None:
-    conf = zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(settings.connect)))
+    where = str(settings.zenoh_config) if settings.zenoh_config is not None else ", ".join(settings.connect)
     try:
+        conf = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config is not None \
+            else zenoh.Config.from_json5(zenoh_config_json5("client", connect=list(settings.connect)))
         session = zenoh.open(conf)
-    except zenoh.ZError as error:
-        msg = f"cannot connect to {', '.join(settings.connect)}: {error}"
+    except (zenoh.ZError, OSError) as error:
+        msg = f"cannot connect to {where}: {error}"
         raise ImportStalledError(msg) from None
     with session:
         client = RobotClient(session, config, keys=KeySpace(settings.key_prefix), epoch=epoch,
@@ -195,7 +200,26 @@ def main(settings: ImportSettings, say: Say) -> int:
         say(f"error: stopped sending: {summary.stalled}")
     for line in summary.lines():
         say(line)
+    if settings.api_url is not None and summary.sent:
+        say(server_account(settings))
     return 0 if summary.unacked == 0 and summary.stalled is None else 1
+
+
+def server_account(settings: ImportSettings) -> str:
+    """What the server says it did with the robot's scans (GET /v1/robots/{id}, the read scope)."""
+    from clients.planner import ApiError, PlannerClient
+
+    assert settings.api_url is not None
+    robot_id = settings.robot_id or default_robot_id(settings.bags[0])
+    try:
+        state = PlannerClient(settings.api_url, api_key=settings.api_key).robot(robot_id)
+    except ApiError as error:
+        return f"server account of {robot_id}: not read ({error})"
+    except OSError as error:  # URLError, a refused connection, a timeout
+        return f"server account of {robot_id}: not read ({settings.api_url}: {error})"
+    c = state.counts
+    refused = ", ".join(f"{k} {v}" for k, v in sorted(c.refused.items())) or "none"
+    return f"server account of {robot_id}: accepted {c.accepted}, duplicates {c.duplicates}, refused {refused}"
 
 
 def parse_topics(values: Sequence[str] | None) -> tuple[str, ...] | None:
