@@ -34,6 +34,7 @@ from schemas.wire import Pose2D, RobotConfig
 log = logging.getLogger("sonarmap.ros2_bridge")
 Say = Callable[[str], None]
 _TICK_S = 0.01  # the worker's wake-up when idle: a firing's window and pose waits are checked this often
+_TICK_MAX_S = 0.05
 _ROLES = {"range": RANGE_TYPE, "odom": ODOMETRY_TYPE, "tf_static": TF_TYPE}
 
 
@@ -77,7 +78,7 @@ class Bridge:
         self.stats = BridgeStats()
         self.client: RobotClient | None = None
         self.fatal: str | None = None  # why the bridge cannot go on (a config the wire refuses)
-        self._queue: queue.SimpleQueue[tuple[str, str, bytes, float]] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._subs: list[zenoh.Subscriber[None] | zenoh.ext.AdvancedSubscriber[None]] = []
         self.subscribed: list[str] = []
@@ -117,27 +118,34 @@ class Bridge:
     def _callback(self, role: str) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             # zenoh's thread: queue and return (decoding is the worker's)
-            self._queue.put((role, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+            self._queue.put((role, str(sample.key_expr), sample.payload.to_bytes()))
         return on_sample
 
     def _on_cache_reply(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
             # a ros2dds PublicationCache answers under @ros2_pub_cache/<id>/<key>: the topic is the tail
-            self._queue.put(("tf_static", "", reply.ok.payload.to_bytes(), time.monotonic()))
+            self._queue.put(("tf_static", "", reply.ok.payload.to_bytes()))
 
     # ------------------------------------------------------------------ worker
 
     def _run(self) -> None:
+        # Times given to the grouping are when a sample is handled, not when it came: after a burst, a
+        # backlog of queued readings must not look like a firing whose window ran out between two of them.
+        last_tick = time.monotonic()
         while not self._stop.is_set():
             try:
-                role, key, raw, at = self._queue.get(timeout=_TICK_S)
+                item: tuple[str, str, bytes] | None = self._queue.get(timeout=_TICK_S)
             except queue.Empty:
-                role = ""
+                item = None
             try:
-                if role:
-                    self._handle(role, key, raw, at)
+                if item is not None:
+                    self._handle(*item, time.monotonic())
                 now = time.monotonic()
-                self.live.tick(now)
+                # Time passing (windows, pose waits) is looked at when the queue is drained, and every
+                # _TICK_MAX_S under a steady stream; a complete firing does not wait for either.
+                if item is None or now - last_tick >= _TICK_MAX_S:
+                    self.live.tick(now)
+                    last_tick = now
                 self._send_ready()
             except Exception:  # a sample must never end the bridge: count it and go on
                 log.exception("robot %s: a sample could not be handled", self.s.robot_id)
