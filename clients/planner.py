@@ -146,15 +146,13 @@ class PlannerClient:
         grid: dict[str, Any] = json.loads(self._get(self._grid_path(map_id, "occupancy_grid", bbox)).body)
         return grid
 
-    def occupancy_grid_if_changed(self, map_id: str, etag: str | None = None
-                                  ) -> tuple[str | None, dict[str, Any] | None]:
-        """(ETag, OccupancyGrid dict) of the whole map, or (etag, None) while it still has that ETag (304):
-        a poll of an unchanged map downloads and renders nothing."""
+    def occupancy_grid_if_changed(self, map_id: str, etag: str | None = None) -> tuple[str | None, bytes | None]:
+        """(ETag, OccupancyGrid JSON bytes) of the whole map, or (etag, None) while it still has that ETag
+        (304): a poll of an unchanged map downloads and renders nothing."""
         reply = self._get(self._grid_path(map_id, "occupancy_grid", None), {"If-None-Match": etag} if etag else {})
         if reply.status == 304:
             return etag, None
-        grid: dict[str, Any] = json.loads(reply.body)
-        return reply.headers.get("etag"), grid
+        return reply.headers.get("etag"), reply.body
 
     def nav2_export(self, map_id: str, bbox: Bbox | None = None) -> bytes:
         """Zip of map.yaml + map.pgm for nav2_map_server."""

@@ -19,7 +19,7 @@ from clients.ros.cdr import rmw_zenoh_attachment, type_hash
 from clients.ros.zenoh_keys import KeyLayout
 from tests.rosbag_maker import Msgs
 
-LATCHED = ("/tf_static",)
+LATCHED = ("tf_static",)  # last chunk of the TRANSIENT_LOCAL topics
 
 
 class RosTalker:
@@ -41,7 +41,7 @@ class RosTalker:
         key = self.key(topic, ros_type)
         pub = self._pubs.get(key)
         if pub is None:
-            if topic in LATCHED:
+            if topic.rsplit("/", 1)[-1] in LATCHED:
                 pub = zenoh.ext.declare_advanced_publisher(
                     self.session, key, cache=zenoh.ext.CacheConfig(1), publisher_detection=True,
                     sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=0.5))
@@ -50,12 +50,15 @@ class RosTalker:
             self._pubs[key] = pub
         return pub
 
+    def attachment(self) -> bytes | None:
+        """The next sample's rmw_zenoh attachment (None for ros2dds, which has none)."""
+        if self.keys.layout != "rmw_zenoh":
+            return None
+        self._seq += 1
+        return rmw_zenoh_attachment(self._seq, time.time_ns(), self._gid)
+
     def put_raw(self, topic: str, ros_type: str, raw: bytes) -> None:
-        attachment = None
-        if self.keys.layout == "rmw_zenoh":
-            self._seq += 1
-            attachment = rmw_zenoh_attachment(self._seq, time.time_ns(), self._gid)
-        self.publisher(topic, ros_type).put(raw, attachment=attachment)
+        self.publisher(topic, ros_type).put(raw, attachment=self.attachment())
 
     def put(self, topic: str, msg: Any) -> None:
         self.put_raw(topic, msg.__msgtype__, self.m.serialize(msg))

@@ -14,7 +14,7 @@ import logging
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -26,6 +26,7 @@ from clients.robot import OutboxFullError, RobotClient
 from clients.ros.bag_reader import ODOMETRY_TYPE, RANGE_TYPE, TF_TYPE, odometry_sample, range_sensor, stamp_ns
 from clients.ros.bag_reader import transforms as tf_links
 from clients.ros.cdr import DecodeError, Decoder, Distro
+from clients.ros.firings import Firing
 from clients.ros.live import LiveFirings, LiveSettings
 from clients.ros.zenoh_keys import KeyLayout, resolve
 from schemas.keys import KeySpace
@@ -79,6 +80,7 @@ class Bridge:
         self.client: RobotClient | None = None
         self.fatal: str | None = None  # why the bridge cannot go on (a config the wire refuses)
         self._queue: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._held: deque[Firing] = deque()  # firings waiting for the first scan's answer
         self._stop = threading.Event()
         self._subs: list[zenoh.Subscriber[None] | zenoh.ext.AdvancedSubscriber[None]] = []
         self.subscribed: list[str] = []
@@ -151,7 +153,7 @@ class Bridge:
                 log.exception("robot %s: a sample could not be handled", self.s.robot_id)
                 self.stats.skipped["error"] += 1
 
-    def _handle(self, role: str, key: str, raw: bytes, at: float) -> None:
+    def _handle(self, role: str, key: str, raw: bytes, now: float) -> None:
         self.stats.received[role] += 1
         expected = _ROLES[role]
         topic = resolve(self.s.tf_static_topic, self.s.keys.namespace)  # a cache reply names no topic of ours
@@ -170,11 +172,11 @@ class Bridge:
             self.stats.skipped["undecodable"] += 1
             return
         if role == "range":
-            self.live.add_range(stamp_ns(msg.header), range_sensor(topic, msg), float(msg.range), at)
+            self.live.add_range(stamp_ns(msg.header), range_sensor(topic, msg), float(msg.range), now)
         elif role == "odom":
-            self.live.add_odometry(odometry_sample(msg), at)
+            self.live.add_odometry(odometry_sample(msg), now)
         else:
-            self.live.add_static_tf(tf_links(msg), at)
+            self.live.add_static_tf(tf_links(msg), now)
 
     def _send_ready(self) -> None:
         if self.client is None:
@@ -189,8 +191,18 @@ class Bridge:
                                       outbox_capacity=self.s.outbox, resend_after_s=self.s.resend_after_s)
             self._say(f"robot {self.s.robot_id}: config sent, {len(config.sensors)} sensors "
                       f"({', '.join(f[1] for f in self.live.config_keys)})")
-        for firing in self.live.take():
-            self.stats.firings += 1
+        taken = self.live.take()
+        self.stats.firings += len(taken)
+        self._held.extend(taken)
+        while len(self._held) > self.s.outbox:  # a server that never answers: keep the newest
+            self._held.popleft()
+            self.stats.skipped["outbox_full"] += 1
+        # The config and the first scan may race to the server, and a scan ahead of its config is refused
+        # and resent 2 s later: hold the rest (in order, without blocking) until the first is answered.
+        if self.stats.sent and self.client.acked_seq < 0 and self.client.unacked:
+            return
+        while self._held:
+            firing = self._held.popleft()
             try:
                 self.client.send(Pose2D(x_m=firing.pose.x_m, y_m=firing.pose.y_m, yaw_rad=firing.pose.yaw_rad),
                                  firing.ranges_m, firing.stamp_ns, firing.covariance)
@@ -198,6 +210,8 @@ class Bridge:
                 self.stats.skipped["outbox_full"] += 1
                 continue
             self.stats.sent += 1
+            if self.stats.sent == 1:
+                return
 
     # ------------------------------------------------------------------ reporting, stopping
 
@@ -230,6 +244,7 @@ class Bridge:
         self._stop.set()
         if self._worker.is_alive():
             self._worker.join(timeout=5.0)
+        self.stats.skipped["unsent_at_stop"] += len(self._held)
         if self.client is not None:
             self.client.flush(flush_s)
             self.client.close()

@@ -9,6 +9,7 @@ rmw_zenoh both decode without a flag. Odometry, TFMessage and OccupancyGrid are 
 
 from __future__ import annotations
 
+import functools
 import struct
 from typing import Any, Literal
 
@@ -21,7 +22,10 @@ OCCUPANCY_GRID_TYPE = "nav_msgs/msg/OccupancyGrid"
 _CDR_LE = b"\x00\x01\x00\x00"
 
 
+@functools.cache
 def _store(distro: Distro) -> Any:
+    """One typestore per distro: rosbags generates each type's (de)serialiser once per store instance, and
+    get_typestore makes a new instance at every call (tens of ms of code generation per message)."""
     from rosbags.typesys import Stores, get_typestore
 
     return get_typestore(Stores.ROS2_JAZZY if distro == "jazzy" else Stores.ROS2_HUMBLE)

@@ -11,7 +11,9 @@ The import sees the whole bag before it groups; a live bridge has to decide as m
 - Grouping, as firings.py documents it: a firing opens at a reading and takes every later reading within
   ``window_ns`` of it until a sensor already in it reads again. Online it closes at once when every
   configured sensor has read (the usual case: no waiting), when a reading falls outside the window or
-  repeats a sensor, or ``window_ns`` of wall time after it opened. Readings are taken in arrival order;
+  repeats a sensor, or when no reading came for ``idle_close_s`` (150 ms) of wall time since its newest
+  reading (longer than the window, so a stall of the process between two readings of one firing does not
+  split it). Readings are taken in arrival order;
   one stamped before the open firing is counted ``out_of_order`` (the import sorts; a live stream does
   not wait for stragglers).
 - The pose at the firing's stamp, interpolated as in the import; a firing newer than the newest odometry
@@ -40,6 +42,10 @@ POSE_HORIZON_NS = 30_000_000_000  # odometry kept this far behind the newest sam
 class LiveSettings:
     base_frame: str = "base_link"
     window_ns: int = DEFAULT_WINDOW_NS
+    # An incomplete firing (a sensor that did not read) closes when no reading came for this long, unless
+    # the next firing's first reading closes it first. Longer than the window: a process starved for a
+    # while between two readings of one firing (a loaded machine) must not split it.
+    idle_close_s: float = 0.15
     discover_s: float = 3.0
     tf_wait_s: float = 10.0
     pose_wait_s: float = 1.0
@@ -67,7 +73,7 @@ class LivePoseTrack(PoseTrack):
 @dataclass
 class _Open:
     t0: int
-    opened_at: float
+    last_at: float  # when its newest reading was handled
     ranges: list[float | None]
     seen: set[int] = field(default_factory=set)
 
@@ -126,7 +132,7 @@ class LiveFirings:
         """Time passing: discovery's deadlines, a firing open for longer than the window, poses not coming."""
         if self.specs is None:
             self._maybe_freeze(now)
-        if self._open is not None and now - self._open.opened_at >= self.s.window_ns / 1e9:
+        if self._open is not None and now - self._open.last_at >= self.s.idle_close_s:
             self._close(now)
         self._release(now)
 
@@ -186,6 +192,7 @@ class LiveFirings:
                 self.skipped["out_of_order"] += 1
                 return
             o = self._open = _Open(t, now, [None] * len(self.specs))
+        o.last_at = now
         o.seen.add(k)
         o.ranges[k] = range_value(value, self.specs[k], self.nulls)
         if len(o.seen) == len(self.specs):

@@ -16,6 +16,7 @@ the attachment its subscribers require (clients/ros/cdr.py).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import threading
@@ -23,7 +24,9 @@ import time
 import urllib.error
 from collections import Counter
 from collections.abc import Callable
+from typing import Any
 
+import numpy as np
 import zenoh
 import zenoh.ext
 
@@ -35,6 +38,34 @@ log = logging.getLogger("sonarmap.ros2_bridge")
 # rmw_zenoh's own heartbeat period for RELIABLE + TRANSIENT_LOCAL publishers (rmw_publisher_data.cpp).
 HEARTBEAT_S = 0.5
 MIN_EVERY_S = 1.0
+
+
+_DATA = b',"data":['
+
+
+def parse_occupancy_grid(body: bytes) -> dict[str, Any]:
+    """The REST OccupancyGrid JSON, its ``data`` as an int8 array.
+
+    The export writes ``data`` last (services/api/render.py): its numbers are read by numpy's text parser
+    (about 2 ms for 120,000 cells, against 17 for json.loads and an array of the list, all of it holding
+    the GIL the bridge's worker needs); anything else, or numbers that do not fit, take the slow way.
+    """
+    i = body.rfind(_DATA)
+    if i > 0 and body.endswith(b"]}"):
+        try:
+            head = json.loads(body[:i] + b"}")
+            cells = np.fromstring(body[i + len(_DATA):-2].decode(), dtype=np.int16, sep=",")
+        except ValueError:
+            pass
+        else:
+            info = head.get("info", {}) if isinstance(head, dict) else {}
+            if "data" not in head and cells.size == int(info.get("width", -1)) * int(info.get("height", -1)) \
+                    and (cells.size == 0 or (cells.min() >= -1 and cells.max() <= 100)):
+                head["data"] = cells.astype(np.int8)
+                return dict(head)
+    grid: dict[str, Any] = json.loads(body)
+    grid["data"] = np.asarray(grid["data"], dtype=np.int8)
+    return grid
 
 
 def map_key(keys: KeyLayout, topic: str, distro: Distro) -> str:
@@ -98,16 +129,21 @@ class MapOut:
     def poll(self) -> bool:
         """Fetch the grid if it changed and publish it; True when a new grid went out."""
         try:
-            etag, grid = self._api.occupancy_grid_if_changed(self._map_id, self._etag)
+            etag, body = self._api.occupancy_grid_if_changed(self._map_id, self._etag)
         except ApiError as error:  # 404 until the robot's first scan makes the map; 401/403: a bad key
             self.errors[f"http_{error.status}"] += 1
             return False
         except (urllib.error.URLError, TimeoutError, OSError, ValueError):
             self.errors["api_unreachable"] += 1
             return False
-        if grid is None:
+        if body is None:
             return False
-        raw = occupancy_grid_cdr(grid, self._distro)
+        try:
+            grid = parse_occupancy_grid(body)
+            raw = occupancy_grid_cdr(grid, self._distro)
+        except (ValueError, KeyError, TypeError):
+            self.errors["bad_grid"] += 1
+            return False
         stamp = grid["header"]["stamp"]
         with self._lock:
             self.latest = raw

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from clients.ros.bag_reader import transforms as tf_links
 from clients.ros.cdr import DecodeError, Decoder, occupancy_grid_cdr, rmw_zenoh_attachment, type_hash
 from clients.ros.firings import plan_firings
 from clients.ros.live import LiveFirings, LiveSettings
+from clients.ros.map_out import parse_occupancy_grid
 from clients.ros.zenoh_keys import KeyLayout, dds_type_name, ros_type_name
 from clients.sim.robot import SimRobot
 from schemas.wire import RobotConfig, Scan
@@ -115,6 +117,21 @@ def test_the_occupancy_grid_cdr_is_the_rest_export() -> None:
     assert msg.data.dtype == np.int8 and msg.data.tolist() == grid["data"]
 
 
+@pytest.mark.parametrize("shape", [(3, 5), (0, 0), (1, 1)])
+def test_the_grid_json_parses_the_same_fast_or_slow(shape: tuple[int, int]) -> None:
+    cells = np.random.default_rng(1).normal(0.0, 3.0, shape).astype(np.float32)
+    cells[cells > 2.0] = 0.0  # some unknown
+    region = Region("lab", cells, -1.25, 2.5, 0.05, 9)
+    body = render.render_occupancy_grid(region, 5)
+    expected = json.loads(body)
+    for text in (body, json.dumps(expected, indent=1).encode()):  # the export's bytes, and any other JSON
+        parsed = parse_occupancy_grid(text)
+        assert parsed["data"].dtype == np.int8 and parsed["data"].tolist() == expected["data"]
+        assert {k: v for k, v in parsed.items() if k != "data"} == {k: v for k, v in expected.items() if k != "data"}
+    with pytest.raises(ValueError):
+        parse_occupancy_grid(b'{"info": {"width": 1, "height": 1}, "data":[1,x]}')
+
+
 # -- live grouping ----------------------------------------------------------------------------------
 
 
@@ -197,14 +214,31 @@ def test_a_firing_closes_at_its_window_waits_for_its_pose_and_stragglers_are_cou
     for k in range(3):  # three of sixteen sensors, then silence: the firing closes on the window
         msg = m.range(t + k, f"sonar_{k:02d}", spec, 1.0, "sonar")
         live.add_range(stamp_ns(msg.header), range_sensor("/sonar", msg), 1.0, 20.0)
-    live.tick(20.04)
-    assert live._open is not None  # within the 50 ms window: still open
-    live.tick(20.06)
+    live.tick(20.14)
+    assert live._open is not None  # no reading for less than idle_close_s: still open
+    live.tick(20.16)
     assert live._open is None and live.take() == []  # closed, but newer than the newest pose: waiting for one
     old = m.range(t - 1, "sonar_04", spec, 1.0, "sonar")
-    live.add_range(stamp_ns(old.header), range_sensor("/sonar", old), 1.0, 20.07)
+    live.add_range(stamp_ns(old.header), range_sensor("/sonar", old), 1.0, 20.17)
     assert live.skipped["out_of_order"] == 1  # stamped before the firing that closed
-    live.tick(21.0)
+    live.tick(21.1)
     assert live.skipped["no_pose_after_end"] == 0  # still waiting
-    live.tick(21.1)  # no odometry came: given up after pose_wait_s
+    live.tick(21.2)  # no odometry came: given up after pose_wait_s
     assert live.take() == [] and live.skipped == Counter(out_of_order=1, no_pose_after_end=1)
+
+
+def test_a_stall_between_two_readings_of_a_firing_does_not_split_it(run: tuple[RobotConfig, list[Scan]]) -> None:
+    config, scans = run
+    first, batches = recorded_messages(Msgs("mcap"), config, scans[:3])
+    live = LiveFirings()
+    _feed(live, first, batches[:2])
+    assert len(live.take()) == 2
+    odom, *ranges = batches[2]
+    live.add_odometry(odometry_sample(_wire(odom[1])), 5.0)
+    for i, (topic, sent) in enumerate(ranges):
+        msg = _wire(sent)
+        now = 5.0 + (0.12 if i >= 8 else 0.0)  # the process stalled 120 ms after the eighth reading
+        live.tick(now)
+        live.add_range(stamp_ns(msg.header), range_sensor(topic, msg), float(msg.range), now)
+    [firing] = live.take()
+    assert sum(r is not None for r in firing.ranges_m) == sum(r is not None for r in scans[2].ranges_m)
