@@ -7,7 +7,9 @@ runs of the office world, each firing published as one nav_msgs/Odometry then 16
 topic per robot, a frame per sensor; CDR serialised beforehand) on the layout's keys under the robot's
 namespace ``/benchN``, the robots staggered over the period. It subscribes to the robots' acks: a firing's
 latency is from the put of its last Range (the one that completes it) to the first ack covering its seq,
-both on this process's clock. The first ``--warmup`` seconds (discovery, first configs) are not counted.
+both on this process's clock. Start-up (discovery, the config, a first scan resent after racing its
+config) is reported apart: counted are the firings published ``--warmup`` s after the start and 0.5 s
+after every robot's first scan was acked.
 
     .venv/bin/python bench/bench_ros2_bridge.py [--robots 10] [--rate-hz 10] [--seconds 30]
         [--layout ros2dds|rmw_zenoh] [--per-process 1]
@@ -126,6 +128,24 @@ class Acks:
             self.acked[robot] = max(done, ack.acked_seq)
 
 
+def proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc), 0 where there is none."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def steal_share() -> tuple[int, int]:
+    """(steal, total) jiffies of the machine so far: a VM's CPU taken by its host, which no process shows."""
+    try:
+        values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    return (values[7] if len(values) > 7 else 0), sum(values)
+
+
 def start_bridges(args: argparse.Namespace, server: Any, ids: list[str]) -> list[subprocess.Popen[str]]:
     procs = []
     groups = [ids[i:i + args.per_process] for i in range(0, len(ids), args.per_process)]
@@ -211,6 +231,10 @@ def main() -> int:
             start = time.perf_counter() + 0.2
             n = len(robots.ids)
             cpu0 = time.process_time()
+            bridges_cpu0 = sum(proc_cpu_s(p.pid) for p in procs)
+            server_cpu0 = proc_cpu_s(server.proc.pid) if server.proc else 0.0
+            steal0 = steal_share()
+            wall0 = time.perf_counter()
             for k in range(firings):
                 for r in range(n):
                     due = start + (k + r / n) * period
@@ -223,15 +247,29 @@ def main() -> int:
                         robots.put(r, k)
                     published[(robots.ids[r], k)] = time.perf_counter()
             bench_cpu = time.process_time() - cpu0
+            wall = time.perf_counter() - wall0
+            bridges_cpu = sum(proc_cpu_s(p.pid) for p in procs) - bridges_cpu0
+            server_cpu = (proc_cpu_s(server.proc.pid) if server.proc else 0.0) - server_cpu0
+            steal1 = steal_share()
+            steal = (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1])
             deadline = time.monotonic() + 30.0
             while time.monotonic() < deadline and any(acks.acked.get(r, -1) < firings - 1 for r in robots.ids):
                 time.sleep(0.1)
             sub.undeclare()  # type: ignore[no-untyped-call]
             for c in clients:
                 c.close()
-        warm = int(args.warmup * args.rate_hz)
-        lat = [acks.at[key] - t for key, t in published.items() if key[1] >= warm and key in acks.at]
-        counted = sum(1 for key in published if key[1] >= warm)
+        # Start-up is not steady state: discovery, the config, and a first scan that raced its config is
+        # refused and resent 2 s later (the rest wait for it). Counted: firings published at least
+        # --warmup s after the start and 0.5 s after every robot's first scan was acked.
+        first_ack = {r: acks.at[(r, 0)] - published[(r, 0)] for r in robots.ids if (r, 0) in acks.at}
+        ready = max((acks.at[(r, 0)] for r in first_ack), default=float("inf"))
+        since = max(start + args.warmup, ready + 0.5)
+        counted_keys = [key for key, t in published.items() if t >= since]
+        lat = [acks.at[key] - published[key] for key in counted_keys if key in acks.at]
+        if os.environ.get("BENCH_DUMP"):
+            Path(os.environ["BENCH_DUMP"]).write_text("\n".join(
+                f"{key[0]} {key[1]} {1e3 * (acks.at[key] - t):.1f}" for key, t in published.items() if key in acks.at))
+        counted = len(counted_keys)
         lost = counted - len(lat)
         ms = np.array(lat) * 1e3
         p50, p90, p99 = (float(np.percentile(ms, q)) for q in (50, 90, 99))
@@ -242,11 +280,18 @@ def main() -> int:
         if args.direct:
             how = "BASELINE: the same scans sent by RobotClients in the publishing process, no bridge"
         print(f"{n} robots x {args.rate_hz:g} Hz, {args.layout} keys, {how}; {counted} firings counted "
-              f"(after {args.warmup:g} s warm-up) of 1 Odometry + 16 Range each")
+              f"(from {since - start:.1f} s on) of 1 Odometry + 16 Range each")
+        raced = sum(1 for v in first_ack.values() if v > 1.5)
+        print(f"start-up: first scan acked {min(first_ack.values(), default=0):.2f}-"
+              f"{max(first_ack.values(), default=0):.2f} s after the robot's first firing ({raced} of {n} robots "
+              f"had it refused ahead of their config and resent 2 s later)")
         what = 'scan sent' if args.direct else 'Range publish'
         print(f"{what} -> scan acked: p50 {p50:.1f} ms, p90 {p90:.1f} ms, p99 {p99:.1f} ms, "
               f"max {ms.max():.1f} ms; unacked {lost}; target p99 < {TARGET_P99_MS:g} ms {verdict}")
-        print(f"(this publishing process used {bench_cpu:.1f} s CPU for {firings * n * 17} samples)")
+        per_robot = 100 * bridges_cpu / wall / n
+        print(f"CPU over the {wall:.0f} s run (of 2 cores): bridges {bridges_cpu:.1f} s ({per_robot:.1f}% "
+              f"of a core per robot), server {server_cpu:.1f} s, this publishing process {bench_cpu:.1f} s; the "
+              f"machine's steal time (CPU its host took) {100 * steal:.0f}%")
         return 0 if verdict == "met" else 1
     finally:
         for p in procs:

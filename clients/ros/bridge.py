@@ -36,6 +36,7 @@ log = logging.getLogger("sonarmap.ros2_bridge")
 Say = Callable[[str], None]
 _TICK_S = 0.01  # the worker's wake-up when idle: a firing's window and pose waits are checked this often
 _TICK_MAX_S = 0.05
+FIRST_SCAN_AFTER_S = 0.2
 _ROLES = {"range": RANGE_TYPE, "odom": ODOMETRY_TYPE, "tf_static": TF_TYPE}
 
 
@@ -81,6 +82,7 @@ class Bridge:
         self.fatal: str | None = None  # why the bridge cannot go on (a config the wire refuses)
         self._queue: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
         self._held: deque[Firing] = deque()  # firings waiting for the first scan's answer
+        self._client_at = 0.0
         self._stop = threading.Event()
         self._subs: list[zenoh.Subscriber[None] | zenoh.ext.AdvancedSubscriber[None]] = []
         self.subscribed: list[str] = []
@@ -189,6 +191,7 @@ class Bridge:
                 return
             self.client = RobotClient(self._server, config, keys=KeySpace(self.s.key_prefix),
                                       outbox_capacity=self.s.outbox, resend_after_s=self.s.resend_after_s)
+            self._client_at = time.monotonic()
             self._say(f"robot {self.s.robot_id}: config sent, {len(config.sensors)} sensors "
                       f"({', '.join(f[1] for f in self.live.config_keys)})")
         taken = self.live.take()
@@ -197,8 +200,12 @@ class Bridge:
         while len(self._held) > self.s.outbox:  # a server that never answers: keep the newest
             self._held.popleft()
             self.stats.skipped["outbox_full"] += 1
-        # The config and the first scan may race to the server, and a scan ahead of its config is refused
-        # and resent 2 s later: hold the rest (in order, without blocking) until the first is answered.
+        # The config and the first scan may race to the server (the ingest takes them through two
+        # subscriptions), and a scan ahead of its config is refused and resent 2 s later: the first scan
+        # goes FIRST_SCAN_AFTER_S after the config, the rest (in order, without blocking the worker) once
+        # the first is answered.
+        if not self.stats.sent and time.monotonic() - self._client_at < FIRST_SCAN_AFTER_S:
+            return
         if self.stats.sent and self.client.acked_seq < 0 and self.client.unacked:
             return
         while self._held:
