@@ -137,13 +137,16 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def steal_share() -> tuple[int, int]:
-    """(steal, total) jiffies of the machine so far: a VM's CPU taken by its host, which no process shows."""
+def machine_jiffies() -> tuple[int, int, int]:
+    """(busy, steal, total) jiffies of the machine so far (/proc/stat): steal is a VM's CPU taken by its
+    host, which no process shows; busy minus this run's processes is what others on the machine used."""
     try:
-        values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     except (OSError, ValueError):
-        return 0, 0
-    return (values[7] if len(values) > 7 else 0), sum(values)
+        return 0, 0, 0
+    idle = v[3] + (v[4] if len(v) > 4 else 0)
+    steal = v[7] if len(v) > 7 else 0
+    return sum(v) - idle - steal, steal, sum(v)
 
 
 def start_bridges(args: argparse.Namespace, server: Any, ids: list[str]) -> list[subprocess.Popen[str]]:
@@ -233,7 +236,7 @@ def main() -> int:
             cpu0 = time.process_time()
             bridges_cpu0 = sum(proc_cpu_s(p.pid) for p in procs)
             server_cpu0 = proc_cpu_s(server.proc.pid) if server.proc else 0.0
-            steal0 = steal_share()
+            jiffies0 = machine_jiffies()
             wall0 = time.perf_counter()
             for k in range(firings):
                 for r in range(n):
@@ -250,8 +253,10 @@ def main() -> int:
             wall = time.perf_counter() - wall0
             bridges_cpu = sum(proc_cpu_s(p.pid) for p in procs) - bridges_cpu0
             server_cpu = (proc_cpu_s(server.proc.pid) if server.proc else 0.0) - server_cpu0
-            steal1 = steal_share()
-            steal = (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1])
+            jiffies1 = machine_jiffies()
+            tick = os.sysconf("SC_CLK_TCK")
+            busy_s = (jiffies1[0] - jiffies0[0]) / tick
+            steal = (jiffies1[1] - jiffies0[1]) / max(1, jiffies1[2] - jiffies0[2])
             deadline = time.monotonic() + 30.0
             while time.monotonic() < deadline and any(acks.acked.get(r, -1) < firings - 1 for r in robots.ids):
                 time.sleep(0.1)
@@ -290,8 +295,9 @@ def main() -> int:
               f"max {ms.max():.1f} ms; unacked {lost}; target p99 < {TARGET_P99_MS:g} ms {verdict}")
         per_robot = 100 * bridges_cpu / wall / n
         print(f"CPU over the {wall:.0f} s run (of 2 cores): bridges {bridges_cpu:.1f} s ({per_robot:.1f}% "
-              f"of a core per robot), server {server_cpu:.1f} s, this publishing process {bench_cpu:.1f} s; the "
-              f"machine's steal time (CPU its host took) {100 * steal:.0f}%")
+              f"of a core per robot), server {server_cpu:.1f} s, this publishing process {bench_cpu:.1f} s; other "
+              f"processes on the machine {max(0.0, busy_s - bridges_cpu - server_cpu - bench_cpu):.1f} s; steal "
+              f"time (CPU the VM's host took) {100 * steal:.0f}%")
         return 0 if verdict == "met" else 1
     finally:
         for p in procs:
