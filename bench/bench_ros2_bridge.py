@@ -12,7 +12,9 @@ config) is reported apart: counted are the firings published ``--warmup`` s afte
 after every robot's first scan was acked.
 
     .venv/bin/python bench/bench_ros2_bridge.py [--robots 10] [--rate-hz 10] [--seconds 30]
-        [--layout ros2dds|rmw_zenoh] [--per-process 1]
+        [--layout ros2dds|rmw_zenoh] [--per-process 1] [--no-publish-map] [--direct] [--dump FILE]
+
+``--direct`` is the baseline: the same scans sent by RobotClients in this process, no ROS and no bridge.
 """
 
 from __future__ import annotations
@@ -69,8 +71,6 @@ def host(args: argparse.Namespace) -> int:
         for b in bridges:
             b.close(flush_s=2.0)
             print(b.summary(), flush=True)
-            if os.environ.get("BENCH_DEBUG") and b.client is not None:
-                print(b.s.robot_id, [len(p.payload) for p in list(b.client._outbox.values())[:3]], flush=True)
     return 0
 
 
@@ -164,8 +164,6 @@ def start_bridges(args: argparse.Namespace, server: Any, ids: list[str]) -> list
                    server.zenoh_endpoint, "--layout", args.layout]
             if args.publish_map:
                 cmd += ["--api-url", server.base_url, "--api-key", str(server.admin_key)]
-            if os.environ.get("BENCH_DEBUG"):
-                cmd = [sys.executable, "/tmp/smoke/dbg2.py", ",".join(group), server.zenoh_endpoint]
         procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                       env={**os.environ, "PYTHONUNBUFFERED": "1"}))
     for p in procs:
@@ -194,6 +192,8 @@ def main() -> int:
     parser.add_argument("--direct", action="store_true",
                         help="baseline: send the same firings as scans from RobotClients here (no ROS, no bridge); "
                         "latency from send to ack")
+    parser.add_argument("--dump", type=Path, default=None, metavar="FILE",
+                        help="write each firing's latency (robot, firing, ms) to FILE")
     parser.add_argument("--host", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--api-url", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--api-key", default=None, help=argparse.SUPPRESS)
@@ -271,8 +271,8 @@ def main() -> int:
         since = max(start + args.warmup, ready + 0.5)
         counted_keys = [key for key, t in published.items() if t >= since]
         lat = [acks.at[key] - published[key] for key in counted_keys if key in acks.at]
-        if os.environ.get("BENCH_DUMP"):
-            Path(os.environ["BENCH_DUMP"]).write_text("\n".join(
+        if args.dump is not None:  # robot, firing, latency in ms: where the slow ones are in the run
+            args.dump.write_text("\n".join(
                 f"{key[0]} {key[1]} {1e3 * (acks.at[key] - t):.1f}" for key, t in published.items() if key in acks.at))
         counted = len(counted_keys)
         lost = counted - len(lat)
