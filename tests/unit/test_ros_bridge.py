@@ -201,7 +201,7 @@ def test_discovery_ends_after_a_cycle_or_the_timeout_and_later_sensors_are_count
     assert live.skipped == Counter(unknown_frame=3, sensor_not_in_config=1)
 
 
-def test_a_firing_closes_at_its_window_waits_for_its_pose_and_stragglers_are_counted(
+def test_an_incomplete_firing_closes_when_no_reading_comes_waits_for_its_pose_and_stragglers_are_counted(
         run: tuple[RobotConfig, list[Scan]]) -> None:
     config, scans = run
     m = Msgs("mcap")
