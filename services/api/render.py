@@ -118,7 +118,8 @@ def occupancy_values(log_odds: np.ndarray) -> np.ndarray:
 def occupancy_grid(region: Region, stamp_ns: int = 0) -> dict[str, object]:
     """A dict shaped like ROS nav_msgs/OccupancyGrid (frame "map"), data row-major from cell (0, 0).
 
-    stamp_ns defaults to 0: a region has no acquisition time, and ROS reads time 0 as "latest".
+    stamp_ns: the map's time (the routes pass the newest integrated scan's stamp); 0, the default, is what
+    ROS reads as "latest".
     """
     height, width = region.log_odds.shape
     stamp = {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}
@@ -138,9 +139,17 @@ def occupancy_grid(region: Region, stamp_ns: int = 0) -> dict[str, object]:
     }
 
 
+# Each cell value's JSON text: joining these is twice as fast as json.dumps of the list, and the same bytes.
+_OCCUPANCY_TEXT = [str(v).encode() for v in range(-1, 101)]
+
+
 def render_occupancy_grid(region: Region, stamp_ns: int = 0) -> bytes:
-    """UTF-8 JSON of ``occupancy_grid(region, stamp_ns)``."""
-    return json.dumps(occupancy_grid(region, stamp_ns), separators=(",", ":")).encode()
+    """UTF-8 JSON of ``occupancy_grid(region, stamp_ns)`` (compact, keys in its order, data last)."""
+    grid = occupancy_grid(region, stamp_ns)
+    data: list[int] = grid.pop("data")  # type: ignore[assignment]
+    head = json.dumps(grid, separators=(",", ":")).encode()
+    cells = b",".join([_OCCUPANCY_TEXT[v + 1] for v in data])
+    return head[:-1] + b',"data":[' + cells + b"]}"
 
 
 def render_pgm(region: Region) -> bytes:
