@@ -153,8 +153,10 @@ class Scan(WireModel):
         c = self.pose_covariance
         if c is None:
             return self
-        tol = 1e-9 * max(1.0, *(abs(v) for v in c))
-        if any(abs(c[3 * i + j] - c[3 * j + i]) > tol for i in range(3) for j in range(i)):
+        # Unrolled (no generators): every localised robot's scan passes here, thousands a second.
+        tol = 1e-9 * max(1.0, abs(c[0]), abs(c[1]), abs(c[2]), abs(c[3]), abs(c[4]), abs(c[5]), abs(c[6]),
+                         abs(c[7]), abs(c[8]))
+        if abs(c[3] - c[1]) > tol or abs(c[6] - c[2]) > tol or abs(c[7] - c[5]) > tol:
             msg = "pose_covariance must be symmetric"
             raise ValueError(msg)
         # Positive semi-definite <=> every principal minor >= 0.

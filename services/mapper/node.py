@@ -87,6 +87,7 @@ class MapperNode:
         self._announced: dict[str, int] = {}
         self._change_pubs: dict[str, zenoh.Publisher] = {}
         self.caught_up = threading.Event()
+        self._released_at_sync: dict[str, int] = {}  # the ingest's released counts at the previous sync
         self._store = SnapshotStore(snapshot_dir) if snapshot_dir is not None else None
         self.snapshot_every_s = snapshot_every_s
         self.snapshot_min_obs = snapshot_min_obs
@@ -264,10 +265,19 @@ class MapperNode:
             self._expected[map_id] = first + len(observations)
 
     def _sync(self) -> None:
+        """Fetch from the journal what the live stream did not bring: at the first sync everything released
+        so far (start-up); afterwards only what was released by the previous sync, SYNC_EVERY_S ago. Batches
+        released since are still on their way: fetching them too made every sync under load redo seconds of
+        work that was already in the inbox, which delayed the inbox and grew the backlog further."""
+        if self.caught_up.is_set() and not self._inbox.empty():
+            return  # batches are flowing: a gap shows in the next batch's first rseq, and _take fills it at once
         header, _ = get_one(self._session, self._keys.ingest_query("health"), what="the ingest")
-        for map_id, count in dict(header.get("released", {})).items():
-            if self.owns(map_id) and count > self._expected.get(map_id, 0):
-                self._catch_up(map_id, int(count))
+        released = {str(m): int(c) for m, c in dict(header.get("released", {})).items() if self.owns(str(m))}
+        due = released if not self.caught_up.is_set() else self._released_at_sync
+        for map_id, count in due.items():
+            if count > self._expected.get(map_id, 0):
+                self._catch_up(map_id, count)
+        self._released_at_sync = released
 
     def _catch_up(self, map_id: str, until: int) -> None:
         """Fetch and apply released observations expected .. until - 1 from the ingest, in pages."""
