@@ -31,7 +31,12 @@ sys.path.insert(0, str(ROOT))
 from tests.integration.procs import ServeProcess, wait_until  # noqa: E402
 
 
-def _client_proc(host: str, port: int, paths: list[str], seconds: float, threads: int, out: mp.Queue) -> None:
+# Sent with every request (the admin key, set once the server is up; copied into the client processes).
+HEADERS: dict[str, str] = {}
+
+
+def _client_proc(host: str, port: int, paths: list[str], seconds: float, threads: int, out: mp.Queue,  # noqa: PLR0917
+                 headers: dict[str, str]) -> None:
     lat: list[float] = []
     errors = [0]
     lock = threading.Lock()
@@ -45,12 +50,14 @@ def _client_proc(host: str, port: int, paths: list[str], seconds: float, threads
             path = paths[i % len(paths)]
             i += threads
             t0 = time.perf_counter()
-            conn.request("GET", path)
+            conn.request("GET", path, headers=headers)
             resp = conn.getresponse()
             resp.read()
             mine.append((time.perf_counter() - t0) * 1e3)
-            if resp.status != 200:
+            if resp.status not in (200, 304):
                 with lock:
+                    if not errors[0]:
+                        print(f"first error: {resp.status} {path[:80]}", file=sys.stderr, flush=True)
                     errors[0] += 1
         conn.close()
         with lock:
@@ -66,7 +73,8 @@ def _client_proc(host: str, port: int, paths: list[str], seconds: float, threads
 
 def load(host: str, port: int, paths: list[str], seconds: float, clients: int = 16, procs: int = 4) -> dict[str, float]:
     q: mp.Queue = mp.Queue()
-    ps = [mp.Process(target=_client_proc, args=(host, port, paths[k::procs] or paths, seconds, clients // procs, q))
+    ps = [mp.Process(target=_client_proc,
+                     args=(host, port, paths[k::procs] or paths, seconds, clients // procs, q, dict(HEADERS)))
           for k in range(procs)]
     for p in ps:
         p.start()
@@ -84,6 +92,7 @@ def load(host: str, port: int, paths: list[str], seconds: float, clients: int = 
 
 
 _WRK_LUA = """
+wrk.headers["Authorization"] = "%s"
 paths = {}
 for line in io.lines("%s") do paths[#paths + 1] = line end
 counter = 0
@@ -104,7 +113,7 @@ def load_wrk(host: str, port: int, paths: list[str], seconds: float, clients: in
         plist = Path(tmp) / "paths.txt"
         plist.write_text("\n".join(paths) + "\n")
         script = Path(tmp) / "paths.lua"
-        script.write_text(_WRK_LUA % plist)
+        script.write_text(_WRK_LUA % (HEADERS.get("Authorization", ""), plist))
         out = subprocess.run(["wrk", "-t2", f"-c{clients}", f"-d{seconds:.0f}s", "-s", str(script),
                               f"http://{host}:{port}/"], capture_output=True, text=True, check=True,
                              timeout=seconds + 60).stdout
@@ -122,6 +131,8 @@ def main() -> None:
     use_wrk = args.client == "wrk" or (args.client == "auto" and shutil.which("wrk") is not None)
     with tempfile.TemporaryDirectory() as tmp:
         srv = ServeProcess(Path(tmp) / "data").start()
+        # The clients read with the admin key (anonymous reads, --open-read, are rate-limited to 20/s).
+        HEADERS["Authorization"] = f"Bearer {srv.admin_key}"
         fleet = subprocess.Popen([sys.executable, "-m", "services.cli", "sim", "--connect", srv.zenoh_endpoint,
                                   "--robots", str(args.robots), "--world", "office"], cwd=ROOT,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
