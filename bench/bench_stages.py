@@ -208,11 +208,12 @@ def _owner(path: str) -> Any:
 def mapper_stages(released: list[Any], model: str, batch: int, dynamic: bool) -> dict[str, int]:
     from services.mapper.service import MapperService, MapperSettings
 
-    # One thread: the table is what each stage costs, not how the kernel calls overlap.
-    settings = MapperSettings(integrate_threads=1) if model == "default" else MapperSettings(
-        model=model, integrate_threads=1)  # type: ignore[arg-type]
+    # One thread: the table is what each stage costs, not how the kernel calls overlap (older commits have
+    # no such setting).
+    one: dict[str, Any] = {"integrate_threads": 1} if "integrate_threads" in MapperSettings.__dataclass_fields__ else {}
+    settings = MapperSettings(**one) if model == "default" else MapperSettings(model=model, **one)  # type: ignore[arg-type]
     if dynamic:
-        settings = MapperSettings(model=settings.model, dynamic_maps=("*",), integrate_threads=1)
+        settings = MapperSettings(model=settings.model, dynamic_maps=("*",), **one)
     mapper = MapperService(settings)
     watch = Stopwatch()
     for path, attr, label in MAPPER_STAGES:
