@@ -81,10 +81,11 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
 
 
 @_kernel
-def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, pool_b: np.ndarray, lut_b: np.ndarray, tx0: int,
-                    ty0: int, tc: int, ix0: int, iy0: int, block: np.ndarray, weight_b: float) -> None:
-    """_add_block_int of ``block`` into two maps of one tile size and window in one pass: map a with weight
-    1, map b with ``weight_b`` (its lut all -1: not written)."""
+def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, weight_a: float, pool_b: np.ndarray, lut_b: np.ndarray,
+                    weight_b: float, tx0: int, ty0: int, tc: int, ix0: int, iy0: int, block: np.ndarray) -> None:
+    """``block`` added into two maps of one tile size and window in one pass, each cell += v, or
+    += rint(weight * v) for a weight other than 1 (exact either way); a map whose lut is all -1 is not
+    written."""
     h, w = block.shape
     ix1, iy1 = ix0 + w - 1, iy0 + h - 1
     for ty in range(iy0 // tc, iy1 // tc + 1):
@@ -101,7 +102,7 @@ def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, pool_b: np.ndarray, l
                     v = block[iy - iy0, ix - ix0]
                     if v != 0:
                         if sa >= 0:
-                            pool_a[sa, ry, ix - tx * tc] += v
+                            pool_a[sa, ry, ix - tx * tc] += v if weight_a == 1.0 else np.int64(np.rint(weight_a * v))
                         if sb >= 0:
                             pool_b[sb, ry, ix - tx * tc] += v if weight_b == 1.0 else np.int64(np.rint(weight_b * v))
 
@@ -110,18 +111,4 @@ def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, pool_b: np.ndarray, l
 def _add_block_int(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tc: int, ix0: int, iy0: int,
                    block: np.ndarray, weight: float) -> None:
     """int64 cells += block, or += rint(weight * block) for a down-weighted robot (exact either way)."""
-    h, w = block.shape
-    ix1, iy1 = ix0 + w - 1, iy0 + h - 1
-    for ty in range(iy0 // tc, iy1 // tc + 1):
-        cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
-        for tx in range(ix0 // tc, ix1 // tc + 1):
-            s = lut[ty - ty0, tx - tx0]
-            if s < 0:
-                continue
-            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
-            for iy in range(cy0, cy1 + 1):
-                ry = iy - ty * tc
-                for ix in range(cx0, cx1 + 1):
-                    v = block[iy - iy0, ix - ix0]
-                    if v != 0:
-                        pool[s, ry, ix - tx * tc] += v if weight == 1.0 else np.int64(np.rint(weight * v))
+    _add_block_pair(pool, lut, weight, pool[:0], np.full_like(lut, -1), 1.0, tx0, ty0, tc, ix0, iy0, block)

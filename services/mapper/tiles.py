@@ -280,8 +280,8 @@ def add_to_both(  # noqa: PLR0917 (one call site: assembly.fuse_box)
         for key in changed:
             global_tiles._allocate(key)
         pool_g, lut_g, _, _ = global_tiles.window(ix0, iy0, ix1, iy1, allocate=False)
-    kernels_assembly._add_block_pair(pool_c, lut_c, pool_g, lut_g, tx0, ty0, contribution.tile_cells, ix0, iy0,
-                                     np.ascontiguousarray(block, dtype=np.int64), float(weight))  # fmt: skip
+    kernels_assembly._add_block_pair(pool_c, lut_c, 1.0, pool_g, lut_g, float(weight), tx0, ty0,
+                                     contribution.tile_cells, ix0, iy0, np.ascontiguousarray(block, dtype=np.int64))
     contribution.mark_touched(ix0, iy0, ix1, iy1)
     if global_tiles is None:
         return []
