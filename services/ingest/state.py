@@ -358,10 +358,14 @@ def _limits(config: RobotConfig) -> tuple[tuple[float, ...], tuple[float, ...]]:
 def _check_against_config(scan: Scan, config: RobotConfig) -> tuple[RejectReason, str] | None:
     lows, highs = _limits(config)
     ranges = scan.ranges_m
-    if len(ranges) == len(lows) and all(
-        r is None or lo <= r <= hi for r, lo, hi in zip(ranges, lows, highs, strict=True)
-    ):
-        return None  # the common case; the loop below names the first problem
+    if len(ranges) == len(lows):
+        # The common case, as a plain loop (a generator in all() cost 1 us a reading); the loop below names
+        # the first problem.
+        for r, lo, hi in zip(ranges, lows, highs, strict=True):
+            if r is not None and not lo <= r <= hi:
+                break
+        else:
+            return None
     sensors = config.sensors
     if len(scan.ranges_m) != len(sensors):
         return RejectReason.WRONG_RANGE_COUNT, f"{len(scan.ranges_m)} ranges for {len(sensors)} sensors"
