@@ -498,7 +498,10 @@ class LineExtractor:
             block = rows[i_all[a:b]]
             block[:, _VOTER] = v_all[a:b]
             key = (int(k_all[a, 0]), int(k_all[a, 1]))
-            self._cells.setdefault(key, _Cell(cfg.max_cell_returns)).append(block)
+            cell = self._cells.get(key)
+            if cell is None:  # (setdefault would build a _Cell, and its buffer, for every block)
+                cell = self._cells[key] = _Cell(cfg.max_cell_returns)
+            cell.append(block)
 
     def update(self, force: bool = False) -> int:
         """Re-extract the cells whose rows grew by ``reextract_frac`` (at least ``reextract_min_rows``) since
