@@ -229,8 +229,8 @@ class IngestService:
             self._process_waiting()
 
     def _hold_configless(self, batch: list[Queued]) -> list[Queued]:
-        """The batch without the scans of robots that have no config yet: those wait (config_wait_s) for it,
-        within the bounds, and go right after the batch that brings it; the rest of the batch goes on."""
+        """The batch without the scans of robots that have no config yet and none in this batch: those wait
+        (config_wait_s) for it, within the bounds; the rest of the batch goes on."""
         cfg = self._settings
         with self._lock:
             configless = {q.robot_id for q in batch if q.kind == "scan" and self._lacks_config(q.robot_id)}
@@ -262,7 +262,7 @@ class IngestService:
         limit = time.monotonic() - self._settings.config_wait_s
         due: list[Queued] = []
         with self._lock:
-            ready = {r for r in self._waiting if not self._lacks_config(r)}
+            ready = [r for r in self._waiting if not self._lacks_config(r)]
         for robot_id in list(self._waiting):
             entries = self._waiting[robot_id]
             if robot_id in ready:
