@@ -6,10 +6,7 @@ in batches, one message of each robot in turn: it validates every message (Inges
 batch to the journal in one transaction, commits, and only then publishes acks and rejects and hands
 the released observations to the mapper sink, in journal order. A message the queue had no room for
 is answered ``overloaded`` (retry) by the worker, at most once per robot every ``overload_notice_s``,
-and counted; refusals are logged once per (robot, reason), then summed every few seconds. A scan of a
-robot whose config has not arrived waits up to ``config_wait_s`` for it (a robot's first scan can
-overtake its config: zenoh runs each subscription's callbacks on its own thread), then is refused
-``unknown_robot`` (retry) as before.
+and counted; refusals are logged once per (robot, reason), then summed every few seconds.
 """
 
 from __future__ import annotations
@@ -56,12 +53,6 @@ class IngestSettings:
     refusal_summary_s: float = 5.0
     # A robot silent this long is logged as gone (robot clients also hold a liveliness token).
     silent_after_s: float = 15.0
-    # A scan of a robot whose config has not arrived waits this long for it before it is refused
-    # unknown_robot (retry): zenoh runs the config and scan subscriptions' callbacks on separate threads,
-    # so a robot's first scan can overtake its config. Bounded per robot and in all.
-    config_wait_s: float = 0.5
-    config_wait_max_per_robot: int = 256
-    config_wait_max_bytes: int = 8 * 1024 * 1024
 
 
 def overloaded_reject(robot_id: str, n: int, share_bytes: int) -> Reject:
@@ -101,10 +92,6 @@ class IngestService:
         # Held for each batch (journal commit, acks, release): a snapshot holds it to find no batch
         # half done.
         self.batch_lock = threading.Lock()
-        # Scans waiting for their robot's config (worker thread only): robot -> [(monotonic s, message)].
-        self._waiting: dict[str, list[tuple[float, Queued]]] = {}
-        self._waiting_bytes = 0
-        self.waited_for_config = 0  # scans that waited, whether their config came or not
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -188,8 +175,6 @@ class IngestService:
             try:
                 if batch:
                     self._process(batch)
-                if self._waiting:
-                    self._process_waiting()
                 self._notify_overloaded()
                 self.refusals.flush()
             except Exception:
@@ -222,65 +207,8 @@ class IngestService:
             self._session.put(self._keys.robot(robot_id, "reject"), encode(reject))
 
     def _process(self, batch: list[Queued]) -> None:
-        batch = self._hold_configless(batch)
         with self.batch_lock:
             self._process_batch(batch)
-        if self._waiting:
-            self._process_waiting()
-
-    def _hold_configless(self, batch: list[Queued]) -> list[Queued]:
-        """The batch without the scans of robots that have no config yet and none in this batch: those wait
-        (config_wait_s) for it, within the bounds; the rest of the batch goes on."""
-        cfg = self._settings
-        with self._lock:
-            configless = {q.robot_id for q in batch if q.kind == "scan" and self._lacks_config(q.robot_id)}
-        if not configless:
-            return batch
-        # Even with the robot's config later in this batch: the batch goes first, then (_process_waiting)
-        # the scans, in their order.
-        now = time.monotonic()
-        kept = []
-        for q in batch:
-            waiting = self._waiting.get(q.robot_id)
-            if (q.robot_id in configless and q.kind == "scan" and q.payload is not None
-                    and len(waiting or ()) < cfg.config_wait_max_per_robot
-                    and self._waiting_bytes + q.cost_bytes <= cfg.config_wait_max_bytes):
-                self._waiting.setdefault(q.robot_id, []).append((now, q))
-                self._waiting_bytes += q.cost_bytes
-                self.waited_for_config += 1
-            else:
-                kept.append(q)
-        return kept
-
-    def _lacks_config(self, robot_id: str) -> bool:
-        rec = self._state.robots.get(robot_id)
-        return rec is None or rec.config is None
-
-    def _process_waiting(self) -> None:
-        """Waiting scans whose robot's config has come, and those that waited config_wait_s in vain (refused
-        unknown_robot as before), in arrival order per robot."""
-        limit = time.monotonic() - self._settings.config_wait_s
-        due: list[Queued] = []
-        with self._lock:
-            ready = [r for r in self._waiting if not self._lacks_config(r)]
-        for robot_id in list(self._waiting):
-            entries = self._waiting[robot_id]
-            if robot_id in ready:
-                take, left = entries, []
-            else:
-                n = sum(1 for t, _ in entries if t <= limit)  # appended in time order: the expired are a prefix
-                if not n:
-                    continue
-                take, left = entries[:n], entries[n:]
-            due.extend(q for _, q in take)
-            self._waiting_bytes -= sum(q.cost_bytes for _, q in take)
-            if left:
-                self._waiting[robot_id] = left
-            else:
-                del self._waiting[robot_id]
-        if due:
-            with self.batch_lock:
-                self._process_batch(due)
 
     def _process_batch(self, batch: list[Queued]) -> None:
         now = time.time()
@@ -342,7 +270,6 @@ class IngestService:
         out["queued"] = self._queue.queued
         out["queued_bytes"] = self._queue.queued_bytes
         out["dropped_invalid_id"] = self._dropped_ids
-        out["waited_for_config"] = self.waited_for_config
         return out
 
     @property
