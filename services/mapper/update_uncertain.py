@@ -65,6 +65,8 @@ def uncertainty_terms(model: UncertainModel, covs: np.ndarray, kappa: float) -> 
 
     uncertainty: S = kappa^2 Sigma_xy, s_tt = kappa^2 Sigma_tt (3.4). case4: S = 0, s_tt = 0 and the
     range variance widened by a_maj^2 = K2_90 lambda_max(Sigma_xy), the 90% semi-major axis (3.8).
+    The update computes them with kernels_uncertain._terms_and_reach; this numpy form is its readable
+    twin (tests/unit/test_uncertain_kernels.py checks they agree bit for bit).
     """
     n = covs.shape[0]
     unc = np.zeros((n, ku.N_UNC))
