@@ -57,7 +57,8 @@ def restart(data_dir: Path, *, with_snapshot: bool) -> tuple[float, int]:
     from services.ingest.journal import Journal
     from services.ingest.service import IngestService
     from services.mapper.service import MapperService
-    from services.snapshot import SnapshotStore, choose, restore
+    from services.snapshot import restore
+    from services.snapshot_store import SnapshotStore, choose
 
     t0 = time.monotonic()
     journal = Journal(data_dir / "journal.sqlite3")

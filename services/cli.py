@@ -1,27 +1,34 @@
-"""``sonarmap`` command line: one subcommand per runnable, every flag documented in --help."""
+"""``sonarmap`` command line: one subcommand per runnable, every flag documented in --help.
+
+This module only builds the parser. Each subcommand names its implementation as ``"module:function"``
+(services/commands.py, services/ingest/role.py, services/mapper/role.py, services/api/role.py, ...), which
+``main`` imports once the subcommand is known: ``sonarmap ingest`` loads the ingest's modules, never the
+mapper's numba kernels or the api's FastAPI (tests/unit/test_import_rules.py).
+"""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import json
+import importlib
 import logging
-import signal
 import sys
-import threading
-import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
 from services.errors import StartupError
-from services.logs import setup_logging
+from services.flags import FUSIONS, MODELS, add_auth_flags, add_mapping_flags, add_robot_access_flags
 
-if TYPE_CHECKING:
-    from services.mapper.service import MapperSettings
+__all__ = ["FUSIONS", "MODELS", "SWITCH_INTERVAL_S", "build_parser", "main"]
 
-log = logging.getLogger("sonarmap")
+
+def _command(func: str | Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """A subcommand's implementation: a callable, or ``"module:function"`` imported now."""
+    if callable(func):
+        return func
+    module, _, name = func.partition(":")
+    return getattr(importlib.import_module(module), name)  # type: ignore[no-any-return]
 
 
 def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -55,62 +62,7 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "shutdown; default 60); a restart loads the newest and replays the journal after it")
     p.add_argument("--snapshot-rows", type=int, default=1000, help="journal rows between snapshots (default 1000)")
     p.add_argument("--no-snapshot-on-shutdown", action="store_true", help="do not snapshot when stopping")
-    p.set_defaults(func=cmd_serve)
-
-
-def add_mapping_flags(p: argparse.ArgumentParser) -> None:
-    """The mapper's flags, shared by ``serve`` and ``mapper``."""
-    p.add_argument("--resolution", type=float, default=0.05, help="cell size of new maps in metres (default 0.05)")
-    p.add_argument("--model", choices=MODELS, default="uncertainty",
-                   help="sensor model of new maps: uncertainty (Min et al. 1997: the halting model spread over "
-                   "each reading's pose error; equal to halting at zero covariance), halting (the conventional "
-                   "Bayesian update, exact O(N) per beam), simplified (log-odds baseline), case4 (the paper's "
-                   "widened baseline); docs/sensor_model.md (default uncertainty)")
-    p.add_argument("--map-model", action="append", default=[], metavar="MAP_ID=MODEL",
-                   help="model of one map, overriding --model, repeatable (e.g. lab=uncertainty)")
-    p.add_argument("--fusion", choices=FUSIONS, default="independent",
-                   help="sonar + IR fusion of new maps: independent (evidence summed in log-odds), gated "
-                   "(co-located readings passing the gate fused before one update), ci (covariance "
-                   "intersection); gated and ci apply to halting and simplified maps, the uncertainty-aware "
-                   "ones take IR readings independently (default independent)")
-    p.add_argument("--map-fusion", action="append", default=[], metavar="MAP_ID=MODE",
-                   help="fusion mode of one map, repeatable")
-    p.add_argument("--dynamic-map", action="append", default=[], metavar="MAP_ID",
-                   help="keep the short-term dynamic layer (moving obstacles) for this map ('*': all)")
-    p.add_argument("--ordering", choices=["hard", "soft", "soft_pblk"], default="hard",
-                   help="cell ordering of the uncertainty model (default hard: it scored best, see docs)")
-    p.add_argument("--local-resolution", type=float, default=None,
-                   help="cell size of the robots' local grids in metres (default: the map's; e.g. 0.02 as in "
-                   "the papers for close-range work, with a map resolution that is a multiple of it)")
-    p.add_argument("--local-size", type=int, default=200, help="local grid window in cells (default 200)")
-    p.add_argument("--anchor-policy", choices=["auto", "hold", "insert"], default="auto",
-                   help="evidence whose anchor pose is more uncertain than half a cell (ALGORITHMS.md 10.4): "
-                   "hold it in the local grid until the pose is certain again, insert it anyway, or auto: hold it "
-                   "for robots with a localiser (a pose_covariance in their last 30 s) and insert it for "
-                   "odometry-only robots, whose pose never becomes certain again (default auto; maps with the "
-                   "uncertainty model account for the pose error per reading)")
-
-
-def add_auth_flags(p: argparse.ArgumentParser) -> None:
-    """HTTP authentication flags, shared by ``serve`` and ``api``."""
-    p.add_argument("--api-keys", type=Path, default=None, metavar="FILE",
-                   help="API key store (hashed keys with scopes read, plan, admin; default DATA_DIR/api-keys.json, "
-                   "created with one admin key printed once). Manage it with 'sonarmap keys'")
-    p.add_argument("--open-read", action="store_true",
-                   help="let requests without a key read (GET); plans and writes still need a key")
-
-
-def mapper_settings(args: argparse.Namespace) -> MapperSettings:
-    from services.mapper.service import MapperSettings
-
-    return MapperSettings(
-        resolution_m=args.resolution, model=args.model,
-        map_models=_per_map(args.map_model, MODELS, "--map-model"),  # type: ignore[arg-type]
-        ordering=args.ordering, fusion=args.fusion,
-        map_fusion=_per_map(args.map_fusion, FUSIONS, "--map-fusion"),  # type: ignore[arg-type]
-        dynamic_maps=tuple(args.dynamic_map), local_resolution_m=args.local_resolution,
-        local_size_cells=args.local_size, anchor_policy=args.anchor_policy,
-    )
+    p.set_defaults(func="services.commands:cmd_serve")
 
 
 def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -160,7 +112,7 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--api-url", default="http://127.0.0.1:8080",
                    help="with --navigate-to: the server's HTTP API (default http://127.0.0.1:8080)")
     p.add_argument("--api-key", default=None, help="with --navigate-to: an API key with the read and plan scopes")
-    p.set_defaults(func=cmd_sim)
+    p.set_defaults(func="services.commands:cmd_sim")
 
 
 def _add_import(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -186,38 +138,7 @@ def _add_import(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
                    help="readings within this many ms of a firing's first reading belong to it (default 50)")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
     add_robot_access_flags(p, "the import")
-    p.set_defaults(func=cmd_import)
-
-
-def add_robot_access_flags(p: argparse.ArgumentParser, who: str) -> None:
-    """How a robot gets in on a secured deployment: its zenoh identity, and an HTTP key to read maps."""
-    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
-                   help="the robot's zenoh client config (robots/<id>/zenoh.json5 from `sonarmap secure-config`: "
-                   "router address, user and password, or certificate), used instead of --connect; it is what "
-                   "lets the robot publish its config and scans on a secured router")
-    p.add_argument("--api-url", default=None, metavar="URL",
-                   help=f"the server's HTTP API, which {who} reads (default http://127.0.0.1:8080 for the bridge; "
-                   "the import reads nothing unless given)")
-    p.add_argument("--api-key", default=None, metavar="KEY",
-                   help="an HTTP API key with the read scope (`sonarmap keys create --scopes read`); HTTP only, "
-                   "it plays no part in zenoh")
-
-
-def cmd_import(args: argparse.Namespace) -> int:
-    from clients.ros.bag_reader import ReadSettings
-    from clients.ros.import_cli import ImportSettings, main, parse_topics
-
-    setup_logging(False)
-    if not args.window_ms > 0:
-        raise SystemExit("sonarmap import: --window-ms must be positive")
-    settings = ImportSettings(
-        bags=tuple(args.bags), connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), map_id=args.map_id,
-        robot_id=args.robot_id, key_prefix=args.key_prefix, window_ns=int(args.window_ms * 1e6),
-        read=ReadSettings(range_topics=parse_topics(args.range_topics), odom_topic=args.odom_topic,
-                          base_frame=args.base_frame),
-        zenoh_config=args.zenoh_config, api_url=args.api_url, api_key=args.api_key,
-    )
-    return main(settings, lambda line: print(f"sonarmap import: {line}", flush=True))
+    p.set_defaults(func="services.commands:cmd_import")
 
 
 def _add_ros2_bridge(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -266,53 +187,14 @@ def _add_ros2_bridge(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument("--status-every", type=float, default=10.0, help="seconds between summary lines (default 10)")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
     add_robot_access_flags(p, "the bridge")
-    p.set_defaults(func=cmd_ros2_bridge)
-
-
-def cmd_ros2_bridge(args: argparse.Namespace) -> int:
-    import os
-
-    from clients.ros.bridge import BridgeSettings
-    from clients.ros.bridge_cli import BridgeCliSettings, main
-    from clients.ros.cdr import Distro
-    from clients.ros.import_cli import parse_topics
-    from clients.ros.live import LiveSettings
-    from clients.ros.zenoh_keys import KeyLayout
-
-    setup_logging(False)
-    if not args.window_ms > 0 or not args.status_every > 0:
-        raise SystemExit("sonarmap ros2-bridge: --window-ms and --status-every must be positive")
-    if args.map_every < 1.0:
-        raise SystemExit("sonarmap ros2-bridge: --map-every is 1 s at least")
-    domain = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
-    keys = KeyLayout(args.layout, namespace=args.namespace, domain_id=domain, bridge_namespace=args.bridge_namespace)
-    distro: Distro = args.distro or ("jazzy" if args.layout == "rmw_zenoh" else "humble")
-    bridge = BridgeSettings(
-        robot_id=args.robot_id, keys=keys, map_id=args.map_id, range_topics=parse_topics(args.range_topics),
-        odom_topic=args.odom_topic, tf_static_topic=args.tf_static_topic, distro=distro, key_prefix=args.key_prefix,
-        live=LiveSettings(base_frame=args.base_frame, window_ns=int(args.window_ms * 1e6)),
-    )
-    settings = BridgeCliSettings(
-        bridge=bridge, connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), zenoh_config=args.zenoh_config,
-        ros_connect=tuple(args.ros_connect), ros_zenoh_config=args.ros_zenoh_config, publish_map=args.publish_map,
-        map_topic=args.map_topic, api_url=args.api_url or "http://127.0.0.1:8080", api_key=args.api_key,
-        map_every_s=args.map_every, status_every_s=args.status_every,
-    )
-    stop = threading.Event()
-
-    def on_signal(_sig: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    return main(settings, lambda line: print(f"sonarmap ros2-bridge: {line}", flush=True), stop)
+    p.set_defaults(func="services.commands:cmd_ros2_bridge")
 
 
 def _add_schema(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("schema", help="print the JSON Schemas of the wire messages",
                        description="Print the JSON Schema of every wire message (or one: config, scan, ack, reject).")
     p.add_argument("name", nargs="?", choices=["config", "scan", "ack", "reject"], help="one message only")
-    p.set_defaults(func=cmd_schema)
+    p.set_defaults(func="services.commands:cmd_schema")
 
 
 def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -322,11 +204,7 @@ def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument("--world", default="office", help="office, room, min1997_g1, min1997_g2 (default office)")
     p.add_argument("--resolution", type=float, default=0.05, help="cell size in metres (default 0.05)")
     p.add_argument("--out", type=Path, required=True, help="output path without extension")
-    p.set_defaults(func=cmd_groundtruth)
-
-
-MODELS = ["halting", "simplified", "uncertainty", "case4"]
-FUSIONS = ["independent", "gated", "ci"]
+    p.set_defaults(func="services.commands:cmd_groundtruth")
 
 
 def _add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -336,24 +214,7 @@ def _add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
                        "--help' for its options (--seeds N, --geometry, --ordering, --json, --out DIR).")
     p.add_argument("paper", choices=["min1997"], help="which reproduction")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of the reproduction")
-    p.set_defaults(func=cmd_reproduce)
-
-
-def cmd_reproduce(args: argparse.Namespace) -> int:
-    from services.reproduce.min1997 import main as reproduce_min1997
-
-    return int(reproduce_min1997(list(args.args)))
-
-
-def _per_map(items: list[str], choices: list[str], flag: str) -> tuple[tuple[str, str], ...]:
-    out = []
-    for item in items:
-        map_id, sep, value = item.partition("=")
-        if not sep or value not in choices or not map_id:
-            msg = f"{flag} wants MAP_ID=VALUE with VALUE one of {', '.join(choices)}, got {item!r}"
-            raise SystemExit(msg)
-        out.append((map_id, value))
-    return tuple(out)
+    p.set_defaults(func="services.commands:cmd_reproduce")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -388,156 +249,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def cmd_serve(args: argparse.Namespace) -> int:
-    from services.server import EmbeddedServer
-    from services.settings import ServerSettings
-
-    settings = ServerSettings(
-        http_host=args.http_host, http_port=args.http_port,
-        zenoh_listen=tuple(args.zenoh_listen or [DEFAULT_SERVER_LISTEN]),
-        zenoh_connect=tuple(args.zenoh_connect), data_dir=args.data_dir, key_prefix=args.key_prefix,
-        mapper=mapper_settings(args), simulate=args.simulate, world=args.world,
-        sim_rate_hz=args.sim_rate, sim_seed=args.seed, sim_robot_prefix=args.sim_robot_prefix,
-        status_every_s=args.status_every, log_json=args.log_json,
-        api_keys_path=args.api_keys, open_read=args.open_read, snapshot_every_s=args.snapshot_every,
-        snapshot_min_rows=args.snapshot_rows, snapshot_on_shutdown=not args.no_snapshot_on_shutdown,
-    )
-    setup_logging(settings.log_json)
-    server = EmbeddedServer(settings)
-
-    from services.progress import Progress
-
-    bar = Progress("journal replay (entries)")
-
-    def progress(done: int, total: int) -> None:
-        if total:
-            bar.update(done, total)
-
-    server.start_services(progress)
-    if bar.done:
-        bar.close()
-    http = server.make_http()
-    fleet = None
-
-    def announce() -> None:
-        nonlocal fleet
-        deadline = time.monotonic() + 60.0
-        while not http.started and not http.should_exit and time.monotonic() < deadline:
-            time.sleep(0.05)
-        port = server.bound_port()
-        if port is None:
-            return
-        base = f"http://{settings.http_host}:{port}"
-        print(f"sonarmap: API listening on {base} (viewer at {base}/, OpenAPI at {base}/docs)", flush=True)
-        if settings.simulate > 0:
-            from clients.fleet import Fleet, FleetSettings, run_robot_prefix
-
-            prefix = settings.sim_robot_prefix if settings.sim_robot_prefix is not None else run_robot_prefix()
-            print(f"sonarmap: simulating robots {prefix}1..{prefix}{settings.simulate}", flush=True)
-            fleet = Fleet(FleetSettings(connect=(settings.zenoh_listen[0],), robots=settings.simulate,
-                                        world=settings.world, rate_hz=settings.sim_rate_hz, seed=settings.sim_seed,
-                                        key_prefix=settings.key_prefix, robot_prefix=prefix))
-            fleet.start()
-
-    threading.Thread(target=announce, name="announce", daemon=True).start()
-    threading.Thread(target=server.run_status, name="status", daemon=True).start()
-
-    def on_sigterm(_sig: int, _frame: object) -> None:
-        # uvicorn handles SIGTERM for a graceful HTTP shutdown and then re-raises it against the
-        # handler found at start: this one, so the services below are stopped cleanly too.
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_sigterm)
-    try:
-        http.run()
-    finally:
-        if fleet is not None:
-            fleet.stop()
-        server.stop_services()
-        log.info("stopped")
-    return 0
-
-
-def cmd_sim(args: argparse.Namespace) -> int:
-    from clients.fleet import Fleet, FleetSettings, run_robot_prefix
-
-    setup_logging(False)
-    if args.robot_prefix is None:
-        if args.secure is not None:
-            raise SystemExit("sonarmap sim: --secure needs --robot-prefix (the robot ids its configs were made for)")
-        args.robot_prefix = run_robot_prefix()
-    if args.navigate_to is not None:
-        if args.secure is not None:
-            raise SystemExit("sonarmap sim: --secure drives a plain fleet; --navigate-to connects with --connect")
-        if args.dead_reckoning:
-            raise SystemExit("sonarmap sim: --navigate-to drives localised robots (the planner needs their poses)")
-        return _cmd_navigate(args)
-    print(f"sonarmap sim: robots {args.robot_prefix}1..{args.robot_prefix}{args.robots} "
-          f"({'dead reckoning' if args.dead_reckoning else 'localised'})", flush=True)
-    fleet = Fleet(FleetSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), robots=args.robots,
-                                world=args.world, map_id=args.map_id, rate_hz=args.rate_hz, speed_m_s=args.speed,
-                                seed=args.seed, duration_s=args.duration, preset=args.preset,
-                                key_prefix=args.key_prefix, robot_prefix=args.robot_prefix,
-                                speedup=args.speedup, secure_dir=args.secure,
-                                localiser_sigma=None if args.dead_reckoning else FleetSettings.localiser_sigma))
-    try:
-        with contextlib.suppress(KeyboardInterrupt):
-            fleet.run()
-    except FileNotFoundError as error:  # --secure without a config for one of the robots
-        raise SystemExit(f"sonarmap sim: {error}") from None
-    unacked = sum(c.unacked for c in fleet.clients)
-    refused = sum(len(c.rejects) for c in fleet.clients)
-    print(f"sonarmap sim: sent {fleet.sent} scans, {unacked} unacked, {refused} refused", flush=True)
-    return 0
-
-
-def _cmd_navigate(args: argparse.Namespace) -> int:
-    import math
-
-    from clients.sim.navigate import DEFAULT_STARTS, NavSettings, parse_floats, run_navigation
-
-    try:
-        goal = parse_floats(args.navigate_to, 2, "--navigate-to")
-        starts = tuple((x, y, math.radians(yaw)) for x, y, yaw in (parse_floats(s, 3, "--start") for s in args.start))
-    except ValueError as error:
-        raise SystemExit(str(error)) from None
-    settings = NavSettings(connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), api_url=args.api_url,
-                           api_key=args.api_key,
-                           goal_xy_m=(goal[0], goal[1]), starts=starts or DEFAULT_STARTS, world=args.world,
-                           map_id=args.map_id, rate_hz=args.rate_hz, max_speed_m_s=args.speed,
-                           speedup=args.speedup, duration_s=args.duration or 240.0, seed=args.seed,
-                           preset=args.preset, key_prefix=args.key_prefix, robot_prefix=args.robot_prefix)
-    try:
-        print(f"sonarmap sim: robots {args.robot_prefix}1..{args.robot_prefix}{len(settings.starts)} driving to "
-              f"({goal[0]:.2f}, {goal[1]:.2f}) for at most {settings.duration_s:.0f} simulated s", flush=True)
-        results = run_navigation(settings, lambda line: print(f"sonarmap sim: {line}", flush=True))
-    except ValueError as error:  # a start pose too close to a wall of the world
-        raise SystemExit(str(error)) from None
-    for result in results:
-        print(f"sonarmap sim: {result.summary()}", flush=True)
-    return 0 if all(r.reached and not r.collided for r in results) else 1
-
-
-def cmd_schema(args: argparse.Namespace) -> int:
-    from schemas.wire import SCHEMA_OF_KIND, wire_json_schema
-
-    names = [args.name] if args.name else list(SCHEMA_OF_KIND)
-    out = {name: wire_json_schema(SCHEMA_OF_KIND[name]) for name in names}
-    print(json.dumps(out if len(out) > 1 else out[names[0]], indent=2))
-    return 0
-
-
-def cmd_groundtruth(args: argparse.Namespace) -> int:
-    from clients.sim.groundtruth import ground_truth
-    from clients.sim.worlds import get_world
-
-    truth = ground_truth(get_world(args.world), args.resolution)
-    truth.save_npy(args.out.with_suffix(".npy"))
-    truth.save_pgm(args.out.with_suffix(".pgm"))
-    print(f"wrote {args.out.with_suffix('.npy')} and {args.out.with_suffix('.pgm')} (+ sidecars)")
-    return 0
-
-
 # The server's threads (zenoh callbacks, ingest, mapper, HTTP) share the GIL, and the mapper releases it
 # for every jitted kernel call of some tens of microseconds. With Python's default 5 ms switch interval
 # it then waits up to 5 ms to get it back from a busy ingest. At 2,000 scans/s in one process
@@ -551,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
-        return int(args.func(args))
+        return int(_command(args.func)(args))
     except KeyboardInterrupt:
         return 130
     except StartupError as error:

@@ -34,3 +34,19 @@ def create_private(path: Path) -> int:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, FILE_MODE)
     os.fchmod(fd, FILE_MODE)  # an existing file keeps its mode through O_CREAT
     return fd
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write a file so a crash leaves the old or the new content: temp file, fsync, rename, fsync dir."""
+    private_dir(path.parent)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with os.fdopen(create_private(tmp), "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

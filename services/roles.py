@@ -14,8 +14,9 @@ from pathlib import Path
 
 import zenoh
 
-from schemas.keys import DEFAULT_PREFIX, KeySpace
+from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN, zenoh_config_json5
+from services.flags import add_auth_flags, add_mapping_flags
 from services.logs import setup_logging
 
 log = logging.getLogger("sonarmap")
@@ -114,41 +115,13 @@ def add_ingest(sub: SubParsers[argparse.ArgumentParser]) -> None:
                    "ingest's restart nor any mapper it has heard from can still need)")
     p.add_argument("--forget-mapper", action="append", default=[], metavar="NODE_ID",
                    help="a decommissioned mapper whose last snapshot position no longer holds compaction back")
-    p.set_defaults(func=cmd_ingest)
-
-
-def cmd_ingest(args: argparse.Namespace) -> int:
-    from services.ingest.journal import Journal
-    from services.ingest.node import IngestNode
-
-    setup_logging(args.log_json)
-    session = open_session(args)
-    journal = Journal(args.data_dir / "journal.sqlite3")
-    node = IngestNode(session, KeySpace(args.key_prefix), journal,
-                      snapshot_dir=None if args.no_snapshots else args.data_dir / "snapshots-ingest",
-                      snapshot_every_s=args.snapshot_every, snapshot_min_rows=args.snapshot_rows,
-                      compact=not args.no_compact, forget_mappers=tuple(args.forget_mapper))  # fmt: skip
-    replayed = node.start()
-    log.info("ingest up: %s%d journal entries replayed, maps %s",
-             f"snapshot at journal position {node.restored_jseq} loaded, " if node.restored_jseq else "", replayed,
-             node.releases.counts())  # fmt: skip
-    print("sonarmap ingest: ready", flush=True)
-    try:
-        wait_for_signal()
-    finally:
-        node.stop()
-        journal.close()
-        session.close()  # type: ignore[no-untyped-call]
-        log.info("stopped")
-    return 0
+    p.set_defaults(func="services.ingest.role:cmd_ingest")
 
 
 # ---------------------------------------------------------------------------------------- mapper
 
 
 def add_mapper(sub: SubParsers[argparse.ArgumentParser]) -> None:
-    from services.cli import add_mapping_flags
-
     p = sub.add_parser("mapper", help="run a mapper owning some maps (all by default)",
                        description="Run a mapper: it applies the ingest's observations of the maps it owns and "
                        "answers the api replicas' queries for them over zenoh.")
@@ -165,41 +138,13 @@ def add_mapper(sub: SubParsers[argparse.ArgumentParser]) -> None:
                    help="observations applied between snapshots (default 1000)")
     p.add_argument("--no-snapshots", action="store_true", help="keep no snapshots (a restart re-maps the journal)")
     add_mapping_flags(p)
-    p.set_defaults(func=cmd_mapper)
-
-
-def cmd_mapper(args: argparse.Namespace) -> int:
-    from services.cli import mapper_settings
-    from services.datadir import private_dir
-    from services.mapper.node import MapperNode
-
-    setup_logging(args.log_json)
-    private_dir(args.data_dir)  # its snapshots hold the maps: 0700, as the ingest's and the server's
-    session = open_session(args)
-    owned = tuple(m.strip() for m in args.maps.split(",") if m.strip()) or ("*",)
-    node = MapperNode(session, KeySpace(args.key_prefix), mapper_settings(args), owned, args.node_id,
-                      weights_path=args.data_dir / f"contribution-weights-{args.node_id}.json",
-                      snapshot_dir=None if args.no_snapshots else args.data_dir / f"snapshots-{args.node_id}",
-                      snapshot_every_s=args.snapshot_every, snapshot_min_obs=args.snapshot_rows)  # fmt: skip
-    node.start()
-    log.info("mapper %s up, owning %s%s", args.node_id, ", ".join(owned),
-             f" (from a snapshot of {node.restored_from} observations)" if node.restored_from else "")
-    print("sonarmap mapper: ready", flush=True)
-    try:
-        wait_for_signal()
-    finally:
-        node.stop()
-        session.close()  # type: ignore[no-untyped-call]
-        log.info("stopped")
-    return 0
+    p.set_defaults(func="services.mapper.role:cmd_mapper")
 
 
 # ---------------------------------------------------------------------------------------- api
 
 
 def add_api(sub: SubParsers[argparse.ArgumentParser]) -> None:
-    from services.cli import add_auth_flags
-
     p = sub.add_parser("api", help="run a stateless api replica (reads mappers and the ingest over zenoh)",
                        description="Run a stateless HTTP API replica (and the viewer at /): it reads the maps from "
                        "the mappers and the robots from the ingest over zenoh.")
@@ -209,43 +154,6 @@ def add_api(sub: SubParsers[argparse.ArgumentParser]) -> None:
     p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
                    help="where the API key store lives (default ./sonarmap-data)")
     add_auth_flags(p)
-    p.set_defaults(func=cmd_api)
+    p.set_defaults(func="services.api.role:cmd_api")
 
 
-def cmd_api(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from services.api.app import ApiSettings, create_app
-    from services.api.auth import AuthSettings, ensure_store
-    from services.api.remote_backend import RemoteBackend
-
-    setup_logging(args.log_json)
-    session = open_session(args)
-    backend = RemoteBackend(session, KeySpace(args.key_prefix))
-    keys_path = args.api_keys if args.api_keys is not None else args.data_dir / "api-keys.json"
-    store, secret = ensure_store(keys_path)
-    if secret is not None:
-        print(f"sonarmap api: created {keys_path} with an admin API key (shown once): {secret}", flush=True)
-    app = create_app(ApiSettings(auth=AuthSettings(store, open_read=args.open_read)), backend)
-    config = uvicorn.Config(app, host=args.http_host, port=args.http_port, log_config=None, access_log=False)
-    server = uvicorn.Server(config)
-
-    def announce() -> None:
-        for _ in range(1200):
-            if server.started:
-                port = next(int(s.getsockname()[1]) for srv in server.servers for s in srv.sockets)
-                base = f"http://{args.http_host}:{port}"
-                print(f"sonarmap api: listening on {base} (viewer at {base}/, OpenAPI at {base}/docs)", flush=True)
-                return
-            if server.should_exit:
-                return
-            threading.Event().wait(0.05)
-
-    threading.Thread(target=announce, daemon=True).start()
-    try:
-        server.run()
-    finally:
-        backend.close()
-        session.close()  # type: ignore[no-untyped-call]
-        log.info("stopped")
-    return 0

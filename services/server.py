@@ -19,7 +19,8 @@ from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.mapper.service import MapperService
 from services.settings import ServerSettings
-from services.snapshot import SnapshotStore, Snapshotter, choose, restore
+from services.snapshot import Snapshotter, restore
+from services.snapshot_store import SnapshotStore, choose
 
 log = logging.getLogger("sonarmap.server")
 

@@ -168,7 +168,7 @@ def busy_ports(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_topology(args: argparse.Namespace) -> int:
-    from services.api.auth import ensure_store
+    from services.api_keys import ensure_store
 
     setup_logging(False)
     # Before anything starts: a taken port would otherwise surface as one child failing after the others ran.

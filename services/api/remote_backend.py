@@ -18,10 +18,10 @@ import zenoh
 
 from schemas.api import Ellipse, Health, MapSummary, RobotState
 from schemas.keys import KeySpace
+from services.api.accounts import merge_accounts
 from services.api.backend import ChangeBatch, LocalGridData, Region, TileData
 from services.errors import UnavailableError
-from services.mapper.accounting import merge_accounts
-from services.mapper.pose import ellipse90
+from services.geometry import ellipse90
 from services.transport import array_of, get_all, get_one, raise_error, unframe
 
 Bbox = tuple[float, float, float, float]

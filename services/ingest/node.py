@@ -41,7 +41,7 @@ from services.errors import NotFoundError
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.observation import Observation
-from services.snapshot import SnapshotInfo, SnapshotStore, choose
+from services.snapshot_store import SnapshotInfo, SnapshotStore, choose
 from services.transport import (
     QueryServer,
     encode_observations,

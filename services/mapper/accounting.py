@@ -21,7 +21,6 @@ mapper happened to integrate and fuse together.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -84,18 +83,3 @@ class RobotAccount:
         """The API's view (plain JSON types; zero reasons left out)."""
         return {"mapped": self.mapped, "held_then_fused": self.held_then_fused, "localiser": self.localiser,
                 "not_mapped": {r: n for r, n in self.not_mapped.items() if n}}
-
-
-def merge_accounts(per_map: Iterable[dict[str, Any]], last: dict[str, Any] | None = None) -> dict[str, Any]:
-    """RobotState fields from a robot's accounts on its maps (to_dict forms, summed); ``last``: the account
-    on the map the robot writes into now, which tells whether it has a localiser."""
-    mapped = held_then_fused = 0
-    not_mapped: dict[str, int] = {}
-    for acc in per_map:
-        mapped += int(acc["mapped"])
-        held_then_fused += int(acc["held_then_fused"])
-        for reason, n in acc["not_mapped"].items():
-            not_mapped[reason] = not_mapped.get(reason, 0) + int(n)
-    return {"readings_mapped": mapped, "readings_held_then_fused": held_then_fused,
-            "readings_not_mapped": {r: not_mapped[r] for r in sorted(not_mapped)},
-            "localiser": None if last is None else bool(last["localiser"])}

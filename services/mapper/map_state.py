@@ -7,17 +7,14 @@ read the snapshot ``publish`` replaces after every batch (summary, tile versions
 from __future__ import annotations
 
 import math
-import os
 import threading
 from collections import deque
 from collections.abc import Iterable
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from schemas.api import Bounds, MapSummary
-from services.datadir import create_private, private_dir
 from services.errors import BadRequestError, RegionTooLargeError
 from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
@@ -317,20 +314,5 @@ class MapState:
             data = clamp_read(self.tiles.read_logodds(ix0, iy0, width, height))
             version = self._version_of((ix0, iy0, ix0 + width - 1, iy0 + height - 1), self.tile_versions)
             return data, ix0 * res, iy0 * res, version
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write a file so a crash leaves the old or the new content: temp file, fsync, rename, fsync dir."""
-    private_dir(path.parent)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with os.fdopen(create_private(tmp), "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 

@@ -28,13 +28,13 @@ import zenoh
 
 from schemas.keys import KeySpace
 from schemas.wire import RobotConfig
-from services.embedded import region_at
+from services.datadir import atomic_write
 from services.errors import BadRequestError, NotFoundError, UnavailableError
-from services.mapper.map_state import atomic_write
+from services.mapper.regions import region_at
 from services.mapper.service import MapperService, MapperSettings
 from services.observation import Observation
 from services.progress import Progress
-from services.snapshot import SnapshotInfo, SnapshotStore
+from services.snapshot_store import SnapshotInfo, SnapshotStore
 from services.transport import (
     Handler,
     QueryServer,

@@ -25,9 +25,6 @@ from numpy.typing import ArrayLike
 from services.errors import BadRequestError
 from services.mapper.scan_prep import random_walk_update
 
-# chi-square quantile, 2 dof, 0.90: the 90% ellipse is d^T C^-1 d <= K2_90 (1.6).
-K2_90 = -2.0 * math.log(0.10)
-
 MotionKind = Literal["segment", "random_walk"]
 MotionPreset = Literal["table1_sim", "table3_measured"]
 
@@ -298,15 +295,3 @@ def sensor_covariance(robot_pose: ArrayLike, c_robot: ArrayLike, mount: ArrayLik
     """C_s = J1 C_r J1^T of x_s = x_r (+) m (1.5; the mount is exact): includes the heading lever arm."""
     j1, _ = compound_jacobians(robot_pose, mount)
     return propagate(_cov(c_robot, "c_robot"), j1, np.zeros((3, 3)), np.zeros((3, 3)))
-
-
-def ellipse90(c2: ArrayLike) -> tuple[float, float, float]:
-    """(semi_major_m, semi_minor_m, angle_rad of the major axis) of the 90% region of a 2x2 covariance."""
-    c = np.asarray(c2, dtype=np.float64)
-    if c.shape != (2, 2) or not np.isfinite(c).all():
-        msg = f"ellipse90 needs a finite (2, 2) covariance, got shape {c.shape}"
-        raise BadRequestError(msg)
-    a, b, d = c[0, 0], 0.5 * (c[0, 1] + c[1, 0]), c[1, 1]
-    mid, rad = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
-    l1, l2 = max(mid + rad, 0.0), max(mid - rad, 0.0)
-    return math.sqrt(K2_90 * l1), math.sqrt(K2_90 * l2), 0.5 * math.atan2(2.0 * b, a - d)

@@ -24,8 +24,10 @@ import numpy as np
 
 from schemas.grid import TILE_CELLS
 from schemas.wire import RobotConfig
+from services.datadir import atomic_write
 from services.errors import BadRequestError, NotFoundError
 from services.features.lines import WallSegment
+from services.geometry import K2_90
 from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
     AnchorPolicy,
@@ -39,8 +41,8 @@ from services.mapper.features import resolve_states
 from services.mapper.fusion import FusionMode, SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
-from services.mapper.map_state import MapState, atomic_write
-from services.mapper.pose import K2_90, MotionModel, PoseTracker
+from services.mapper.map_state import MapState
+from services.mapper.pose import MotionModel, PoseTracker
 from services.mapper.scan_prep import (
     major_axis_90,
     prepare_scan,

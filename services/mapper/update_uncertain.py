@@ -10,9 +10,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from services.errors import BadRequestError
+from services.geometry import K2_90
 from services.mapper import kernels
 from services.mapper import kernels_uncertain as ku
-from services.mapper.pose import K2_90
 from services.mapper.sensor_model import SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
 from services.mapper.update import MAX_REACH_CELLS, _groups, _window, validated_readings

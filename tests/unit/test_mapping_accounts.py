@@ -226,9 +226,9 @@ def test_robot_route_and_metrics_show_the_counts() -> None:
     from prometheus_client.parser import text_string_to_metric_families
 
     from schemas.api import IngestCounts, RobotState
+    from services.api.accounts import merge_accounts
     from services.api.app import ApiSettings, create_app
     from services.api.memory_backend import MemoryBackend
-    from services.mapper.accounting import merge_accounts
     from tests.asgi import open_client
 
     service = halting(anchor_policy="hold")

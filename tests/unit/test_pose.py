@@ -8,17 +8,16 @@ import numpy as np
 import pytest
 
 from services.errors import BadRequestError
+from services.geometry import K2_90, ellipse90
 from services.mapper.pose import (
     C_MOVE_REAL,
     C_MOVE_SIM,
     C_TURN_REAL,
     C_TURN_SIM,
-    K2_90,
     MotionModel,
     PoseTracker,
     compound,
     compound_jacobians,
-    ellipse90,
     inverse,
     propagate,
     sensor_covariance,

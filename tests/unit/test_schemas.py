@@ -106,14 +106,3 @@ def test_config_limits() -> None:
         decode(json.dumps({"schema": "sonarmap.robot_config", "version": 1, "robot_id": "r",
                            "sensors": [sensor]}).encode(), RobotConfig)
     assert info.value.reason == RejectReason.INVALID_FIELD
-
-
-def test_import_boundaries() -> None:
-    """schemas imports no local package; clients never import services."""
-    for path in (ROOT / "schemas").rglob("*.py"):
-        text = path.read_text()
-        for pkg in ("services", "clients"):
-            assert f"from {pkg}" not in text and f"import {pkg}" not in text, path
-    for path in (ROOT / "clients").rglob("*.py"):
-        text = path.read_text()
-        assert "from services" not in text and "import services" not in text, path

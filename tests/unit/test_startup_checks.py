@@ -10,7 +10,7 @@ import pytest
 
 from services.errors import JournalError, StartupError
 from services.ingest.journal import Journal, PendingEntry
-from services.snapshot import SnapshotStore, choose
+from services.snapshot_store import SnapshotStore, choose
 
 
 def journal_with(path: Path, rows: int) -> Journal:

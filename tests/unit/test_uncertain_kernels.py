@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from services.errors import BadRequestError
+from services.geometry import K2_90
 from services.mapper import kernels
 from services.mapper import kernels_uncertain as ku
-from services.mapper.pose import K2_90
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings

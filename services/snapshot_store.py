@@ -1,0 +1,155 @@
+"""Snapshot files with the journal position they include: the store each role keeps its state in (the
+ingest its validation state, a mapper its maps, the embedded server both: services/snapshot.py). A
+restart loads the newest and replays only the journal rows after its position, and the result equals,
+bit for bit, the state of a run that never stopped.
+
+Files ``snapshot-<jseq>.pkl`` in the store's directory (``<data-dir>/snapshots`` for ``serve``), written atomically (temp file, fsync,
+rename, fsync of the directory). The newest two are kept; the journal is compacted up to the older
+of them, so either snapshot can still be replayed from. A file is a header line (``FORMAT``), the
+SHA-256 of the body and the body (a pickle); one that fails its checksum is skipped for the one before,
+never loaded. Temp files a crash or a full disk left behind are removed when the store is opened.
+
+At start ``choose`` checks the snapshot against the journal: the same journal (its ``journal_id``), a
+journal that reaches the snapshot's position, and rows after it not compacted away. On a mismatch the
+server refuses to start (StartupError, saying what to do): starting would hand out journal positions the
+snapshot already covers, and the scans acked under them would be lost at the next restart.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import pickle
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from services.datadir import atomic_write, private_dir, private_file
+from services.errors import StartupError
+
+if TYPE_CHECKING:
+    from services.ingest.journal import Journal
+
+log = logging.getLogger("sonarmap.snapshot")
+
+FORMAT = "sonarmap.snapshot/2"
+LEGACY_FORMAT = "sonarmap.snapshot/1"  # a bare pickle without checksum (loaded, with a warning)
+KEEP = 2
+_NAME = re.compile(r"^snapshot-(\d{12})\.pkl$")
+
+
+@dataclass(frozen=True)
+class SnapshotInfo:
+    jseq: int
+    path: Path
+    bytes: int
+    seconds: float
+
+
+class SnapshotStore:
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        self.remove_temp_files()
+
+    def remove_temp_files(self) -> int:
+        """Delete the ``*.tmp`` files of writes a crash or a full disk cut short; returns how many."""
+        if not self.directory.exists():
+            return 0
+        stale = [p for p in self.directory.iterdir() if p.name.startswith("snapshot-") and p.suffix == ".tmp"]
+        for path in stale:
+            path.unlink(missing_ok=True)
+        if stale:
+            log.info("removed %d unfinished snapshot file(s) in %s: %s", len(stale), self.directory,
+                     ", ".join(p.name for p in stale))  # fmt: skip
+        return len(stale)
+
+    def list(self) -> list[tuple[int, Path]]:
+        if not self.directory.exists():
+            return []
+        found = [(int(m.group(1)), p) for p in self.directory.iterdir() if (m := _NAME.match(p.name))]
+        return sorted(found)
+
+    def readable(self) -> Iterator[tuple[int, dict[str, Any]]]:
+        """The snapshots that pass their checksum, newest first (damaged ones logged and skipped)."""
+        for jseq, path in reversed(self.list()):
+            private_file(path)
+            try:
+                data = _decode(path.read_bytes())
+            except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError) as exc:
+                log.warning("snapshot %s unreadable (%s); trying an older one", path.name, exc)
+                continue
+            if isinstance(data, dict) and data.get("format") in (FORMAT, LEGACY_FORMAT) and data.get("jseq") == jseq:
+                if data["format"] == LEGACY_FORMAT:
+                    log.warning("snapshot %s has no checksum (an older sonarmap wrote it)", path.name)
+                yield jseq, data
+                continue
+            log.warning("snapshot %s has an unknown format; trying an older one", path.name)
+
+    def latest(self) -> tuple[int, dict[str, Any]] | None:
+        """The newest readable snapshot (a damaged newest one falls back to the one before)."""
+        return next(iter(self.readable()), None)
+
+    def write(self, jseq: int, payload: dict[str, Any]) -> Path:
+        private_dir(self.directory)
+        path = self.directory / f"snapshot-{jseq:012d}.pkl"
+        atomic_write(path, _encode({"format": FORMAT, "jseq": jseq, **payload}))
+        for _, old in self.list()[:-KEEP]:
+            old.unlink(missing_ok=True)
+        return path
+
+    def oldest_kept(self) -> int | None:
+        kept = self.list()[-KEEP:]
+        return kept[0][0] if kept else None
+
+
+def _encode(data: dict[str, Any]) -> bytes:
+    body = pickle.dumps(data, protocol=5)
+    return f"{FORMAT}\n{hashlib.sha256(body).hexdigest()}\n".encode() + body
+
+
+def _decode(raw: bytes) -> Any:
+    header = f"{FORMAT}\n".encode()
+    if not raw.startswith(header):
+        return pickle.loads(raw)  # a legacy snapshot: our own file, never network input
+    digest, body = raw[len(header) : len(header) + 64], raw[len(header) + 65 :]
+    if hashlib.sha256(body).hexdigest().encode() != digest:
+        msg = "checksum mismatch (the file was damaged after it was written)"
+        raise ValueError(msg)
+    return pickle.loads(body)  # checked: our own file, as written
+
+
+def choose(store: SnapshotStore, journal: Journal) -> tuple[int, dict[str, Any]] | None:
+    """The newest snapshot that passes its checksum and fits the journal; None to replay the whole journal.
+    Raises StartupError when the journal is not the one the snapshots were taken of, or ends before them."""
+    found = store.latest()
+    where = f"journal {journal.path} (id {journal.journal_id}, last position {journal.last_jseq})"
+    if found is None:
+        if journal.compacted_to:
+            msg = (f"the {where} was compacted up to position {journal.compacted_to} but no snapshot in "
+                   f"{store.directory} is readable: refusing to start with a partial history. Put back the "
+                   f"snapshots directory (or a backup of it) taken with this journal.")
+            raise StartupError(msg)
+        return None
+    jseq, data = found
+    snap_id = data.get("journal_id")
+    aside = (f"Put back the journal these snapshots were taken with (a good backup ending at position {jseq} or "
+             f"later); or, to give up what is missing, move {store.directory} and {journal.path} (with its -wal and "
+             "-shm files) aside and start empty (robots then need a new epoch: their acked seqs are gone).")
+    if snap_id is not None and snap_id != journal.journal_id:
+        new = " (it did not exist: a new empty one was made)" if journal.created else ""
+        msg = (f"snapshot {jseq} was taken with journal id {snap_id}, but the {where} is another journal{new}: it "
+               f"was replaced, deleted or restored from elsewhere, and new scans would be acked under positions the "
+               f"snapshot already covers (lost at the next restart). {aside}")
+        raise StartupError(msg)
+    if jseq > journal.last_jseq:
+        msg = (f"the {where} ends before the snapshot at position {jseq}: {jseq - journal.last_jseq} acked rows are "
+               f"missing (a truncated journal or an older backup), and new scans would be acked under positions the "
+               f"snapshot already covers (lost at the next restart). {aside}")
+        raise StartupError(msg)
+    if jseq < journal.compacted_to:
+        msg = (f"the {where} was compacted up to position {journal.compacted_to}, past the newest readable snapshot "
+               f"({jseq}; newer ones are damaged): the rows in between are gone. Put back an undamaged snapshot.")
+        raise StartupError(msg)
+    return jseq, data

@@ -1,0 +1,102 @@
+"""Which code each process may load, checked on the full import closure (tests/import_graph.py).
+
+A role's process builds the ``sonarmap`` parser (services/cli.py and the modules it registers
+subcommands from), then imports its role module and runs it. Its closure may hold only its own package,
+the domain packages it serves, ``schemas/`` and the shared runtime below; the ingest loads no numba and
+no web framework, and nothing the api loads is the mapper's.
+
+The api does load numba, through services/planning only: plans, steering and costmaps are computed on
+the api replica that is asked (replicas scale out, docs/architecture.md), from map regions the mappers
+send. That is the one jitted package it may import.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.import_graph import closure, imports_of, local_modules, module_level_cycles
+
+# Shared runtime: errors, logging, files, the zenoh session and its flags, the codec between roles, the
+# snapshot files, the API key store (read by ``sonarmap keys``, the api and the launchers), geometry.
+SHARED = {
+    "services", "services.errors", "services.logs", "services.datadir", "services.transport",
+    "services.observation", "services.snapshot_store", "services.flags", "services.roles", "services.geometry",
+    "services.api_keys", "services.progress",
+    # the parser every process builds, and the modules it registers subcommands from
+    "services.cli", "services.keys_cli", "services.status", "services.topology", "services.zenoh_security",
+}  # fmt: skip
+
+ROLES = {
+    # role: (entry module, packages and modules it may load besides SHARED and schemas)
+    "ingest": ("services.ingest.role", ("services.ingest",)),
+    "mapper": ("services.mapper.role", ("services.mapper", "services.features", "services.planning")),
+    "api": ("services.api.role", ("services.api", "services.planning", "services.quality", "services.truth_io")),
+}
+FORBIDDEN_THIRD_PARTY = {
+    "ingest": {"numba", "fastapi", "starlette", "uvicorn"},
+    "mapper": {"fastapi", "starlette", "uvicorn"},
+    "api": set(),
+}
+
+
+def _inside(module: str, prefixes: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+
+def test_the_parser_every_process_builds_loads_no_role() -> None:
+    local, third = closure(["services.cli"])
+    strays = sorted(m for m in local if m not in SHARED and not _inside(m, ("schemas",)))
+    assert not strays, strays
+    assert not third & {"numba", "numpy", "fastapi", "starlette", "uvicorn", "pydantic"}, sorted(third)
+
+
+@pytest.mark.parametrize("role", sorted(ROLES))
+def test_a_role_loads_only_its_own_package_schemas_and_shared_runtime(role: str) -> None:
+    entry, own = ROLES[role]
+    local, third = closure(["services.cli", entry])
+    strays = sorted(m for m in local if m not in SHARED and not _inside(m, ("schemas", *own)))
+    assert not strays, f"sonarmap {role} loads {strays}"
+    assert not third & FORBIDDEN_THIRD_PARTY[role], sorted(third & FORBIDDEN_THIRD_PARTY[role])
+
+
+def test_numba_in_the_api_comes_from_planning_kernels_only() -> None:
+    local, _ = closure(["services.cli", "services.api.role"])
+    importers = sorted(m for m in local if "numba" in imports_of(m))
+    assert importers, "the api plans with the jitted planning kernels"
+    assert all(m.startswith("services.planning.kernels_") for m in importers), importers
+
+
+def test_schemas_import_no_local_package() -> None:
+    for module in local_modules("schemas"):
+        local, _ = closure([module])
+        assert all(_inside(m, ("schemas",)) for m in local), (module, sorted(local))
+
+
+def test_clients_never_import_services() -> None:
+    for module in local_modules("clients"):
+        local, _ = closure([module])
+        assert not any(_inside(m, ("services",)) for m in local), (module, sorted(m for m in local if "services" in m))
+
+
+def test_kernels_import_no_transport_validation_or_web_code() -> None:
+    modules = [m for p in ("services", "clients") for m in local_modules(p)]
+    kernels = [m for m in modules if m.rpartition(".")[2].startswith("kernels")]
+    assert len(kernels) >= 8  # the mapper's, planning's, the line finder's
+    for module in kernels:
+        _, third = closure([module])
+        assert not third & {"zenoh", "pydantic", "fastapi", "starlette", "uvicorn"}, (module, sorted(third))
+
+
+def test_no_module_level_import_cycles() -> None:
+    modules = [m for p in ("services", "schemas", "clients") for m in local_modules(p)]
+    assert module_level_cycles(modules) == []
+
+
+def test_the_closure_follows_lazy_imports_and_skips_typing_only_ones() -> None:
+    """The closure follows lazy imports and skips TYPE_CHECKING ones: the ingest's node really reaches
+    sqlite3 through its journal, and services/mapper/map_state.py's typing-only import of the service is
+    not an edge."""
+    local, third = closure(["services.ingest.node"])
+    assert "services.ingest.journal" in local and "sqlite3" in third
+    assert "services.mapper.service" not in imports_of("services.mapper.map_state")
+    assert "services.mapper.service" in imports_of("services.mapper.role")
