@@ -8,20 +8,25 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-MODELS = ["halting", "simplified", "uncertainty", "case4"]
+from schemas.models import FUSION_MODES, ORDERINGS, SENSOR_MODEL_NAMES, SENSOR_MODELS, SensorModel
+
+MODELS: list[str] = list(SENSOR_MODEL_NAMES)
 
 
-FUSIONS = ["independent", "gated", "ci"]
+FUSIONS: list[str] = list(FUSION_MODES)
+
+
+def _default_first(m: SensorModel) -> bool:
+    return m.name != "uncertainty"
 
 
 def add_mapping_flags(p: argparse.ArgumentParser) -> None:
     """The mapper's flags, shared by ``serve`` and ``mapper``."""
     p.add_argument("--resolution", type=float, default=0.05, help="cell size of new maps in metres (default 0.05)")
     p.add_argument("--model", choices=MODELS, default="uncertainty",
-                   help="sensor model of new maps: uncertainty (Min et al. 1997: the halting model spread over "
-                   "each reading's pose error; equal to halting at zero covariance), halting (the conventional "
-                   "Bayesian update, exact O(N) per beam), simplified (log-odds baseline), case4 (the paper's "
-                   "widened baseline); docs/sensor_model.md (default uncertainty)")
+                   help="sensor model of new maps: "
+                   + ", ".join(f"{m.name} ({m.summary})" for m in sorted(SENSOR_MODELS.values(), key=_default_first))
+                   + "; docs/sensor_model.md (default uncertainty)")
     p.add_argument("--map-model", action="append", default=[], metavar="MAP_ID=MODEL",
                    help="model of one map, overriding --model, repeatable (e.g. lab=uncertainty)")
     p.add_argument("--fusion", choices=FUSIONS, default="independent",
@@ -33,7 +38,7 @@ def add_mapping_flags(p: argparse.ArgumentParser) -> None:
                    help="fusion mode of one map, repeatable")
     p.add_argument("--dynamic-map", action="append", default=[], metavar="MAP_ID",
                    help="keep the short-term dynamic layer (moving obstacles) for this map ('*': all)")
-    p.add_argument("--ordering", choices=["hard", "soft", "soft_pblk"], default="hard",
+    p.add_argument("--ordering", choices=ORDERINGS, default="hard",
                    help="cell ordering of the uncertainty model (default hard: it scored best, see docs)")
     p.add_argument("--local-resolution", type=float, default=None,
                    help="cell size of the robots' local grids in metres (default: the map's; e.g. 0.02 as in "

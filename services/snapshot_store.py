@@ -3,11 +3,11 @@ ingest its validation state, a mapper its maps, the embedded server both: servic
 restart loads the newest and replays only the journal rows after its position, and the result equals,
 bit for bit, the state of a run that never stopped.
 
-Files ``snapshot-<jseq>.pkl`` in the store's directory (``<data-dir>/snapshots`` for ``serve``), written atomically (temp file, fsync,
-rename, fsync of the directory). The newest two are kept; the journal is compacted up to the older
-of them, so either snapshot can still be replayed from. A file is a header line (``FORMAT``), the
-SHA-256 of the body and the body (a pickle); one that fails its checksum is skipped for the one before,
-never loaded. Temp files a crash or a full disk left behind are removed when the store is opened.
+Files ``snapshot-<jseq>.pkl`` in the store's directory (``<data-dir>/snapshots`` for ``serve``), written
+atomically (temp file, fsync, rename, fsync of the directory). The newest two are kept; the journal is
+compacted up to the older of them, so either snapshot can still be replayed from. A file is a header line
+(``FORMAT``), the SHA-256 of the body and the body (a pickle); one that fails its checksum is skipped for
+the one before, never loaded. Temp files a crash or a full disk left behind are removed when the store is opened.
 
 At start ``choose`` checks the snapshot against the journal: the same journal (its ``journal_id``), a
 journal that reaches the snapshot's position, and rows after it not compacted away. On a mismatch the

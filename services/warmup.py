@@ -14,10 +14,12 @@ from __future__ import annotations
 import time
 
 from clients.sim.robot import SimRobot
+from schemas.models import SENSOR_MODEL_NAMES
 from services.mapper.service import MapperService, MapperSettings
 from services.observation import Observation
 
-MODELS = ("uncertainty", "halting", "simplified", "case4")
+# The default first, then the rest (each compiles its own kernels).
+MODELS = ("uncertainty", *(m for m in SENSOR_MODEL_NAMES if m != "uncertainty"))
 
 
 def main() -> int:

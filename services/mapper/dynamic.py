@@ -30,8 +30,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from schemas.grid import TILE_CELLS
+from schemas.models import FusionMode
 from services.errors import BadRequestError
-from services.mapper.fusion import FusionMode, FusionRules, SensorLayout, integrate_scan
+from services.mapper.fusion import FusionRules, SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap

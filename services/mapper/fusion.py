@@ -46,6 +46,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from schemas.models import FUSION_MODES, FusionMode
 from schemas.wire import SensorSpec
 from services.errors import BadRequestError
 from services.mapper.kernels_ir import IRModelParams, integrate_cleared, integrate_fused, integrate_ir
@@ -53,7 +54,6 @@ from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import Model, integrate_readings, sensor_world_poses
 
-FusionMode = Literal["independent", "gated", "ci"]
 Criterion = Literal["trace", "det"]
 CHI2_1_99 = 6.63
 SONAR_SIGMA_REL, SONAR_SIGMA_ABS_M = 0.01, 0.005
@@ -303,7 +303,7 @@ def plan_fusion(
     rules: FusionRules | None = None,
 ) -> FusionPlan:
     """The plan of one scan (module docstring). ``ranges`` (n,) in config order, NaN or None = no echo."""
-    if mode not in ("independent", "gated", "ci"):
+    if mode not in FUSION_MODES:
         msg = f"mode must be 'independent', 'gated' or 'ci', got {mode!r}"
         raise BadRequestError(msg)
     ru = rules or FusionRules()

@@ -10,11 +10,12 @@ import math
 import threading
 from collections import deque
 from collections.abc import Iterable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from schemas.api import Bounds, MapSummary
+from schemas.models import FusionMode, SensorModelName
 from services.errors import BadRequestError, RegionTooLargeError
 from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
@@ -30,10 +31,6 @@ from services.mapper.features import GraphCache, Trajectories, WallLines
 from services.mapper.local_grid import Box, LocalGrid
 from services.mapper.local_grid import union as union_box
 from services.mapper.tiles import TileMap
-
-if TYPE_CHECKING:
-    from services.mapper.fusion import FusionMode
-    from services.mapper.service import SensorModelName
 
 # Change records kept per map for followers that reconnect (beyond it they resync).
 CHANGE_LOG = 4096

@@ -18,11 +18,12 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
 from schemas.grid import TILE_CELLS
+from schemas.models import SENSOR_MODELS, UNCERTAIN_MODELS, FusionMode, OrderingName, SensorModelName, UncertainModel
 from schemas.wire import RobotConfig
 from services.datadir import atomic_write
 from services.errors import BadRequestError, NotFoundError
@@ -38,7 +39,7 @@ from services.mapper.assembly import (
 )
 from services.mapper.dynamic import integrate_scan_layers
 from services.mapper.features import resolve_states
-from services.mapper.fusion import FusionMode, SensorLayout, integrate_scan
+from services.mapper.fusion import SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
 from services.mapper.map_state import MapState
@@ -62,10 +63,6 @@ log = logging.getLogger("sonarmap.mapper")
 SCAN_SECONDS_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.1, math.inf)
 
 
-SensorModelName = Literal["halting", "simplified", "uncertainty", "case4"]
-OrderingName = Literal["hard", "soft", "soft_pblk"]
-# Models that need each reading's sensor-pose covariance (ALGORITHMS.md 3).
-UNCERTAIN_MODELS = ("uncertainty", "case4")
 
 
 @dataclass(frozen=True)
@@ -765,18 +762,19 @@ class MapperService:
         beam: np.ndarray, rmin: np.ndarray, rmax: np.ndarray, covs: np.ndarray | None,
     ) -> None:
         model = state.model
-        if model == "uncertainty" or model == "case4":  # noqa: PLR1714 (== narrows the Literal for mypy)
+        if SENSOR_MODELS[model].needs_covariance:
             assert covs is not None
-            integrate_mapper_readings(grid.tiles, model, poses, covs, ranges, echo, beam, rmin, rmax,
-                                      self.settings.params, self.settings.ordering)
+            integrate_mapper_readings(grid.tiles, cast("UncertainModel", model), poses, covs, ranges, echo, beam,
+                                      rmin, rmax, self.settings.params, self.settings.ordering)  # fmt: skip
         else:
-            integrate_readings(grid.tiles, model, poses, ranges, echo, beam, rmin, rmax, self.settings.params)
+            integrate_readings(grid.tiles, SENSOR_MODELS[model].conventional, poses, ranges, echo, beam, rmin, rmax,
+                               self.settings.params)  # fmt: skip
 
     def _integrate_scan(  # noqa: PLR0917 (one call site)
         self, state: MapState, grid: LocalGrid, layout: SensorLayout, pose: np.ndarray, ranges: np.ndarray,
         stamp_ns: int,
     ) -> None:
-        model: Literal["halting", "simplified"] = "simplified" if state.model == "simplified" else "halting"
+        model = SENSOR_MODELS[state.model].conventional
         if state.dynamic is not None:
             integrate_scan_layers(grid.tiles, state.dynamic, stamp_ns, layout, pose, ranges, state.fusion)
         else:

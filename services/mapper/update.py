@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from schemas.models import ConventionalModel
 from services.errors import BadRequestError
 from services.mapper import kernels
 from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
 
-Model = Literal["halting", "simplified"]
+Model = ConventionalModel
 
 _MODELS = {"halting": kernels.MODEL_HALTING, "simplified": kernels.MODEL_SIMPLIFIED}
 # A reading may reach at most this many cells from its sensor (50 m at 5 mm).

@@ -4,11 +4,11 @@ mapper.kernels_uncertain. Window planning and input checks are those of mapper.u
 from __future__ import annotations
 
 import functools
-from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from schemas.models import UNCERTAIN_MODELS, OrderingName, UncertainModel
 from services.errors import BadRequestError
 from services.geometry import K2_90
 from services.mapper import kernels
@@ -17,8 +17,7 @@ from services.mapper.sensor_model import SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
 from services.mapper.update import MAX_REACH_CELLS, _groups, _window, validated_readings
 
-UncertainModel = Literal["uncertainty", "case4"]
-Ordering = Literal["hard", "soft", "soft_pblk"]
+Ordering = OrderingName
 
 _ORDERINGS = {"hard": ku.ORDER_HARD, "soft": ku.ORDER_SOFT, "soft_pblk": ku.ORDER_SOFT_PBLK}
 # 3.7.1: P_ord is fractional only within 1.5 cell diagonals; 3.3 item 3: the probit Pblk within 1 m.
@@ -108,7 +107,7 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
     order only. With zero covariances both reproduce the conventional halting model. Raises
     BadRequestError on bad input, before anything is written. The caller holds the map's lock.
     """
-    if model not in ("uncertainty", "case4"):
+    if model not in UNCERTAIN_MODELS:
         msg = f"model must be 'uncertainty' or 'case4', got {model!r}"
         raise BadRequestError(msg)
     if ordering not in _ORDERINGS:

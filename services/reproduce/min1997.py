@@ -45,6 +45,7 @@ from clients.sim.groundtruth import ground_truth
 from clients.sim.robot import SimRobot, SimStoppedError, generate_arrays
 from clients.sim.sonar import SonarModel, mount_array
 from clients.sim.worlds import get_world
+from schemas.models import ORDERINGS, OrderingName
 from services.mapper.pose import MotionModel, PoseTracker, sensor_covariance, wrap
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
@@ -54,12 +55,11 @@ from services.progress import Progress as ProgressBar
 from services.quality import WeightedMatch, blank_weighted_match, weighted_match
 
 Geometry = Literal["G1", "G2"]
-Ordering = Literal["hard", "soft", "soft_pblk"]
+Ordering = OrderingName
 
 GEOMETRIES: tuple[Geometry, ...] = ("G1", "G2")
 WORLDS: dict[str, str] = {"G1": "min1997_g1", "G2": "min1997_g2"}
 CASES: tuple[int, ...] = (1, 2, 3, 4)
-ORDERINGS: tuple[Ordering, ...] = ("hard", "soft", "soft_pblk")
 CASE_LABELS: dict[int, str] = {
     1: "no motion error, exact pose, old model",
     2: "motion error, dead reckoning taken as exact, old model",

@@ -23,7 +23,8 @@ import numpy as np
 
 from clients.sim.fusion_world import FusionMasks, FusionRun, FusionScores, score_map, scoring_masks, truth_grid
 from clients.sim.groundtruth import GroundTruth
-from services.mapper.fusion import FusionMode, FusionRules, SensorLayout, integrate_scan
+from schemas.models import FusionMode
+from services.mapper.fusion import FusionRules, SensorLayout, integrate_scan
 from services.mapper.tiles import TileMap
 from services.mapper.update import Model, sensor_world_poses
 

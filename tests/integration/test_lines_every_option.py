@@ -16,9 +16,9 @@ import pytest
 
 from clients.sim.fusion_world import FusionRobot, fusion_office, p3dx16_ir8
 from clients.sim.people import Crowd
+from schemas.models import FusionMode, SensorModelName
 from schemas.presets import p3dx16
-from services.mapper.fusion import FusionMode
-from services.mapper.service import MapperService, MapperSettings, SensorModelName
+from services.mapper.service import MapperService, MapperSettings
 from services.observation import Observation
 
 pytestmark = pytest.mark.integration

@@ -176,3 +176,28 @@ def test_kernel_threads_give_the_serial_map_bit_for_bit(model: str) -> None:
     threaded.stop()
     with pytest.raises(BadRequestError):
         MapperSettings(integrate_threads=0)
+
+
+def test_every_registered_model_maps_and_the_command_line_offers_exactly_them() -> None:
+    """schemas/models.py is the one list of sensor models: each maps walls and free space from robots that
+    report exact poses (a zero pose_covariance), and the parser's --model choices are that list."""
+    from schemas.models import SENSOR_MODEL_NAMES, SENSOR_MODELS
+    from services.cli import build_parser
+
+    obs = observations("a", "r1", 40, 6)
+    zero = {"pose_covariance": [0.0] * 9}
+    exact = [Observation(o.jseq, o.robot_id, o.map_id, o.config, o.scan.model_copy(update=zero)) for o in obs]
+    grids = {}
+    for name in SENSOR_MODEL_NAMES:
+        service = MapperService(MapperSettings(model=name))
+        service.apply(exact)
+        state = service.get_map("a")
+        assert state.summary().model == name and state.readings_integrated > 0
+        grids[name] = state.read_region((-1.0, -1.0, 7.0, 7.0), 10**6)[0]
+        assert (grids[name] > 1.0).any() and (grids[name] < -1.0).any()  # walls and free space
+    assert not np.allclose(grids["halting"], grids["simplified"], atol=1e-4)
+    assert {n for n, m in SENSOR_MODELS.items() if m.needs_covariance} == {"uncertainty", "case4"}
+    parser = build_parser()
+    serve = parser._subparsers._group_actions[0].choices["serve"]  # type: ignore[union-attr]
+    model_flag = next(a for a in serve._actions if "--model" in a.option_strings)
+    assert tuple(model_flag.choices) == SENSOR_MODEL_NAMES
