@@ -1,4 +1,4 @@
-"""Assembly cost per scan as a share of the update cost (ALGORITHMS.md 10; issue: local/global maps).
+"""Assembly cost per scan as a share of the update cost (docs/algorithms.md §10; issue: local/global maps).
 
 Feeds recorded scans (8 robots in the office world, P3-DX rings, localised poses, interleaved) to
 one MapperService per setting and times the jitted sensor-model update into the robots' local grids

@@ -9,13 +9,13 @@ as one call for the whole batch and in calls of 8 readings (one scan's IR pairs)
 
 Quality, sonar only vs fused from the same scans, 5 and 10 cm cells, per seed and the median over seeds;
 every fusion on the halting model, and sonar only, independent and gated on the conventional cone model
-(ALGORITHMS.md 2.5) for comparison; the broken fusions last. The simulated sonar hears corners and edges
+(docs/algorithms.md §2.5) for comparison; the broken fusions last. The simulated sonar hears corners and edges
 (clients/sim/sonar.py), which is how the wide beam narrows doorways:
 
 - the corridor patrol (clients/sim/fusion_corridor.py: doorways passed, never entered; people stepping out
   of the offices), every sensor at every scan (10 Hz, as the test), every reading integrated;
 - the same with the P3-DX's own timing (sonars one per ring per 40 ms, IR every 40 ms): every reading,
-  and only those the rate limit of ALGORITHMS.md 2.6 counts (one per sensor per cell of travel);
+  and only those the rate limit of docs/algorithms.md §2.6 counts (one per sensor per cell of travel);
 - the office (fusion_world.py: drives through every doorway, dark and glass walls), seed 0, 5 cm.
 
     .venv/bin/python bench/bench_fusion.py [--runs 5] [--readings 20000] [--seeds 0,1,2] [--no-kernels]

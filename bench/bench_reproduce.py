@@ -1,4 +1,4 @@
-"""Full reproduction of [S1] Table 2 / Fig. 6 / Fig. 7 on the synthetic room (ALGORITHMS.md 5.3-5.4).
+"""Full reproduction of [S1] Table 2 / Fig. 6 / Fig. 7 on the synthetic room (docs/algorithms.md §5.3-5.4).
 
 8 seeds on G1 and G2, for each Case 3 ordering asked for (hard and soft by default). Prints per-case
 medians and means against the paper's numbers (-99.1, -202.6, -117.1, -175.3; gap closure 0.83),

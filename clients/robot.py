@@ -1,7 +1,7 @@
 """Robot-side client: publishes the config and scans, keeps every scan until an ack covers it,
 resends what is unacked, and reports rejects.
 
-Delivery (ZENOH.md): zenoh alone can drop data, so the robot keeps a bounded outbox of unacked scans
+Delivery (docs/zenoh.md): zenoh alone can drop data, so the robot keeps a bounded outbox of unacked scans
 keyed by seq; the server acks the highest contiguous seq it has durably stored; the client resends
 scans that stay unacked longer than ``resend_after_s`` (after a reconnect or a server restart) and
 the server drops duplicates. Scans are published with BLOCK congestion control.

@@ -361,7 +361,7 @@ class SteerResponse(ApiModel):
     vfh_resolution_m: float
 
 
-# ------------------------------------------------------------------ state graph (ALGORITHMS.md 9)
+# ------------------------------------------------------------------ state graph (docs/algorithms.md §9)
 
 
 class GraphNode(ApiModel):
@@ -434,7 +434,7 @@ class RouteResult(ApiModel):
     probability: float = Field(description="product of the steps' transition probabilities")
 
 
-# ------------------------------------------------------------------ wall lines (ALGORITHMS.md 7)
+# ------------------------------------------------------------------ wall lines (docs/algorithms.md §7)
 
 
 class WallSegmentOut(ApiModel):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 TILE_CELLS = 256
-# Log-odds clamp of the update (ALGORITHMS.md 2.1): p = 0.9991.
+# Log-odds clamp of the update (docs/algorithms.md §2.1): p = 0.9991.
 L_MAX = 7.0
 # Nav2 map_server defaults for the trinary export.
 OCCUPIED_THRESH = 0.65

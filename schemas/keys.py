@@ -1,4 +1,4 @@
-"""Zenoh key space (ARCHITECTURE.md section 3). One place builds and parses every key."""
+"""Zenoh key space (docs/architecture.md §3). One place builds and parses every key."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ class KeySpace:
     def tile(self, map_id: str, tx: int, ty: int) -> str:
         return f"{self.root}/maps/{map_id}/tiles/{tx}/{ty}"
 
-    # -- between the server's roles (ARCHITECTURE.md 2): ingest -> mapper -> api
+    # -- between the server's roles (docs/architecture.md §2): ingest -> mapper -> api
 
     def observations(self, map_id: str) -> str:
         """Released observations of one map, in release order (ingest publishes, its mapper subscribes)."""

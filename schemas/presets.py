@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-# (x mm, y mm, yaw deg) of the P3-DX sonar ring, from ARIA's p3dx.p (ALGORITHMS.md 7.1).
+# (x mm, y mm, yaw deg) of the P3-DX sonar ring, from ARIA's p3dx.p (docs/algorithms.md §7.1).
 _P3DX_MOUNTS_MM_DEG: tuple[tuple[int, int, int], ...] = (
     (69, 136, 90), (114, 119, 50), (148, 78, 30), (166, 27, 10),
     (166, -27, -10), (148, -78, -30), (114, -119, -50), (69, -136, -90),
@@ -32,7 +32,7 @@ def p3dx16() -> list[dict[str, Any]]:
 
 
 def ring24(radius_m: float = 0.3, max_range_m: float = 4.0) -> list[dict[str, Any]]:
-    """24 radial sonars at 15 deg spacing on a ring (the AMROYS-II stand-in of ALGORITHMS.md 5.2)."""
+    """24 radial sonars at 15 deg spacing on a ring (the AMROYS-II stand-in of docs/algorithms.md §5.2)."""
     import math
 
     out = []

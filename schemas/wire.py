@@ -70,7 +70,7 @@ class SensorSpec(WireModel):
 
 
 class MotionModelSpec(WireModel):
-    """How the server grows the robot's pose covariance from its odometry (ALGORITHMS.md 1.3-1.4).
+    """How the server grows the robot's pose covariance from its odometry (docs/algorithms.md §1.3-1.4).
 
     ``random_walk``: C_u = |ds| Q_move + |dtheta| Q_turn per increment (streaming odometry).
     ``segment``: the paper's model, once per commanded straight move or turn, variance growing

@@ -1,7 +1,7 @@
 """Zenoh session configuration shared by server roles and clients: explicit endpoints, no scouting.
 
 Multicast scouting and gossip are off and nothing listens unless asked: the server listens on
-loopback by default, robots connect as clients (ZENOH.md: peers that find each other directly would
+loopback by default, robots connect as clients (docs/zenoh.md: peers that find each other directly would
 bypass a router's access control).
 """
 

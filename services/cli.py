@@ -84,7 +84,7 @@ def add_mapping_flags(p: argparse.ArgumentParser) -> None:
                    "the papers for close-range work, with a map resolution that is a multiple of it)")
     p.add_argument("--local-size", type=int, default=200, help="local grid window in cells (default 200)")
     p.add_argument("--anchor-policy", choices=["auto", "hold", "insert"], default="auto",
-                   help="evidence whose anchor pose is more uncertain than half a cell (ALGORITHMS.md 10.4): "
+                   help="evidence whose anchor pose is more uncertain than half a cell (docs/algorithms.md §10.4): "
                    "hold it in the local grid until the pose is certain again, insert it anyway, or auto: hold it "
                    "for robots with a localiser (a pose_covariance in their last 30 s) and insert it for "
                    "odometry-only robots, whose pose never becomes certain again (default auto; maps with the "

@@ -4,7 +4,7 @@ Truth grids are int8 ``[row = y, col = x]`` with 1 = occupied, 0 = free, -1 = ex
 solid, or not mapped); reconstructions are probability grids ``p(occupied)`` of the same shape, 0.5
 where unknown. ``align_to_truth`` brings a reconstructed region onto the truth grid first.
 
-Weighted match (ALGORITHMS.md 4, Eq. 21-23), on the cells with truth 0 or 1:
+Weighted match (docs/algorithms.md §4, Eq. 21-23), on the cells with truth 0 or 1:
 
     Match(o) = sum_{i in O} log2 p_i          Match(e) = sum_{j in E} log2 (1 - p_j)
     WM = (Match(e) n(o) + Match(o) n(e)) / (n(o) + n(e))

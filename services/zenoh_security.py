@@ -4,7 +4,7 @@ The router authenticates every client by user and password (``transport.auth.usr
 client certificate from a private CA (TLS with ``enable_mtls``), then applies an access-control list
 with ``default_permission: deny``: a robot may publish only under its own keys and read only its own
 acks and rejects; each service identity may do what its role needs and nothing else. The zenoh
-facts this relies on, and its pitfalls, are in ZENOH.md (Security).
+facts this relies on, and its pitfalls, are in docs/zenoh.md (Security).
 
 Under ``--out``, one directory per identity to copy to the host that runs it: ``router/`` (config,
 ``users.txt``), ``robots/<id>/`` and ``services/<name>/`` (``zenoh.json5``; with ``--tls`` also
@@ -86,7 +86,7 @@ def robot_rules(robot_id: str) -> tuple[Rule, ...]:
         ("ingress", ("liveliness_token",), (f"{own}/alive",)),
         ("ingress", ("declare_subscriber",), (f"{own}/ack", f"{own}/reject")),
         ("egress", ("put",), (f"{own}/ack", f"{own}/reject")),
-        # The ingest's subscriptions are declared as robots/*/...: without this, nothing flows (ZENOH.md).
+        # The ingest's subscriptions are declared as robots/*/...: without this, nothing flows (docs/zenoh.md).
         ("egress", ("declare_subscriber",), ("robots/*/config", "robots/*/scan", "robots/*/odom")),
     )
 
@@ -263,7 +263,7 @@ def generate(spec: SecureConfigSpec) -> dict[str, Path]:
         if spec.passwords:
             transport["auth"] = {"usrpwd": {"user": ident.name, "password": passwords[ident.name]}}
         if spec.tls:
-            # enable_mtls on the client too, or it silently sends no certificate (ZENOH.md).
+            # enable_mtls on the client too, or it silently sends no certificate (docs/zenoh.md).
             transport["link"] = {"tls": {
                 "root_ca_certificate": installed(ident.bundle, "ca.pem"),
                 "connect_certificate": installed(ident.bundle, "cert.pem"),

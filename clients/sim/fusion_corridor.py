@@ -1,9 +1,9 @@
 """The doorway scenario of sonar + IR fusion: a robot patrols an office corridor past open doors it never
-drives through (ALGORITHMS.md 8.4; issue 7's "with sonar alone the wide beam narrows or closes doorways").
+drives through (docs/algorithms.md §8.4; issue 7's "with sonar alone the wide beam narrows or closes doorways").
 
 World ``fusion_corridor``: a 16 x 1.8 m corridor (x in [0.3, 16.3], y in [CORRIDOR_Y]) between two rows of
 3.5 m deep offices, 0.15 m walls, every coordinate offset by (0.013, 0.017) m so that no surface lies on a
-0.05 or 0.1 m cell boundary (ALGORITHMS.md 2.3 pitfall). Eight doorways, four each side and staggered,
+0.05 or 0.1 m cell boundary (docs/algorithms.md §2.3 pitfall). Eight doorways, four each side and staggered,
 of 0.80-0.90 m clear width: each has a casing (architrave) 0.07 m wide and 0.02 m proud of the corridor
 face on both jambs, and a door leaf (0.04 m thick) hinged at the room-side corner of one jamb and standing
 open into the room at 60-90 deg. Each office has a desk against its back wall and a cabinet against a

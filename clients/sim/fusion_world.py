@@ -1,8 +1,8 @@
 """The sonar + IR fusion scenario: an office floor with doorways, dark and glass surfaces, walking people,
-and a P3-DX with 16 sonars and 8 co-located IR rangers (ALGORITHMS.md 8.4).
+and a P3-DX with 16 sonars and 8 co-located IR rangers (docs/algorithms.md §8.4).
 
 World ``fusion_office``: a 12 x 8 m floor, every coordinate offset by (0.013, 0.017) m so that no surface
-lies on a 0.05/0.1 m cell boundary (ALGORITHMS.md 2.3 pitfall). A 1.6 m corridor (y in [3.6, 5.2]) runs
+lies on a 0.05/0.1 m cell boundary (docs/algorithms.md §2.3 pitfall). A 1.6 m corridor (y in [3.6, 5.2]) runs
 west-east; three rooms south and three north open on it through doorways of 0.8-1.0 m in 0.15 m walls.
 Materials: the corridor's north wall between the first two north doors is glass, the corridor's south wall
 between the second and third south doors and the partition between south rooms 2 and 3 are dark, and a

@@ -1,4 +1,4 @@
-"""Infrared rangers (triangulating, Sharp GP2D12 class; ALGORITHMS.md 8.3-8.4): a narrow beam of a few rays.
+"""Infrared rangers (triangulating, Sharp GP2D12 class; docs/algorithms.md §8.3-8.4): a narrow beam of a few rays.
 
 A beam of full aperture ``beta`` (default 4 deg) is ``n_rays`` rays spread evenly over ``[-beta/2, +beta/2]``.
 Each ray returns the distance to the first surface it meets, or nothing when that first surface is of a

@@ -1,4 +1,4 @@
-"""Route following with the motion error of [S1] Table 1 (ALGORITHMS.md 1.4 and 5.3).
+"""Route following with the motion error of [S1] Table 1 (docs/algorithms.md §1.4 and 5.3).
 
 The robot moves like AMROYS-II: it turns in place toward the next waypoint, then drives straight to
 it. Each commanded segment draws its error once, at its start:
@@ -25,7 +25,7 @@ pose must stay strictly inside the free space and, if ``collision_radius_m`` > 0
 from every surface. A step that would break this is not taken: the robot stops for good (true pose
 and odometry freeze) and ``collided`` is set. The default radius is 0 (only the centre is checked),
 because with Table 1 errors a 0.3 m body would touch a wall in a few percent of the 48.75 m runs of
-ALGORITHMS.md 5.3 even on a route 0.73 m from every surface; ``min_clearance_m`` records how close
+docs/algorithms.md §5.3 even on a route 0.73 m from every surface; ``min_clearance_m`` records how close
 the true centre came, so a caller can hold the body to its own radius.
 """
 
@@ -52,7 +52,7 @@ def wrap(a: float) -> float:
 
 
 def compose(p: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Head-to-tail ``p (+) d`` of (x, y, theta) poses (ALGORITHMS.md 1.2), theta wrapped."""
+    """Head-to-tail ``p (+) d`` of (x, y, theta) poses (docs/algorithms.md §1.2), theta wrapped."""
     c, s = math.cos(p[2]), math.sin(p[2])
     return np.array([p[0] + d[0] * c - d[1] * s, p[1] + d[0] * s + d[1] * c, wrap(p[2] + d[2])])
 
@@ -84,7 +84,7 @@ def _unit_cov(sigmas: tuple[float, float, float], corr: tuple[float, float, floa
 @dataclass(frozen=True)
 class CovarianceMotionError:
     """Full 3 x 3 covariances of one unit motion (1 m straight, 1 rad turn) in the robot frame at its
-    start, applied once per commanded segment with the amount squared (ALGORITHMS.md 1.4, Eq. 10-12):
+    start, applied once per commanded segment with the amount squared (docs/algorithms.md §1.4, Eq. 10-12):
     a move of D draws ``(D + e_x, e_y, e_t) ~ N((D, 0, 0), D^2 C_move)``, a turn of Phi draws
     ``(e_x, e_y, Phi + e_t) ~ N((0, 0, Phi), Phi^2 C_turn)``. A clockwise turn is the mirror image of a
     counter-clockwise one (e_y and e_t change sign). Three standard normals per segment.

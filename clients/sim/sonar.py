@@ -1,4 +1,4 @@
-"""Sonar simulator: cone of rays against the world's surfaces (ALGORITHMS.md 5.3).
+"""Sonar simulator: cone of rays against the world's surfaces (docs/algorithms.md §5.3).
 
 A beam of full aperture ``beta`` is ``round(beta / ray_spacing) + 1`` rays spread evenly over
 ``[-beta/2, +beta/2]`` about the acoustic axis (31 rays for 30 deg at 1 deg). Each ray returns the
@@ -119,7 +119,7 @@ class RangerNoise:
 class SonarModel:
     """How beams become ranges; the defaults are those of the module docstring.
 
-    The paper reproduction (ALGORITHMS.md 5.3) turns specular misses off: ``max_incidence_deg=None``.
+    The paper reproduction (docs/algorithms.md §5.3) turns specular misses off: ``max_incidence_deg=None``.
     """
 
     ray_spacing_deg: float = 1.0

@@ -1,6 +1,6 @@
 """Built-in worlds and their default routes (closed loops of waypoints through free space).
 
-- ``min1997_g1``, ``min1997_g2``: the synthetic stand-ins for [S1] Fig. 5 (ALGORITHMS.md 5.3). G1 has
+- ``min1997_g1``, ``min1997_g2``: the synthetic stand-ins for [S1] Fig. 5 (docs/algorithms.md §5.3). G1 has
   faces through 0.25 m cell centres, G2 at non-aligned offsets. Route 0 is the 19.5 m loop of 5.3.
 - ``room``: the G2 geometry (7 x 11 m, surfaces not aligned to cell boundaries) under its own name.
 - ``office``: a 20 x 14 m floor with a 2 m main corridor, a side corridor, eight rooms with 1 m doors,
@@ -20,7 +20,7 @@ from shapely.geometry import Point, box
 
 from clients.sim.world import Route, World, WorldError, from_rectangles
 
-# The 19.5 m loop of ALGORITHMS.md 5.3; 2.5 laps = 48.75 m.
+# The 19.5 m loop of docs/algorithms.md §5.3; 2.5 laps = 48.75 m.
 MIN1997_ROUTE: Route = ((1.75, 2.25), (5.0, 2.25), (5.0, 8.75), (1.75, 8.75))
 
 # Two more loops in the 7 x 11 m room, both >= 0.6 m from every surface of G1 and G2: clockwise

@@ -113,7 +113,7 @@ class MapBackend(Protocol):
 
     def local_grid(self, robot_id: str, *, blurred: bool = False) -> LocalGridData:
         """Raises NotFoundError for a robot without a local grid. ``blurred``: the predictive form under
-        the anchor's pose error (ALGORITHMS.md 10.4), for navigation queries only."""
+        the anchor's pose error (docs/algorithms.md §10.4), for navigation queries only."""
         ...
 
     def set_contribution_weight(self, map_id: str, robot_id: str, weight: float) -> int:
@@ -127,7 +127,7 @@ class MapBackend(Protocol):
     def read_region_at(self, map_id: str, resolution_m: float,
                        bbox_m: tuple[float, float, float, float] | None) -> Region:
         """The map rebuilt from its contributions at another resolution (an integer multiple of the
-        local cells; ALGORITHMS.md 10.5). Raises BadRequestError for another ratio."""
+        local cells; docs/algorithms.md §10.5). Raises BadRequestError for another ratio."""
         ...
 
     def graph(self, map_id: str, smoothing: float) -> dict[str, Any]:

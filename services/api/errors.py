@@ -10,7 +10,7 @@
     anything else                     -> 500, logged, no internals in the body
 
 Validation errors never echo input: a NaN or infinity in the echo once made the error handler
-itself fail with a 500 (ZENOH.md, "HTTP side findings").
+itself fail with a 500 (docs/zenoh.md, "HTTP side").
 """
 
 from __future__ import annotations

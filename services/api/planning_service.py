@@ -3,7 +3,7 @@
 Only the MapBackend protocol is used, so the same code serves ``sonarmap serve`` and the stateless api
 replicas. The dynamic layer (moving obstacles) of a map that keeps one is merged here and nowhere else:
 into costmaps (cells of dynamic log-odds above ``DYNAMIC_LETHAL_LOG_ODDS`` become lethal) and into the
-VFH input (the larger of static and dynamic log-odds, ALGORITHMS.md 8.4).
+VFH input (the larger of static and dynamic log-odds, docs/algorithms.md §8.4).
 
 Costmaps are cached by (map, static region version, dynamic layer version, bbox, parameters); the
 dynamic layer decays with every new scan of its map, so its version is the map's version.
@@ -248,7 +248,7 @@ class PlanningService:
     def steer_robot(self, robot_id: str, request: RobotSteerRequest) -> SteerResponse:
         """VFH on the robot's local grid at its last reported pose (the grid's anchor if it has none, or if
         that pose lies outside the window). The grid is its blurred form, the one for navigation queries
-        (ALGORITHMS.md 10.4). Raises NotFoundError for a robot without a local grid."""
+        (docs/algorithms.md §10.4). Raises NotFoundError for a robot without a local grid."""
         data = self._backend.local_grid(robot_id, blurred=True)
         region = Region(data.map_id, data.log_odds, data.origin_x_m, data.origin_y_m, data.resolution_m)
         pose, source = data.anchor_pose, "anchor_pose"
@@ -297,7 +297,7 @@ class PlanningService:
         overrides: VfhOverrides | None,
     ) -> tuple[SteerResult, float, VfhParams]:
         params = vfh_params(overrides)
-        # VFH cells of about 0.1 m (ALGORITHMS.md 6), a whole number of map cells.
+        # VFH cells of about 0.1 m (docs/algorithms.md §6), a whole number of map cells.
         vfh_res = max(1, round(VFH_RESOLUTION_M / region.resolution_m)) * region.resolution_m
         grid = from_occupancy(log_odds, region.origin_x_m, region.origin_y_m, region.resolution_m, vfh_res)
         return grid.steer(pose, target, params), vfh_res, params

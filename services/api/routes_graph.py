@@ -1,4 +1,4 @@
-"""Routes of the state graph (ALGORITHMS.md 9): the map as classified places joined by turning actions,
+"""Routes of the state graph (docs/algorithms.md §9): the map as classified places joined by turning actions,
 with transition probabilities estimated from the fleet's trajectories."""
 
 from __future__ import annotations

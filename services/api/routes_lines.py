@@ -48,7 +48,7 @@ async def get_lines(
     picture: PictureDep,
 ) -> Response:
     """Segments are extracted per 3 m cell from every robot's sonar returns (arc voting over each
-    beam's width, ALGORITHMS.md 7), refitted by least squares, split at gaps and free space, and
+    beam's width, docs/algorithms.md §7), refitted by least squares, split at gaps and free space, and
     merged across cells; kept up to date as scans arrive. Units: metres and radians in the map frame;
     theta is the normal's direction, rho >= 0 its distance from the origin. The png takes the grid route's
     options (scale, legend, scalebar, axes, title); its lines are at least 3 pixels wide."""

@@ -208,7 +208,7 @@ async def get_grid(
     """Cells intersecting bbox (default: the map's bounds).
 
     With **resolution_m** other than the map's, the map is rebuilt from the robots' stored contributions
-    at that resolution (an integer multiple of the local cells; ALGORITHMS.md 10.5) and served uncached.
+    at that resolution (an integer multiple of the local cells; docs/algorithms.md §10.5) and served uncached.
 
     - **png**: 8-bit greyscale, +y up (top row = highest y), shade round(255 * (1 - p)), so
       occupied is dark; cells never observed (log-odds exactly 0) are 205. **scale** (1-16) draws each

@@ -161,7 +161,7 @@ def post_plan(
 
 @router.post("/robots/{robot_id}/steer", responses=_PROBLEMS, summary="VFH steering of a robot toward a target")
 def post_robot_steer(robot_id: RobotIdPath, body: RobotSteerRequest, service: PlanningDep) -> SteerResponse:
-    """Vector field histogram (ALGORITHMS.md 6.2) on the robot's local grid (pooled to 0.1 m certainty
+    """Vector field histogram (docs/algorithms.md §6.2) on the robot's local grid (pooled to 0.1 m certainty
     cells) at its last reported pose: the polar histogram (72 sectors, raw and smoothed), the valleys, the
     chosen heading (null with a reason when every direction is blocked) and the speed factor."""
     return service.steer_robot(robot_id, body)

@@ -45,7 +45,7 @@ async def get_local_grid(
 ) -> Response:
     """The robot's world-aligned, robot-centred window (200 x 200 cells by default) of its own recent
     evidence, for its obstacle avoidance. With **blurred**, the probabilities are blurred by the
-    anchor's effective pose spread (ALGORITHMS.md 10.4): the form for navigation queries.
+    anchor's effective pose spread (docs/algorithms.md §10.4): the form for navigation queries.
     npy: float32 probabilities, row 0 at the lowest y; png as the
     map grid. Headers: origin and resolution as the grid route, X-Map-Id, X-Anchor-Pose (x_m,y_m,yaw_rad)
     and X-Anchor-Covariance (9 row-major values) of the anchor the grid was last fused at."""

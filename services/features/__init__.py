@@ -1,4 +1,4 @@
-"""Geometric features extracted from sonar returns (ALGORITHMS.md 7).
+"""Geometric features extracted from sonar returns (docs/algorithms.md §7).
 
 - ``lines``: wall line segments by the Hough transform over sonar arcs (``LineExtractor``, ``WallSegment``,
   ``segments_to_geojson``); library code, called by the mapper.

@@ -1,4 +1,5 @@
-"""Numba kernels of the sonar Hough transform (ALGORITHMS.md 7.2, 7.4, 7.5). Private: call services.features.lines.
+"""Numba kernels of the sonar Hough transform (docs/algorithms.md §7.2, 7.4, 7.5). Private: call
+services.features.lines.
 
 Arrays in, arrays out; the kernels never raise (votes that fall outside the accumulator are dropped).
 
@@ -175,7 +176,7 @@ def _extract_peaks(
 
 @_kernel
 def _isolation_keep(px: np.ndarray, py: np.ndarray, radius_m: float) -> np.ndarray:
-    """``(n,) bool``: points with another point within ``radius_m`` (ALGORITHMS.md 7.2 isolation filter)."""
+    """``(n,) bool``: points with another point within ``radius_m`` (docs/algorithms.md §7.2 isolation filter)."""
     n = px.shape[0]
     keep = np.zeros(n, dtype=np.bool_)
     order = np.argsort(px, kind="mergesort")

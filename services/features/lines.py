@@ -1,4 +1,4 @@
-"""Wall line segments from sonar returns by the Hough transform over sonar arcs (ALGORITHMS.md 7).
+"""Wall line segments from sonar returns by the Hough transform over sonar arcs (docs/algorithms.md §7).
 
 ``LineExtractor.add_returns`` takes map-frame sonar returns (sensor poses, ranges, apertures) as scans arrive;
 ``segments()`` gives the current ``WallSegment`` list. Pipeline:
@@ -67,7 +67,7 @@ def _wrap_pi(a: np.ndarray | float) -> Any:
 
 @dataclass(frozen=True)
 class LineExtractorConfig:
-    """Parameters of ALGORITHMS.md 7 (defaults from 7.2-7.5; the wall tests and cells are ours)."""
+    """Parameters of docs/algorithms.md §7 (defaults from 7.2-7.5; the wall tests and cells are ours)."""
 
     min_range_m: float = 0.15
     reliable_range_m: float = 3.0

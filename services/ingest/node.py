@@ -184,7 +184,7 @@ class IngestNode:
     def _publisher(self, map_id: str) -> zenoh.Publisher:
         pub = self._publishers.get(map_id)
         if pub is None:
-            # BLOCK: internal traffic must never be dropped (ZENOH.md); a slow mapper slows the acks.
+            # BLOCK: internal traffic must never be dropped (docs/zenoh.md); a slow mapper slows the acks.
             pub = self._publishers[map_id] = self._session.declare_publisher(
                 self._keys.observations(map_id), congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,

@@ -6,7 +6,7 @@ restore all give the same counts (the account is pickled with its map). Reasons 
 the global map:
 
 - ``rate_limit``: its sensor moved less than a cell and turned less than 5 deg since its last used reading
-  (ALGORITHMS.md 2.6: not independent evidence);
+  (docs/algorithms.md §2.6: not independent evidence);
 - ``repeated_pose``: the same, at exactly the pose of the robot's previous scan (it stands still);
 - ``no_echo``: a sonar no-echo reading, which the sensor model skips (``no_echo="skip"``);
 - ``too_uncertain``: the pose is too uncertain for the uncertainty-aware update (its 90% ellipse or

@@ -1,4 +1,4 @@
-"""Assembly of local grids into a global map (ALGORITHMS.md 10.3-10.5).
+"""Assembly of local grids into a global map (docs/algorithms.md §10.3-10.5).
 
 - R1, additive evidence: the global map's cells are the (weighted) sum of the increments of every
   robot's local grids, stored unclamped; the clamp to +-L_MAX applies only when a map is read.
@@ -38,7 +38,7 @@ def resolution_factor(global_m: float, local_m: float) -> int:
     k = round(global_m / local_m)
     if k < 1 or abs(k * local_m - global_m) > 1e-9 * global_m:
         msg = (f"map resolution {global_m} m must be an integer multiple of the local resolution {local_m} m"
-               " (ALGORITHMS.md 10.5; partial cells are not supported)")
+               " (docs/algorithms.md §10.5; partial cells are not supported)")
         raise BadRequestError(msg)
     return k
 

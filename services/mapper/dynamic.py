@@ -1,4 +1,4 @@
-"""Short-term dynamic layer (ALGORITHMS.md 8.4, "dynamic environments"): recent novel evidence that fades.
+"""Short-term dynamic layer (docs/algorithms.md §8.4, "dynamic environments"): recent novel evidence that fades.
 
 A ``DynamicLayer`` is its own TileMap of float32 log-odds, clamped to +-3.5 and decaying toward 0 as
 L <- L exp(-dt / T_d), T_d = 30 s. Time is the scans' ``stamp_ns``, never the wall clock, so a replay of

@@ -1,7 +1,7 @@
 """Derived features of one map kept by the mapper: trajectories and the state graph, wall lines.
 
 Trajectories are the robots' poses as the mapper integrated them (one sample per 5 cm or 5 deg,
-bounded per robot). The state graph of ALGORITHMS.md 9 is built from them on request: each
+bounded per robot). The state graph of docs/algorithms.md §9 is built from them on request: each
 trajectory is discretised into classified nodes and turning actions on the current map, the counts
 are pooled over the fleet, and the result is cached by map version.
 """
@@ -117,7 +117,7 @@ DRAIN_EVERY_SCANS = 64
 
 
 class WallLines(_Picklable):
-    """The map's Hough line extractor (ALGORITHMS.md 7), fed from the mapper thread in batches.
+    """The map's Hough line extractor (docs/algorithms.md §7), fed from the mapper thread in batches.
 
     The mapper appends each scan's sonar echoes to its robot's buffer; every DRAIN_EVERY_SCANS scans of
     a robot, that buffer goes to the extractor in one call. The batch points depend only on each

@@ -1,4 +1,4 @@
-"""Sonar + IR fusion (ALGORITHMS.md 8.2-8.4): Gaussian range fusion, the per-scan planner, and
+"""Sonar + IR fusion (docs/algorithms.md §8.2-8.4): Gaussian range fusion, the per-scan planner, and
 ``integrate_scan``, which applies a plan with the kernels of services/mapper/kernels_ir.py.
 
 Noise models (8.3): sigma_sonar(r) = 0.01 r + 0.005 m, sigma_ir(r) = 0.005 + 0.04 r^2 m. Gate: a sonar and

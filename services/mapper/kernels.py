@@ -370,7 +370,7 @@ def _seg_simplified(
 def _halting_lambda_into(
     q: np.ndarray, a: np.ndarray, b: np.ndarray, w: np.ndarray, n: int, lam: np.ndarray
 ) -> None:
-    """lambda_i = P(M | o_i) / P(M | not o_i) of ALGORITHMS.md 2.4 for n cells already sorted by range.
+    """lambda_i = P(M | o_i) / P(M | not o_i) of docs/algorithms.md §2.4 for n cells already sorted by range.
 
     q = P(H | A) (clamped by the caller), a = P(H | o), b = P(H | not o), w = weight of a first halt at
     each cell (any positive scale). Forward S, E and backward U, in float64; 0/0 gives lambda = 1.

@@ -1,4 +1,4 @@
-"""The IR inverse model and the fused sonar+IR update (ALGORITHMS.md 8.4): numba kernels, and the public
+"""The IR inverse model and the fused sonar+IR update (docs/algorithms.md §8.4): numba kernels, and the public
 wrappers ``integrate_ir``, ``integrate_fused`` and ``integrate_cleared`` that check the input.
 
 The private kernels take arrays in and write the tile pool in place, one reading after the other in the

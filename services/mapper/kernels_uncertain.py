@@ -1,4 +1,4 @@
-"""Numba kernels of the position-uncertainty update (ALGORITHMS.md 3). Private: call
+"""Numba kernels of the position-uncertainty update (docs/algorithms.md §3). Private: call
 services.mapper.update_uncertain.
 
 Same contract as services.mapper.kernels (arrays in, tile pool written in place, never raise, readings in

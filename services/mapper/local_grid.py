@@ -1,4 +1,4 @@
-"""Robot-centred local grids (ALGORITHMS.md 10.2): where the jitted updates write.
+"""Robot-centred local grids (docs/algorithms.md §10.2): where the jitted updates write.
 
 A local grid is a world-aligned window of ``size_cells`` x ``size_cells`` cells on the map's cell
 lattice at the local resolution, centred on its robot and scrolling in whole cells as the robot moves,

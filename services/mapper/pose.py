@@ -1,4 +1,4 @@
-"""Poses, compounding and the pose-uncertainty chain of ALGORITHMS.md 1.2-1.6 (numpy; not hot).
+"""Poses, compounding and the pose-uncertainty chain of docs/algorithms.md §1.2-1.6 (numpy; not hot).
 
 A pose is (x_m, y_m, theta_rad); a covariance is 3x3 in that order. ``PoseTracker`` turns a stream of
 absolute odometry poses (one per scan) into a pose and covariance with one of two motion-error models:

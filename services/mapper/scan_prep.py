@@ -1,7 +1,7 @@
 """The mapper's per-scan bookkeeping in one jitted call each (the Python hot path of MapperService).
 
 At thousands of scans a second the mapper thread spent as long in small numpy operations per scan (sensor
-poses, the rate limit of ALGORITHMS.md 2.6, the random-walk covariance step of 1.4) as in the sensor-model
+poses, the rate limit of docs/algorithms.md §2.6, the random-walk covariance step of 1.4) as in the sensor-model
 kernel itself. These kernels do the same arithmetic as their numpy originals, element by element in the
 same order: ``tests/unit/test_scan_prep.py`` checks them against ``update.sensor_world_poses``, the numpy
 rate limit and ``PoseTracker``.
@@ -154,7 +154,7 @@ def major_axis_90(cov: np.ndarray, k2_90: float) -> float:
 @numba.njit(cache=True, nogil=True)
 def sensor_covariances_jit(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
     """(m, 3, 3) J1 C J1^T per sensor pose x_s = x_r (+) mount, J1 = [[1, 0, -(y_s - y_r)], [0, 1, x_s - x_r],
-    [0, 0, 1]] (the lever arm of the heading error; pose.sensor_covariance for one, ALGORITHMS.md 1.5)."""
+    [0, 0, 1]] (the lever arm of the heading error; pose.sensor_covariance for one, docs/algorithms.md §1.5)."""
     m = sensor_poses.shape[0]
     out = np.empty((m, 3, 3))
     j = np.eye(3)

@@ -3,7 +3,7 @@
 The kernels take every parameter as one float64 array (``pack_params``): numba then compiles one
 specialisation for all parameter values.
 
-The optional outlier floor of ALGORITHMS 2.6 (eps_M) is not offered: it is not scale invariant, so it would
+The optional outlier floor of docs/algorithms.md §2.6 (eps_M) is not offered: it is not scale invariant, so it would
 undo the cancellation of the reach probability S that makes the kernel O(occupied region) instead of
 O(footprint). Long echoes are handled by the free-evidence range instead (``free_full_m``).
 """

@@ -62,7 +62,7 @@ SCAN_SECONDS_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.
 
 SensorModelName = Literal["halting", "simplified", "uncertainty", "case4"]
 OrderingName = Literal["hard", "soft", "soft_pblk"]
-# Models that need each reading's sensor-pose covariance (ALGORITHMS.md 3).
+# Models that need each reading's sensor-pose covariance (docs/algorithms.md §3).
 UNCERTAIN_MODELS = ("uncertainty", "case4")
 
 
@@ -71,7 +71,7 @@ class MapperSettings:
     resolution_m: float = 0.05
     model: SensorModelName = "uncertainty"
     params: SonarModelParams = field(default_factory=SonarModelParams)
-    # Rate limit of ALGORITHMS.md 2.6: readings of a sensor that has not moved a cell or turned 5 deg
+    # Rate limit of docs/algorithms.md §2.6: readings of a sensor that has not moved a cell or turned 5 deg
     # since its last integrated reading are not independent evidence; skip them.
     min_move_cells: float = 1.0
     min_turn_deg: float = 5.0
@@ -82,7 +82,7 @@ class MapperSettings:
     integrate_threads: int = 2
     # Per-map model overrides (map_id -> model); other maps use ``model``.
     map_models: tuple[tuple[str, SensorModelName], ...] = ()
-    # Cell ordering of the uncertainty-aware update (ALGORITHMS.md 3.9: hard scored best).
+    # Cell ordering of the uncertainty-aware update (docs/algorithms.md §3.9: hard scored best).
     ordering: OrderingName = "hard"
     # A reading whose sensor position is this uncertain (90% semi-major axis) carries too little
     # information for its cost (the expanded footprint grows with it): skip it.
@@ -94,14 +94,14 @@ class MapperSettings:
     # reference itself is common to all the readings taken from it, so it moves them together).
     ref_ellipse_m: float = 0.15
     ref_heading_sigma_deg: float = 3.0
-    # Sonar + IR fusion of ALGORITHMS.md 8.4 (robots with IR sensors): independent evidence summed in
+    # Sonar + IR fusion of docs/algorithms.md §8.4 (robots with IR sensors): independent evidence summed in
     # log-odds, or co-located pairs passing the gate fused first ("gated"; "ci": covariance intersection).
     fusion: FusionMode = "independent"
     map_fusion: tuple[tuple[str, FusionMode], ...] = ()
     # Keep the short-term dynamic layer of 8.4 (never fused into the static map) for these maps
     # ("*": every map). It costs a second pass over each scan's footprint.
     dynamic_maps: tuple[str, ...] = ()
-    # Local robot-centred grids (ALGORITHMS.md 10): window size and cell size (None: the map's).
+    # Local robot-centred grids (docs/algorithms.md §10): window size and cell size (None: the map's).
     local_size_cells: int = 200
     local_resolution_m: float | None = None
     # 10.4: what to do with evidence whose anchor is more uncertain than half a cell: "auto" holds it for
@@ -379,7 +379,7 @@ class MapperService:
 
     def _relative_cov(self, table: _SensorTable, pose: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """The pose error accumulated since the robot's reference pose x_a: C - J C_a J^T with J the Jacobian
-        of x = x_a (+) u in x_a (ALGORITHMS 1.2), to first order; the reference moves on to this pose (and the
+        of x = x_a (+) u in x_a (docs/algorithms.md §1.2), to first order; the reference moves on to this pose (and the
         error restarts at 0) once it passes MapperSettings.ref_ellipse_m or ref_heading_sigma_deg."""
         ref = getattr(table, "ref", None)  # tables from snapshots written before the reference existed
         if ref is not None:
@@ -403,7 +403,7 @@ class MapperService:
         observation order (not on how the queue batched it), so a replay gives the same map bit for
         bit, and a scan is visible in the global map as soon as its batch is published. A scan of a
         robot with IR sensors on a conventional map, or any scan of a map with a dynamic layer, takes
-        the per-scan fusion path (ALGORITHMS.md 8.4).
+        the per-scan fusion path (docs/algorithms.md §8.4).
         """
         with state.lock:
             groups: dict[str, _Group] = {}
@@ -553,7 +553,7 @@ class MapperService:
         table: _SensorTable,
     ) -> None:
         """Every sonar echo of a scan (m,) mask, rate limit or not, to the map's line extractor: the line fit
-        wants all returns (ALGORITHMS.md 7), whatever the model, fusion mode or dynamic layer."""
+        wants all returns (docs/algorithms.md §7), whatever the model, fusion mode or dynamic layer."""
         state.lines.add(robot_id, sensor_poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
 
     # ------------------------------------------------------------------ anchor policy and accounting
@@ -601,11 +601,11 @@ class MapperService:
         if reason == "rate_limit":
             log.info("robot %s: readings skipped by the rate limit: a sensor that moved less than %g cell(s) and "
                      "turned less than %g deg since its last used reading adds no independent evidence "
-                     "(ALGORITHMS.md 2.6; counted at GET /v1/robots/%s)", robot_id, cfg.min_move_cells,
+                     "(docs/algorithms.md §2.6; counted at GET /v1/robots/%s)", robot_id, cfg.min_move_cells,
                      cfg.min_turn_deg, robot_id, extra=extra)  # fmt: skip
         elif reason == "repeated_pose":
             log.info("robot %s: readings skipped: a scan at exactly the pose of its previous one (standing still) "
-                     "adds no independent evidence (rate limit, ALGORITHMS.md 2.6)", robot_id, extra=extra)
+                     "adds no independent evidence (rate limit, docs/algorithms.md §2.6)", robot_id, extra=extra)
         elif reason == "no_echo":
             log.info("robot %s: no-echo readings skipped: the sensor model does not use them (counted as no_echo)",
                      robot_id, extra=extra)
@@ -655,7 +655,7 @@ class MapperService:
         if acc.localiser:
             log.info("robot %s: readings held in its local grid: its pose is uncertain by %.3g m at the local "
                      "window's edge (more than half a cell, %.3g m) and it has a localiser; they are fused when it "
-                     "reports a certain pose again (ALGORITHMS.md 10.4)", robot_id, by_m, 0.5 * state.local_res_m,
+                     "reports a certain pose again (docs/algorithms.md §10.4)", robot_id, by_m, 0.5 * state.local_res_m,
                      extra=extra)  # fmt: skip
         else:
             log.warning("robot %s: readings held in its local grid: its pose is uncertain by %.3g m (more than half "
@@ -909,7 +909,7 @@ class MapperService:
             records = [c for c in state.changes if c[0] > version]
             return records, version >= state.changes_floor
 
-    # ------------------------------------------------------------------ state graph (ALGORITHMS.md 9)
+    # ------------------------------------------------------------------ state graph (docs/algorithms.md §9)
 
     def _graph(self, map_id: str) -> tuple[TopologyGraph, int]:
         state = self.get_map(map_id)

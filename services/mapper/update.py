@@ -223,7 +223,7 @@ def _window(
 
 
 def sensor_world_poses(robot_pose: ArrayLike, mounts: ArrayLike) -> np.ndarray:
-    """World poses x_s = x_r (+) m_j (ALGORITHMS.md 1.2), (m, 3), of mounts (m, 3) [x_m, y_m, yaw_rad]."""
+    """World poses x_s = x_r (+) m_j (docs/algorithms.md §1.2), (m, 3), of mounts (m, 3) [x_m, y_m, yaw_rad]."""
     try:
         xr = np.asarray(robot_pose, dtype=np.float64)
         m = np.asarray(mounts, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""Public entry point of the position-uncertainty update (ALGORITHMS.md 3): validate, plan tiles, run
+"""Public entry point of the position-uncertainty update (docs/algorithms.md §3): validate, plan tiles, run
 mapper.kernels_uncertain. Window planning and input checks are those of mapper.update."""
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ def integrate_readings_uncertain(  # noqa: PLR0917 (positional like update.integ
     """Integrate n readings with uncertain sensor poses, in order, into ``tilemap``; return cell updates.
 
     As ``update.integrate_readings`` plus sensor_covs (n, 3, 3) float64, the covariance of each sensor
-    pose [x_m, y_m, yaw_rad] (ALGORITHMS.md 1.5). model "uncertainty": the expanded footprint (option B
+    pose [x_m, y_m, yaw_rad] (docs/algorithms.md §1.5). model "uncertainty": the expanded footprint (option B
     of 3.4, scale ``kappa``) and Eq. 20 with the cell order ``ordering`` (hard: exact O(N log N), soft:
     P_ord with K = ``k_ord``, soft_pblk: the probit Pblk within 1 m of the sensor); "case4": the
     conventional halting model with the occupied region widened by the 90% semi-major axis (3.8), hard

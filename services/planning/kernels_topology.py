@@ -1,4 +1,4 @@
-"""Numba kernel of the state classifier's free depths (ALGORITHMS.md 9.2). Private: call topology.py.
+"""Numba kernel of the state classifier's free depths (docs/algorithms.md §9.2). Private: call topology.py.
 
 Arrays in, arrays out; never raises. The region is ``(ny, nx)`` log-odds indexed ``[iy, ix]``, row 0 at the
 lowest y, cell (ix, iy) covering ``[ox + ix res, ox + (ix + 1) res)`` in x (likewise in y).

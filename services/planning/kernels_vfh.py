@@ -1,4 +1,4 @@
-"""Numba kernels of the HIMM histogram grid and the VFH polar histogram (ALGORITHMS.md 6). Private: call vfh.py.
+"""Numba kernels of the HIMM histogram grid and the VFH polar histogram (docs/algorithms.md §6). Private: call vfh.py.
 
 Arrays in, arrays out; the kernels never raise. A certainty grid is ``(ny, nx) uint8`` indexed ``[iy, ix]``,
 row 0 at the lowest y; cell (ix, iy) covers ``[ox + ix res, ox + (ix + 1) res)`` in x (likewise in y).
@@ -62,7 +62,7 @@ def _himm_update(
     grid: np.ndarray, ox: float, oy: float, res: float, poses: np.ndarray, ranges: np.ndarray,
     max_ranges: np.ndarray, increment: int, decrement: int, cv_max: int, growth: bool, no_echo_clears: bool,
 ) -> int:
-    """Apply the readings in order (ALGORITHMS.md 6.1); returns how many changed the grid.
+    """Apply the readings in order (docs/algorithms.md §6.1); returns how many changed the grid.
 
     A reading is an echo if ``0 <= r < max_range``; otherwise (NaN, inf, at or past max range) it is a no-echo,
     which clears its axis up to max range when ``no_echo_clears`` and is skipped otherwise. Readings with a
@@ -135,7 +135,7 @@ def _polar_histogram(
 
 @_kernel
 def _smooth_circular(h: np.ndarray, l_half: int) -> np.ndarray:
-    """h'_k = sum_{q=-(l-1)}^{l-1} (l - |q|) h_{k+q} / (2 l - 1), indices modulo n (ALGORITHMS.md 6.2)."""
+    """h'_k = sum_{q=-(l-1)}^{l-1} (l - |q|) h_{k+q} / (2 l - 1), indices modulo n (docs/algorithms.md §6.2)."""
     n = h.shape[0]
     out = np.zeros(n, dtype=np.float64)
     for k in range(n):

@@ -1,4 +1,4 @@
-"""Global map as a state graph (ALGORITHMS.md 9; [S3] 4.2, Eq. 14). Library code, no I/O.
+"""Global map as a state graph (docs/algorithms.md §9; [S3] 4.2, Eq. 14). Library code, no I/O.
 
 States are classified local structures, optionally with a coarse zone against perceptual aliasing
 (``"corridor@4,3"``: class, then the 2 m cell of the pose). Arcs are the 7 turning actions

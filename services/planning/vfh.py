@@ -1,10 +1,10 @@
-"""HIMM histogram grid and VFH steering (ALGORITHMS.md 6; Borenstein & Koren 1991). Library code, no I/O.
+"""HIMM histogram grid and VFH steering (docs/algorithms.md §6; Borenstein & Koren 1991). Library code, no I/O.
 
     grid = HistogramGrid(resolution_m=0.1, size_cells=(207, 147))
     grid.add_readings(sensor_poses, ranges_m, max_range_m)      # per sonar firing, at the robot's pose
     result = grid.steer(pose, target_xy, VfhParams())           # heading_rad (None if blocked), speed_factor
 
-Choices where ALGORITHMS.md 6 leaves one open:
+Choices where the papers leave one open (docs/algorithms.md §6):
 
 - HIMM (6.1): I+ = 3, then the growth-rate operator with floor (C stays an integer), then I- = 1 along the
   Bresenham line from the sensor cell to the hit cell, hit cell excluded. A no-echo reading (NaN, or a range
@@ -54,7 +54,7 @@ CV_MAX = 15
 
 @dataclass(frozen=True)
 class HimmParams:
-    """Histogram-grid update of ALGORITHMS.md 6.1."""
+    """Histogram-grid update of docs/algorithms.md §6.1."""
 
     increment: int = 3
     decrement: int = 1
@@ -64,7 +64,7 @@ class HimmParams:
 
 @dataclass(frozen=True)
 class VfhParams:
-    """VFH of ALGORITHMS.md 6.2; ``h_m`` None means 2 tau."""
+    """VFH of docs/algorithms.md §6.2; ``h_m`` None means 2 tau."""
 
     window_cells: int = 33
     n_sectors: int = 72
@@ -169,7 +169,7 @@ def sector_of(angle_rad: float, n_sectors: int = 72) -> int:
 
 
 def smooth_histogram(raw: ArrayLike, smoothing_l: int = 5) -> NDArray[np.float64]:
-    """Circular triangular smoothing of ALGORITHMS.md 6.2 (divisor 2 l - 1): ``(n,) float64``."""
+    """Circular triangular smoothing of docs/algorithms.md §6.2 (divisor 2 l - 1): ``(n,) float64``."""
     h = np.ascontiguousarray(raw, dtype=np.float64)
     if h.ndim != 1 or not 1 <= smoothing_l <= h.shape[0] // 2:
         msg = f"need a 1-D histogram and 1 <= smoothing_l <= n / 2, got shape {h.shape}, l = {smoothing_l}"
@@ -217,7 +217,7 @@ def choose_heading(
     yaw_rad: float | None = None,
     masked: ArrayLike | None = None,
 ) -> Heading:
-    """The valley decision of ALGORITHMS.md 6.2 on a smoothed histogram; bearings in the map frame.
+    """The valley decision of docs/algorithms.md §6.2 on a smoothed histogram; bearings in the map frame.
 
     ``yaw_rad`` (the robot's heading) only breaks ties between options equally close to the target sector.
     ``masked`` ``(n,) bool`` sectors count as blocked whatever their density (``HistogramGrid.near_mask``).
@@ -276,7 +276,7 @@ def _valley_headings(
 
 
 def density_speed_factor(density_ahead: float, h_m: float) -> float:
-    """V' / V_max = 1 - min(h'_c, h_m) / h_m (ALGORITHMS.md 6.2)."""
+    """V' / V_max = 1 - min(h'_c, h_m) / h_m (docs/algorithms.md §6.2)."""
     return 1.0 - min(max(density_ahead, 0.0), h_m) / h_m
 
 

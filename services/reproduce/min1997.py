@@ -1,28 +1,28 @@
 """Reproduction of [S1] (Min, Cho, Lee, Park 1997), Table 2 / Fig. 6 / Fig. 7, on the synthetic scenario.
 
-The paper's Fig. 5 room is not recoverable, so this runs the stand-in of ALGORITHMS.md 5.3: the
+The paper's Fig. 5 room is not recoverable, so this runs the stand-in of docs/algorithms.md §5.3: the
 7 x 11 m room G1 (surfaces through 0.25 m cell centres) or G2 (surfaces at non-aligned offsets), a
 28 x 44 grid of 0.25 m cells at origin (0, 0), 2.5 laps of the 19.5 m loop (48.75 m, 10 turns of
 90 deg), 24 sonars on a 0.3 m ring fired every 0.25 m of commanded travel (196 firings), 31 rays
 per 30 deg beam, 4 m maximum range, range noise N(0, (0.01 r + 0.005)^2), no specular misses, and
-the Table 1 motion error drawn once per commanded segment. The four cases of Table 2 (ALGORITHMS.md 3.8):
+the Table 1 motion error drawn once per commanded segment. The four cases of Table 2 (docs/algorithms.md §3.8):
 
 - Case 1: no motion error; the map is built with the exact pose and the conventional ("old",
   halting-probability, Eq. 5) update.
 - Case 2: the true motion carries the Table 1 errors; the map uses the dead-reckoned (commanded)
   pose as if it were exact, old update.
-- Case 3: as Case 2, plus the pose covariance of the Table 1 segment model (ALGORITHMS.md 1.4) and
+- Case 3: as Case 2, plus the pose covariance of the Table 1 segment model (docs/algorithms.md §1.4) and
   the uncertainty-aware update of 3.4-3.6 (``integrate_readings_uncertain(model="uncertainty")``).
 - Case 4: as Case 2, plus the same covariance and the old update with the occupied region widened
   by the 90% ellipse (``model="case4"``).
 
 Common random numbers: for one seed every case uses the same sonar-noise stream, and Cases 2-4
 share the same true path and the same ranges (the simulation is run once and cached); Case 1's
-true path is the commanded one. Quality is [S1]'s weighted match (ALGORITHMS.md 4) with clamp
+true path is the commanded one. Quality is [S1]'s weighted match (docs/algorithms.md §4) with clamp
 eps = 1e-3, against the exact ideal map (G1 178 occupied / 983 empty cells, G2 178 / 929).
 
 Entry points: ``run_case`` (one map), ``reproduce`` (seeds x geometries x cases, with the summary
-statistics of ALGORITHMS.md 5.4) and ``main`` (the ``sonarmap reproduce min1997`` command line).
+statistics of docs/algorithms.md §5.4) and ``main`` (the ``sonarmap reproduce min1997`` command line).
 """
 
 from __future__ import annotations
@@ -76,9 +76,9 @@ EPS = 1e-3
 LAPS = 2.5
 FIRE_EVERY_M = 0.25
 SENSORS = "ring24"
-SONAR_MODEL = SonarModel(max_incidence_deg=None)  # ALGORITHMS.md 5.3: no specular misses
+SONAR_MODEL = SonarModel(max_incidence_deg=None)  # docs/algorithms.md §5.3: no specular misses
 # The simulated sonar of [S1] has neither specular misses nor multipath: every occupied cell in the beam
-# echoes (a0 = 0.9, ALGORITHMS 2.3) and its free evidence holds to the 4 m range. The rest are the defaults.
+# echoes (a0 = 0.9, docs/algorithms.md §2.3) and its free evidence holds to the 4 m range. The rest are the defaults.
 PARAMS = SonarModelParams(a0=0.9, free_full_m=4.0, free_zero_m=4.5)
 
 
@@ -123,7 +123,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 @lru_cache(maxsize=128)
 def simulate(geometry: str, seed: int, *, motion_error: bool) -> Trajectory:
-    """The run of ALGORITHMS.md 5.3 for one seed, with (True) or without the Table 1 motion error.
+    """The run of docs/algorithms.md §5.3 for one seed, with (True) or without the Table 1 motion error.
 
     SimRobot's seed fixes both random streams (motion, sonar noise), so the sonar noise is the same
     with and without motion error, and every case with error sees the same true path and ranges.
@@ -334,7 +334,7 @@ def _median(values: Sequence[float]) -> float:
 
 @dataclass
 class GeometrySummary:
-    """Results of every case and seed on one geometry (ALGORITHMS.md 5.4)."""
+    """Results of every case and seed on one geometry (docs/algorithms.md §5.4)."""
 
     geometry: str
     seeds: list[int]
@@ -558,7 +558,7 @@ def build_parser(prog: str = "sonarmap reproduce min1997") -> argparse.ArgumentP
     ap = argparse.ArgumentParser(
         prog=prog,
         description="Reproduce Min et al. 1997 (Table 2, Fig. 6/7) on the synthetic room of "
-        "ALGORITHMS.md 5.3.",
+        "docs/algorithms.md §5.3.",
     )
     ap.add_argument("--seeds", type=int, default=8, help="run seeds 0..N-1 (default 8)")
     ap.add_argument("--geometry", choices=("G1", "G2", "both"), default="both")

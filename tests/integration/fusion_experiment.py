@@ -4,7 +4,7 @@ bench/bench_fusion.py.
 A simulated run (clients/sim/fusion_world.py, fusion_corridor.py) is mapped several ways straight into
 TileMaps with services.mapper.fusion.integrate_scan, one scan after the other (no server: for one robot
 the mapper's assembled global map is this direct update). Every reading is integrated, or with
-``rate_limit`` only those of ALGORITHMS.md 2.6: a sensor's reading counts if the sensor has moved a cell
+``rate_limit`` only those of docs/algorithms.md §2.6: a sensor's reading counts if the sensor has moved a cell
 or turned 5 deg since its last counted one (a sonar with no echo is not counted, as the mapper's
 per-sensor path does). Every variant reads the same scans: "sonar only" the 16 sonar columns, the fused
 ones all 24. Scores are
@@ -42,7 +42,7 @@ VARIANTS: dict[str, Variant] = {
     "gated": Variant("gated"),
     "gated, plain 8.3 rules": Variant("gated", FusionRules(clear_ir_axis=False, truncate_ir_no_echo=False)),
     "ci": Variant("ci"),
-    # The conventional cone model of ALGORITHMS.md 2.5 in place of the halting model, for comparison.
+    # The conventional cone model of docs/algorithms.md §2.5 in place of the halting model, for comparison.
     "conventional: sonar only": Variant(None, sonar_model="simplified"),
     "conventional: independent": Variant("independent", sonar_model="simplified"),
     "conventional: gated": Variant("gated", sonar_model="simplified"),

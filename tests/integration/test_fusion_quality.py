@@ -14,7 +14,7 @@ medians over seeds; the figures below are seeds 0-4 of this test's 2.25-lap corr
 sonar hears the walls' corners and, within 2 m, their edges (door jambs, casings, leaf ends), as real sonar
 does (clients/sim/sonar.py):
 
-- The wide beam narrows doorways. With the conventional cone model (ALGORITHMS.md 2.5), the sonar alone
+- The wide beam narrows doorways. With the conventional cone model (docs/algorithms.md §2.5), the sonar alone
   keeps only 0.67-0.68 of the corridor's doorway cells free at 5 cm (0.30-0.32 occupied): every echo off
   a jamb paints the arc across the gap. The halting model (the default) narrows them by about a cell
   beside each jamb: 0.931-0.937 free.

@@ -3,7 +3,7 @@
 Three deployments, each with its own router: passwords only, TLS client certificates plus passwords,
 TLS client certificates only. In each: every bad identity is refused (the session does not open, or
 what it sends reaches no one), and the access-control matrix holds, checked on the receiving side
-(a denied put raises nothing on the publisher, ZENOH.md). Absence is shown without sleeping: after
+(a denied put raises nothing on the publisher, docs/zenoh.md). Absence is shown without sleeping: after
 the puts that must vanish, a sentinel that must arrive follows them through the router, which
 forwards each link's messages in order, so once the sentinel is in, nothing denied is still on its
 way (only a bad identity's own link gets a short drain, its sentinel cannot share that link). Last,

@@ -1,6 +1,6 @@
-"""Reproduction of [S1] Table 2 / Fig. 6 / Fig. 7 on the synthetic scenario (ALGORITHMS.md 5.3, 5.4).
+"""Reproduction of [S1] Table 2 / Fig. 6 / Fig. 7 on the synthetic scenario (docs/algorithms.md §5.3, 5.4).
 
-Checks 1-4 of ALGORITHMS.md 5.4 over ``N_SEEDS`` seeds on G1 and G2; check 5 (Case 3 against
+Checks 1-4 of docs/algorithms.md §5.4 over ``N_SEEDS`` seeds on G1 and G2; check 5 (Case 3 against
 Case 4) is printed, not asserted. Also the harness itself: common random numbers, the curves, the
 command line's JSON and PNG output.
 """
@@ -90,7 +90,7 @@ def test_gap_closure(summary: Summary, geometry: str) -> None:
 
 @pytest.mark.slow
 def test_report_case3_against_case4(summary: Summary, capsys: pytest.CaptureFixture[str]) -> None:
-    # 5.4 check 5: reported, never asserted (ALGORITHMS.md 3.9: the order of Cases 3 and 4 is not robust).
+    # 5.4 check 5: reported, never asserted (docs/algorithms.md §3.9: the order of Cases 3 and 4 is not robust).
     with capsys.disabled():
         print("\n" + min1997.format_table(summary))
         for g, s in summary.geometries.items():
@@ -121,7 +121,7 @@ def test_common_random_numbers() -> None:
 
 
 def test_pose_covariance_follows_the_segment_model() -> None:
-    # ALGORITHMS.md 1.4: C = D^2 C_M per straight segment, turns separate segments (not one mixed arc).
+    # docs/algorithms.md §1.4: C = D^2 C_M per straight segment, turns separate segments (not one mixed arc).
     from services.mapper.pose import C_MOVE_SIM, C_TURN_SIM
 
     traj = simulate("G1", 0, motion_error=True)

@@ -403,7 +403,7 @@ def test_single_wall_gives_one_segment_with_its_line_and_extent() -> None:
 
 
 def test_alg_7_5_check_ideal_ring() -> None:
-    """ALGORITHMS.md 7.5 [VER]: normal 100 deg, rho 2 m, ideal 16-ring (L = 0.2 m) along x, a scan every 0.2 m
+    """docs/algorithms.md §7.5: normal 100 deg, rho 2 m, ideal 16-ring (L = 0.2 m) along x, a scan every 0.2 m
     over 2 m, a specular return iff the normal lies within the beam, 1% noise: |d theta| < 1.5 deg, |d rho| <
     0.03 m. The isolation radius is widened to 0.3 m: these returns are 0.2 m apart by construction."""
     normal = math.radians(100.0)

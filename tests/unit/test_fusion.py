@@ -3,7 +3,7 @@ dynamic layer.
 
 The kernel twins enumerate every cell of a box around the sensor: the cells a ray passes come from clipping
 the ray against each cell square (not a DDA), the cone from atan2, and the fused / cleared update sorts the
-whole footprint by (r, |phi|, iy, ix) and runs the full S/E/U recursion of ALGORITHMS.md 2.4 over all of it
+whole footprint by (r, |phi|, iy, ix) and runs the full S/E/U recursion of docs/algorithms.md §2.4 over all of it
 (no empty-region shortcut).
 """
 
@@ -346,7 +346,7 @@ def test_ir_kernel_matches_twin(seed: int) -> None:
 
 
 def _twin_recursion(q: np.ndarray, a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """ALGORITHMS.md 2.4 verbatim over n cells sorted by range: S, E forward, U backward (0/0 -> 1)."""
+    """docs/algorithms.md §2.4 verbatim over n cells sorted by range: S, E forward, U backward (0/0 -> 1)."""
     n = q.shape[0]
     s, e, u = np.ones(n + 1), np.zeros(n + 1), np.zeros(n)
     for k in range(n):

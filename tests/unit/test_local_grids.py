@@ -1,4 +1,4 @@
-"""Local robot-centred grids and their assembly into the global map (ALGORITHMS.md 10)."""
+"""Local robot-centred grids and their assembly into the global map (docs/algorithms.md §10)."""
 
 from __future__ import annotations
 

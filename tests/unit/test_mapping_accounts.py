@@ -138,7 +138,7 @@ def test_counts_per_reason_rate_limit_repeated_pose_no_echo() -> None:
     acc = account(service)
     assert acc["mapped"] == echoes
     assert acc["not_mapped"] == {"repeated_pose": 19 * echoes, "no_echo": 20 * silent}
-    # Creeping forward 1 cm a scan: the rate limit (ALGORITHMS.md 2.6), not a repeated pose.
+    # Creeping forward 1 cm a scan: the rate limit (docs/algorithms.md §2.6), not a repeated pose.
     creeping = [Observation(k + 1, "r1", "m", first.config, first.scan.model_copy(update={
         "seq": k, "stamp_ns": first.scan.stamp_ns + k * 10**8,
         "odom": first.scan.odom.model_copy(update={"x_m": first.scan.odom.x_m + 0.01 * k})})) for k in range(20)]

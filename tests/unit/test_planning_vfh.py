@@ -1,5 +1,5 @@
 """HIMM histogram grid and VFH steering (services/planning/vfh.py): kernels against slow twins, the reference
-densities of ALGORITHMS.md 6.2, valley and steering rules on hand-built histograms, and an office-world run
+densities of docs/algorithms.md §6.2, valley and steering rules on hand-built histograms, and an office-world run
 steered by VFH alone."""
 
 from __future__ import annotations
@@ -231,7 +231,7 @@ def test_recentre_keeps_world_content() -> None:
     assert grid.cv.sum() == 0
 
 
-# -- reference densities (ALGORITHMS.md 6.2) -------------------------------------------------------------------
+# -- reference densities (docs/algorithms.md §6.2) -------------------------------------------------------------------
 def _wall_histogram(distance_cells: int) -> np.ndarray:
     cv = np.zeros((33, 33), dtype=np.uint8)
     cv[:, 16 + distance_cells] = 15  # one cell thick, spanning the window

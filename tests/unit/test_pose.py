@@ -1,4 +1,4 @@
-"""Poses, Jacobians, the motion-error presets, the pose tracker and the 90% ellipse (ALGORITHMS.md 1)."""
+"""Poses, Jacobians, the motion-error presets, the pose tracker and the 90% ellipse (docs/algorithms.md §1)."""
 
 from __future__ import annotations
 

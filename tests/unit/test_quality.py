@@ -1,4 +1,4 @@
-"""Map-quality metrics: weighted match (ALGORITHMS.md 4), occupancy scores, alignment."""
+"""Map-quality metrics: weighted match (docs/algorithms.md §4), occupancy scores, alignment."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ from services.mapper.update_uncertain import _covariances
 
 
 def _numpy_prepare(pose, mounts, last_pose, ranges, is_sonar, min_move, min_turn, no_echo_free):  # noqa: PLR0917
-    """The mapper's rate limit as it was written in numpy (ALGORITHMS.md 2.6)."""
+    """The mapper's rate limit as it was written in numpy (docs/algorithms.md §2.6)."""
     poses = sensor_world_poses(pose, mounts)
     echo = ~np.isnan(ranges)
     moved = np.hypot(poses[:, 0] - last_pose[:, 0], poses[:, 1] - last_pose[:, 1])
@@ -76,7 +76,7 @@ def test_random_walk_step_matches_the_numpy_propagation() -> None:
         cov = a @ a.T * 1e-3
         step = np.r_[rng.normal(0.0, 0.1, 2), rng.normal(0.0, 0.2)]
         ds = float(rng.uniform(0.0, 0.2))
-        # ALGORITHMS.md 1.4 in numpy: C_u = ds C_M' + |dtheta| C_T, C_M' turned by pi for a backward step.
+        # docs/algorithms.md §1.4 in numpy: C_u = ds C_M' + |dtheta| C_T, C_M' turned by pi for a backward step.
         f = np.diag([-1.0, -1.0, 1.0]) if step[0] < 0.0 else np.eye(3)
         c_u = ds * (f @ C_MOVE_SIM @ f) + abs(step[2]) * C_TURN_SIM
         c, s = math.cos(x[2]), math.sin(x[2])

@@ -1,7 +1,7 @@
 """Worlds of the real-like scenarios: a small room drawn from a seed, and a hall of smooth walls.
 
 Every coordinate is a multiple of 0.05 m plus the offset (0.013, 0.017) m, as in clients/sim/fusion_world.py,
-so no surface lies on a 0.05 or 0.1 m cell boundary (ALGORITHMS.md 2.3 pitfall: faces are 13 or 37 mm and
+so no surface lies on a 0.05 or 0.1 m cell boundary (docs/algorithms.md §2.3 pitfall: faces are 13 or 37 mm and
 17 or 33 mm off the 0.05 m lines). World bounds start at (0, 0), so ``ground_truth(world, s)`` with its
 default origin is aligned with a map whose origin is (0, 0).
 

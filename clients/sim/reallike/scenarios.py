@@ -190,7 +190,7 @@ def _patrol(
     for rec in recs:
         for _ in range(n_scans):
             rec.fire(rec.robot.next_scan())
-    # Streaming odometry at 10 Hz: the random-walk model (ALGORITHMS.md 1.4), as a user would pick it.
+    # Streaming odometry at 10 Hz: the random-walk model (docs/algorithms.md §1.4), as a user would pick it.
     return _assemble(name, world, recs, "random_walk", odometry)
 
 
