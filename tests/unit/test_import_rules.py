@@ -100,3 +100,26 @@ def test_the_closure_follows_lazy_imports_and_skips_typing_only_ones() -> None:
     assert "services.ingest.journal" in local and "sqlite3" in third
     assert "services.mapper.service" not in imports_of("services.mapper.map_state")
     assert "services.mapper.service" in imports_of("services.mapper.role")
+
+
+def test_every_subcommand_names_a_function_that_exists() -> None:
+    """services/cli.py names implementations as ``"module:function"``: each must be a top-level function of
+    a module in the tree (read with ast, so nothing of the role is imported here)."""
+    import argparse
+    import ast
+
+    from services.cli import build_parser
+    from tests.import_graph import module_file
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    named = {name: p.get_default("func") for name, p in sub.choices.items()}
+    strings = {name: f for name, f in named.items() if isinstance(f, str)}
+    assert {"serve", "ingest", "mapper", "api", "sim", "import"} <= set(strings), sorted(strings)
+    for name, target in strings.items():
+        module, _, func = target.partition(":")
+        path = module_file(module)
+        assert path is not None, (name, target)
+        defs = {n.name for n in ast.parse(path.read_text()).body if isinstance(n, ast.FunctionDef)}
+        assert func in defs, (name, target)
+    assert all(callable(f) for f in named.values() if not isinstance(f, str))
