@@ -133,7 +133,7 @@ def main() -> None:
         srv = ServeProcess(Path(tmp) / "data").start()
         # The clients read with the admin key (anonymous reads, --open-read, are rate-limited to 20/s).
         HEADERS["Authorization"] = f"Bearer {srv.admin_key}"
-        fleet = subprocess.Popen([sys.executable, "-m", "services.cli", "sim", "--connect", srv.zenoh_endpoint,
+        fleet = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sim", "--connect", srv.zenoh_endpoint,
                                   "--robots", str(args.robots), "--world", "office"], cwd=ROOT,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:

@@ -90,7 +90,7 @@ def publisher(endpoint: str, rate: float, seconds: float, tracks: int) -> None:
 
 
 def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[str, float]:
-    from services.cli import SWITCH_INTERVAL_S
+    from services.commands.cli import SWITCH_INTERVAL_S
 
     # As `sonarmap serve` sets it; --switch-interval compares (Python's default is 0.005 s).
     sys.setswitchinterval(SWITCH_S[0] if SWITCH_S else SWITCH_INTERVAL_S)

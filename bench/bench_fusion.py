@@ -41,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.mapper.fusion import inverse_variance, sigma_ir, sigma_sonar
+from services.mapper.sensor_fusion import inverse_variance, sigma_ir, sigma_sonar
 from services.mapper.kernels_ir import IRModelParams, integrate_cleared, integrate_fused, integrate_ir
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 def main() -> None:
     from clients.sim.robot import SimRobot
     from services.mapper.service import MapperService, MapperSettings
-    from services.observation import Observation
+    from services.runtime.observation import Observation
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--robots", type=int, default=125)

@@ -46,8 +46,8 @@ from clients.sim.reallike import SCENARIOS, ScenarioRun, scenario
 from clients.sim.scoring import F1_RATIO_TARGET, FALSE_FREE_TARGET, MapScores, Scorer
 from services.api.render import encode_png_grey, grey_shades
 from services.mapper.service import MapperService, MapperSettings
-from services.observation import Observation
-from services.quality import align_to_truth
+from services.runtime.observation import Observation
+from services.quality.scores import align_to_truth
 
 MODELS = ("default", "halting", "simplified", "uncertainty", "case4")
 RESOLUTIONS_M = (0.05, 0.10)

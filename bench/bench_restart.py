@@ -57,8 +57,8 @@ def restart(data_dir: Path, *, with_snapshot: bool) -> tuple[float, int]:
     from services.ingest.journal import Journal
     from services.ingest.service import IngestService
     from services.mapper.service import MapperService
-    from services.snapshot import restore
-    from services.snapshot_store import SnapshotStore, choose
+    from services.embedded.snapshot import restore
+    from services.runtime.snapshot_store import SnapshotStore, choose
 
     t0 = time.monotonic()
     journal = Journal(data_dir / "journal.sqlite3")
@@ -70,7 +70,7 @@ def restart(data_dir: Path, *, with_snapshot: bool) -> tuple[float, int]:
     mapper.wait_idle(timeout_s=7200.0)
     elapsed = time.monotonic() - t0
     if not with_snapshot:
-        from services.snapshot import take
+        from services.embedded.snapshot import take
 
         info = take(ingest, mapper, journal, SnapshotStore(data_dir / "snapshots"), compact=False)
         print(f"    snapshot at {info.jseq}: {info.bytes / 1e6:.1f} MB written in {info.seconds:.2f} s", flush=True)

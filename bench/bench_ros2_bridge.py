@@ -155,7 +155,7 @@ def start_bridges(args: argparse.Namespace, server: Any, ids: list[str]) -> list
     groups = [ids[i:i + args.per_process] for i in range(0, len(ids), args.per_process)]
     for group in groups:
         if args.per_process == 1:
-            cmd = [sys.executable, "-m", "services.cli", "ros2-bridge", "--connect", server.zenoh_endpoint,
+            cmd = [sys.executable, "-m", "services.commands.cli", "ros2-bridge", "--connect", server.zenoh_endpoint,
                    "--robot-id", group[0], "--map-id", group[0], "--layout", args.layout, "--namespace",
                    f"/{group[0]}", "--range-topics", "sonar", "--tf-static-topic", "tf_static", "--api-url",
                    server.base_url, "--api-key", str(server.admin_key), "--status-every", "3600",

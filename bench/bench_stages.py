@@ -150,7 +150,7 @@ def ingest_stages(msgs: list[tuple[str, str, bytes]], batch: int, tmp: Path) -> 
 
 def transport_stages(released: list[Any], batch: int) -> dict[str, int]:
     """The ingest -> mapper frames of the multi-process topology: encode at the ingest, decode at the mapper."""
-    from services.transport import decode_observations, encode_observations, observation_blobs
+    from services.runtime.transport import decode_observations, encode_observations, observation_blobs
 
     ns: dict[str, int] = defaultdict(int)
     cache: dict[int, Any] = {}
@@ -179,7 +179,7 @@ MAPPER_STAGES: list[tuple[str, str, str]] = [
     ("services.mapper.kernels", "_update_simplified", "kernel"),
     ("services.mapper.service:MapperService", "_fuse", "assembly"),
     ("services.mapper.service:MapperService", "_feed_lines", "line returns"),
-    ("services.mapper.features:Trajectories", "note", "trajectories"),
+    ("services.mapper.map_features:Trajectories", "note", "trajectories"),
     ("services.mapper.service", "integrate_scan", "fusion"),
     ("services.mapper.service", "integrate_ir", "fusion"),
     ("services.mapper.service", "integrate_scan_layers", "dynamic layer"),

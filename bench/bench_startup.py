@@ -72,7 +72,7 @@ def _stop(proc: subprocess.Popen[str]) -> None:
 
 def measure(repo: Path, runs: int) -> dict[str, list[tuple[float, float, bool]]]:
     env = dict(os.environ, PYTHONPATH=str(repo), PYTHONDONTWRITEBYTECODE="1")
-    cmd = [sys.executable, "-m", "services.cli"]
+    cmd = [sys.executable, "-m", "services.commands.cli"]
     out: dict[str, list[tuple[float, float, bool]]] = {role: [] for role in READY}
     for _ in range(runs):
         with tempfile.TemporaryDirectory() as tmp:

@@ -196,7 +196,7 @@ def main() -> None:
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         mapper_flags = [f"--mapper=m{k + 1}=load{k}" for k in range(args.mappers)]
-        topo = subprocess.Popen([sys.executable, "-m", "services.cli", "topology", "--router", endpoint,
+        topo = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "topology", "--router", endpoint,
                                  "--data-dir", tmp, "--apis", "1", "--http-port", str(port), *mapper_flags],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert topo.stdout is not None

@@ -134,7 +134,7 @@ def _gzip_ratio(srv: ServeProcess) -> float:
 def fleet(driver: Any, robots: int, fps_s: float, follow_s: float, intervals: list[int]) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         srv = ServeProcess(Path(tmp) / "data").start()
-        sim = subprocess.Popen([sys.executable, "-m", "services.cli", "sim", "--connect", srv.zenoh_endpoint,
+        sim = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sim", "--connect", srv.zenoh_endpoint,
                                 "--robots", str(robots), "--world", "office"], cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:

@@ -109,11 +109,11 @@ def main() -> None:
         secure, data = Path(tmp) / "secure", Path(tmp) / "data"
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         robots = ",".join(f"soak{k + 1}" for k in range(args.robots))
-        subprocess.run([py, "-m", "services.cli", "secure-config", "--out", str(secure), "--robots", robots,
+        subprocess.run([py, "-m", "services.commands.cli", "secure-config", "--out", str(secure), "--robots", robots,
                         "--services", "ingest,mapper,api", "--listen", endpoint], cwd=ROOT, check=True,
                        capture_output=True)
         port = free_port()
-        topo = subprocess.Popen([py, "-m", "services.cli", "topology", "--secure", str(secure), "--data-dir",
+        topo = subprocess.Popen([py, "-m", "services.commands.cli", "topology", "--secure", str(secure), "--data-dir",
                                  str(data), "--apis", "1", "--http-port", str(port)], cwd=ROOT,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert topo.stdout is not None

@@ -1,6 +1,6 @@
 """The map data one role hands another: regions, tiles, tile changes and local grids (numpy arrays with
 their frame). The mapper builds them, the api serves them (services/api/backend.py), and in a deployment
-of several processes services/transport.py carries them over zenoh.
+of several processes services/runtime/transport.py carries them over zenoh.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The sensor models and fusion modes a map can be made with: every name, and what each model needs, in
-one place. The command line offers these names (services/flags.py), the mapper runs them
+one place. The command line offers these names (services/commands/flags.py), the mapper runs them
 (services/mapper/service.py picks each model's update from ``needs_covariance`` and ``conventional``), and
 the maps record them. docs/sensor_model.md derives the models.
 """
@@ -23,7 +23,7 @@ class SensorModel:
     # conventional update (services/mapper/update.py).
     needs_covariance: bool
     # The conventional update the model falls back to where readings carry no covariance: a conventional
-    # map's per-scan IR fusion and the dynamic layer (services/mapper/fusion.py, dynamic.py).
+    # map's per-scan IR fusion and the dynamic layer (services/mapper/sensor_fusion.py, dynamic.py).
     conventional: ConventionalModel
     summary: str  # one line for --help
 

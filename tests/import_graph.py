@@ -3,7 +3,7 @@
 An edge is any ``import`` or ``from ... import`` of a local package (``services``, ``schemas``,
 ``clients``), at module level or inside a function (a lazy import still runs in the process that calls
 it), except under ``if TYPE_CHECKING:``, which never runs. Third-party imports are kept by their top-level
-name. A ``"module:function"`` string (how services/cli.py names a subcommand's implementation) is not an
+name. A ``"module:function"`` string (how services/commands/cli.py names a subcommand's implementation) is not an
 import: that module is loaded only by the subcommand that names it.
 """
 

@@ -16,7 +16,7 @@ key's rate: 429 with Retry-After. With ``open_read``, requests without a key may
 per client address); a bad key is still refused. Refused credentials are rate-limited too, per client
 address (``failed_rate_per_s``, ``failed_burst``): past that a client gets 429 instead of 401, so
 guessing keys or hammering without one costs the server little. A revoked key stops working within a
-second (services/api_keys.py: the store follows its file).
+second (services/runtime/api_keys.py: the store follows its file).
 
 ``document_security`` puts this in the OpenAPI document: a bearer security scheme (and the
 ``access_token`` query form), the scopes' routes marked with it, and their 401, 403 and 429 responses.
@@ -35,7 +35,7 @@ from fastapi import FastAPI
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.api.errors import PROBLEM_MEDIA_TYPE, problem_response
-from services.api_keys import SCOPES, ApiKey, KeyStore, ScopeName, ensure_store, new_key
+from services.runtime.api_keys import SCOPES, ApiKey, KeyStore, ScopeName, ensure_store, new_key
 
 # Longest query string accepted (bbox and a few numbers need far less).
 MAX_QUERY_BYTES = 2048

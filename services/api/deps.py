@@ -16,7 +16,7 @@ from schemas.keys import ID_PATTERN
 from services.api.backend import MapBackend
 from services.api.cache import Bbox, RenderCache
 from services.api.picture import MAX_SCALE, PictureOptions
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 
 _BBOX_MAX_CHARS = 200
 _BBOX_HELP = (

@@ -27,7 +27,7 @@ from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from schemas.api import Problem
-from services.errors import BadRequestError, NotFoundError, RegionTooLargeError, UnavailableError
+from services.runtime.errors import BadRequestError, NotFoundError, RegionTooLargeError, UnavailableError
 
 logger = logging.getLogger(__name__)
 

@@ -29,8 +29,8 @@ from services.api.picture import (
     to_rgb,
     upscale,
 )
-from services.errors import BadRequestError
 from services.planning.costmap import COST_INSCRIBED, PALETTE, Costmap, costmap_to_rgb
+from services.runtime.errors import BadRequestError
 
 LINE_RGB = (220, 30, 30)
 GRID_LEGEND: tuple[LegendEntry, ...] = (

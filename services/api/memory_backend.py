@@ -20,7 +20,7 @@ from schemas.api import Bounds, Health, MapSummary, RobotState
 from schemas.grid import TILE_CELLS
 from services.api.backend import MAX_REGION_CELLS, ChangeBatch, LocalGridData, Region, TileData
 from services.api.cache import Bbox
-from services.errors import BadRequestError, NotFoundError, RegionTooLargeError, UnavailableError
+from services.runtime.errors import BadRequestError, NotFoundError, RegionTooLargeError, UnavailableError
 
 # Cell indices beyond this are not exactly representable in the float arithmetic of a bbox.
 _MAX_CELL_INDEX = 2.0**52

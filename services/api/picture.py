@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.api.font5x7 import GLYPH_H, text_mask, text_width_px
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 
 RGB = tuple[int, int, int]
 LegendEntry = tuple[RGB, str]

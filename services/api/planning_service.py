@@ -32,12 +32,12 @@ from schemas.api import (
 )
 from schemas.grid import L_MAX
 from services.api.backend import MAX_REGION_CELLS, MapBackend, Region
-from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
 from services.planning.astar import PlanResult, plan_path
 from services.planning.cache import Bbox, CostmapCache, CostmapKey, CostmapParams
 from services.planning.costmap import MAX_COSTMAP_CELLS, Costmap, build_costmap
 from services.planning.errors import PlannerBusyError
 from services.planning.vfh import SteerResult, VfhParams, from_occupancy
+from services.runtime.errors import BadRequestError, NotFoundError, RegionTooLargeError
 
 DYNAMIC_LETHAL_LOG_ODDS = 0.85
 PLAN_MARGIN_M = 1.0

@@ -20,9 +20,9 @@ from schemas.api import Ellipse, Health, MapSummary, RobotState
 from schemas.keys import KeySpace
 from services.api.accounts import merge_accounts
 from services.api.backend import ChangeBatch, LocalGridData, Region, TileData
-from services.errors import UnavailableError
-from services.geometry import ellipse90
-from services.transport import array_of, get_all, get_one, raise_error, unframe
+from services.runtime.errors import UnavailableError
+from services.runtime.geometry import ellipse90
+from services.runtime.transport import array_of, get_all, get_one, raise_error, unframe
 
 Bbox = tuple[float, float, float, float]
 

@@ -1,4 +1,4 @@
-"""``sonarmap api``: a stateless api replica's process (its flags: services/roles.py ``add_api``)."""
+"""``sonarmap api``: a stateless api replica's process (its flags: services/commands/roles.py ``add_api``)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import logging
 import threading
 
 from schemas.keys import KeySpace
-from services.logs import setup_logging
-from services.roles import open_session
+from services.commands.roles import open_session
+from services.runtime.logs import setup_logging
 
 log = logging.getLogger("sonarmap")
 

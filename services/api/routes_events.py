@@ -50,7 +50,7 @@ from services.api.backend import MapBackend
 from services.api.deps import BackendDep, MapIdPath
 from services.api.routes_planning import PlanningDep
 from services.api.routes_tiles import _tile_versions  # the snapshot of /updates, shared
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 
 router = APIRouter(prefix="/v1/maps", tags=["events"])
 

@@ -18,7 +18,7 @@ from services.api.backend import MapBackend
 from services.api.deps import BackendDep, MapIdPath, PictureDep
 from services.api.map_pictures import lines_png, title_text
 from services.api.picture import PictureOptions
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 
 router = APIRouter(prefix="/v1/maps", tags=["lines"])
 

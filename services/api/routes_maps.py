@@ -25,7 +25,7 @@ from services.api.cache import Bbox, RenderCache, Rendered, RenderKey
 from services.api.deps import BackendDep, BboxDep, MapIdPath, PictureDep, RenderCacheDep, RobotIdPath
 from services.api.map_pictures import dynamic_png, grid_png, title_text
 from services.api.picture import PictureOptions
-from services.errors import BadRequestError, RegionTooLargeError
+from services.runtime.errors import BadRequestError, RegionTooLargeError
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
 

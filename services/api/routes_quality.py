@@ -10,9 +10,9 @@ from fastapi import APIRouter, Body, Query
 from schemas.api import Problem, QualityReport
 from services.api.deps import BackendDep, MapIdPath
 from services.api.render import probabilities
-from services.errors import BadRequestError
-from services.quality import blank_weighted_match, occupancy_scores, weighted_match
-from services.truth_io import TruthFormat, decode_truth
+from services.quality.scores import blank_weighted_match, occupancy_scores, weighted_match
+from services.quality.truth_io import TruthFormat, decode_truth
+from services.runtime.errors import BadRequestError
 
 router = APIRouter(prefix="/v1/maps", tags=["quality"])
 

@@ -28,7 +28,7 @@ from services.api import render
 from services.api.backend import MapBackend, Region, TileData
 from services.api.deps import BackendDep, MapIdPath
 from services.api.routes_maps import CACHE_CONTROL, if_none_match
-from services.errors import BadRequestError, NotFoundError
+from services.runtime.errors import BadRequestError, NotFoundError
 
 router = APIRouter(prefix="/v1/maps", tags=["tiles"])
 

@@ -18,7 +18,7 @@ from starlette.responses import Response
 from schemas.api import Problem
 from services.api.routes_maps import CACHE_CONTROL, if_none_match
 from services.api.viewer import asset_root
-from services.errors import NotFoundError
+from services.runtime.errors import NotFoundError
 
 router = APIRouter(tags=["viewer"])
 

@@ -53,8 +53,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from services.errors import BadRequestError
 from services.features import kernels_hough as kh
+from services.runtime.errors import BadRequestError
 
 _TWO_PI = 2.0 * math.pi
 _X, _Y, _YAW, _R, _HALF, _ROBOT, _VOTER, _RID = range(8)

@@ -6,7 +6,7 @@ restart reads the rows back in ``jseq`` order and rebuilds exactly the same stat
 
 Each journal has an identity (``journal_id``, random, made with the file) that snapshots record with
 their position, so a start can tell a replaced, deleted or foreign journal from the one a snapshot
-was taken of (services/snapshot.py ``choose``). An unreadable file (truncated, damaged, not SQLite)
+was taken of (services/embedded/snapshot.py ``choose``). An unreadable file (truncated, damaged, not SQLite)
 raises JournalError with what to do, never a raw sqlite3 traceback.
 """
 
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from services.datadir import create_private, private_dir, private_file
-from services.errors import JournalError
+from services.runtime.datadir import create_private, private_dir, private_file
+from services.runtime.errors import JournalError
 
 EntryKind = Literal["config", "scan", "refused"]
 

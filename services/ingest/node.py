@@ -37,12 +37,13 @@ import zenoh
 
 from schemas.keys import KeySpace
 from schemas.wire import RobotConfig
-from services.errors import NotFoundError
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
-from services.observation import Observation
-from services.snapshot_store import SnapshotInfo, SnapshotStore, choose
-from services.transport import (
+from services.runtime.errors import NotFoundError
+from services.runtime.observation import Observation
+from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore, choose
+from services.runtime.snapshot_store import loads as snapshot_loads
+from services.runtime.transport import (
     QueryServer,
     encode_observations,
     frame,
@@ -232,7 +233,7 @@ class IngestNode:
             return
         jseq, data = found
         self.service.restore_bytes(data["ingest"])
-        self.releases = pickle.loads(data["releases"])  # our own snapshot file, never network input
+        self.releases = snapshot_loads(data["releases"])  # our own snapshot file, never network input
         self._mapper_floors = {k: v for k, v in dict(data.get("mappers", {})).items() if k not in self._forget}
         self.restored_jseq = jseq
 

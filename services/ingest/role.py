@@ -1,4 +1,4 @@
-"""``sonarmap ingest``: the ingest role's process (its flags: services/roles.py ``add_ingest``)."""
+"""``sonarmap ingest``: the ingest role's process (its flags: services/commands/roles.py ``add_ingest``)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import argparse
 import logging
 
 from schemas.keys import KeySpace
-from services.logs import setup_logging
-from services.roles import open_session, wait_for_signal
+from services.commands.roles import open_session, wait_for_signal
+from services.runtime.logs import setup_logging
 
 log = logging.getLogger("sonarmap")
 

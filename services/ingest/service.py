@@ -29,7 +29,8 @@ from services.ingest.journal import Journal
 from services.ingest.refusal_log import RefusalLog
 from services.ingest.state import IngestState, Outcome
 from services.ingest.takeover import TakeoverWatch
-from services.observation import Observation
+from services.runtime.observation import Observation
+from services.runtime.snapshot_store import loads as snapshot_loads
 
 log = logging.getLogger("sonarmap.ingest")
 
@@ -259,7 +260,7 @@ class IngestService:
 
     def restore_bytes(self, data: bytes) -> None:
         with self._lock:
-            self._state = pickle.loads(data)  # our own snapshot file, never input from the network
+            self._state = snapshot_loads(data)  # our own snapshot file, never input from the network
 
     # ------------------------------------------------------------------ views for the api
 

@@ -17,7 +17,7 @@ from schemas.errors import WireError
 from schemas.wire import MAX_PAYLOAD_BYTES, Reject, RejectReason, RobotConfig, Scan
 from services.ingest.journal import JournalEntry, PendingEntry
 from services.ingest.takeover import Conflict, TakeoverWatch
-from services.observation import Observation
+from services.runtime.observation import Observation
 
 # A robot may run this far ahead of its watermark; beyond, scans are refused with retry (memory bound).
 MAX_SEQ_AHEAD = 100_000

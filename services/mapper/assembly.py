@@ -26,9 +26,9 @@ from typing import Literal
 import numpy as np
 
 from schemas.grid import L_MAX
-from services.errors import BadRequestError
 from services.mapper.local_grid import Box, LocalGrid, union
 from services.mapper.tiles import TileMap, add_to_both
+from services.runtime.errors import BadRequestError
 
 AnchorPolicy = Literal["auto", "hold", "insert"]
 

@@ -10,7 +10,7 @@ without changing the layer (so reading never changes what a replay computes). A 
 tile's is applied without decay (time never runs backwards in a tile).
 
 Feed (``integrate_scan_layers``): the log-odds increments that each scan's static update (the fused
-pipeline of services.mapper.fusion) makes, with the positive ones kept only on cells the static map
+pipeline of services.mapper.sensor_fusion) makes, with the positive ones kept only on cells the static map
 believed free (L < 0) before the scan; negative ones everywhere. So the layer holds returns the static
 map does not explain (a person in a corridor), and forgets them when they are seen through again or in
 about T_d. Walls stay out: the halting model's explaining-away gives the cells in front of a known wall
@@ -31,12 +31,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas.grid import TILE_CELLS
 from schemas.models import FusionMode
-from services.errors import BadRequestError
-from services.mapper.fusion import FusionRules, SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams
+from services.mapper.sensor_fusion import FusionRules, SensorLayout, integrate_scan
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import sensor_world_poses
+from services.runtime.errors import BadRequestError
 
 DYNAMIC_L_MAX = 3.5
 T_DECAY_S = 30.0

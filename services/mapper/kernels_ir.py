@@ -48,7 +48,6 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from schemas.grid import L_MAX
-from services.errors import BadRequestError
 from services.mapper import beam_model as bm
 from services.mapper.kernels import _HALF_MAX, _halting_lambda_into, _inv_sigma_phi2, _inv_sigma_phi2_band
 from services.mapper.sensor_model import (
@@ -66,8 +65,9 @@ from services.mapper.sensor_model import (
 )
 from services.mapper.tiles import TileMap
 from services.mapper.update import MAX_REACH_CELLS, _echo_u8, _float_array, _groups, _window, check_positions
+from services.runtime.errors import BadRequestError
 
-# Layout of the packed IR parameters (services.mapper.fusion.IRModelParams).
+# Layout of the packed IR parameters (services.mapper.sensor_fusion.IRModelParams).
 I_L_OCC = 0
 I_L_FREE = 1
 I_NO_ECHO_WEIGHT = 2

@@ -16,7 +16,6 @@ import numpy as np
 
 from schemas.api import Bounds, MapSummary
 from schemas.models import FusionMode, SensorModelName
-from services.errors import BadRequestError, RegionTooLargeError
 from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
     AnchorPolicy,
@@ -27,10 +26,11 @@ from services.mapper.assembly import (
     sigma_eff_m,
 )
 from services.mapper.dynamic import DynamicLayer
-from services.mapper.features import GraphCache, Trajectories, WallLines
 from services.mapper.local_grid import Box, LocalGrid
 from services.mapper.local_grid import union as union_box
+from services.mapper.map_features import GraphCache, Trajectories, WallLines
 from services.mapper.tiles import TileMap
+from services.runtime.errors import BadRequestError, RegionTooLargeError
 
 # Change records kept per map for followers that reconnect (beyond it they resync).
 CHANGE_LOG = 4096
@@ -111,7 +111,7 @@ class MapState:
         self._published_accounts: dict[str, dict[str, Any]] = {}
         self.publish()
 
-    # Snapshots pickle a map whole (services/snapshot.py); the lock is recreated, the readers'
+    # Snapshots pickle a map whole (services/embedded/snapshot.py); the lock is recreated, the readers'
     # snapshot republished.
     def __getstate__(self) -> dict[str, object]:
         state = dict(self.__dict__)

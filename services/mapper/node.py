@@ -9,7 +9,7 @@ api's reads (summaries, regions, tiles, changes, local grids, poses) and the adm
 
 Snapshots (``snapshot_dir``): every ``snapshot_every_s`` once ``snapshot_min_obs`` more observations were
 applied, and at shutdown, the worker waits for the mapper to apply all it submitted and writes its maps,
-local grids, trackers and features with the next rseq expected per map (services/snapshot.py's store:
+local grids, trackers and features with the next rseq expected per map (services/embedded/snapshot.py's store:
 atomic, the newest two kept). A restart loads the newest and fetches only the observations after it,
 so it serves the same bytes as before the stop without re-mapping the whole journal.
 """
@@ -28,14 +28,14 @@ import zenoh
 
 from schemas.keys import KeySpace
 from schemas.wire import RobotConfig
-from services.datadir import atomic_write
-from services.errors import BadRequestError, NotFoundError, UnavailableError
 from services.mapper.regions import region_at
 from services.mapper.service import MapperService, MapperSettings
-from services.observation import Observation
-from services.progress import Progress
-from services.snapshot_store import SnapshotInfo, SnapshotStore
-from services.transport import (
+from services.runtime.datadir import atomic_write
+from services.runtime.errors import BadRequestError, NotFoundError, UnavailableError
+from services.runtime.observation import Observation
+from services.runtime.progress import Progress
+from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore
+from services.runtime.transport import (
     Handler,
     QueryServer,
     array_frame,

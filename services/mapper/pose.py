@@ -22,8 +22,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from services.errors import BadRequestError
 from services.mapper.scan_prep import random_walk_update
+from services.runtime.errors import BadRequestError
 
 MotionKind = Literal["segment", "random_walk"]
 MotionPreset = Literal["table1_sim", "table3_measured"]

@@ -8,9 +8,9 @@ import math
 import numpy as np
 
 from schemas.map_data import MAX_REGION_CELLS, Region
-from services.errors import RegionTooLargeError
 from services.mapper.assembly import clamp_read
 from services.mapper.service import MapperService
+from services.runtime.errors import RegionTooLargeError
 
 
 def region_at(mapper: MapperService, map_id: str, resolution_m: float,

@@ -1,5 +1,5 @@
-"""``sonarmap mapper``: the mapper role's process (its flags: services/roles.py ``add_mapper``), and the mapper
-settings from the mapping flags (services/flags.py), which ``serve`` shares."""
+"""``sonarmap mapper``: the mapper role's process (its flags: services/commands/roles.py ``add_mapper``), and the mapper
+settings from the mapping flags (services/commands/flags.py), which ``serve`` shares."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import argparse
 import logging
 
 from schemas.keys import KeySpace
-from services.flags import FUSIONS, MODELS, per_map_values
-from services.logs import setup_logging
+from services.commands.flags import FUSIONS, MODELS, per_map_values
+from services.commands.roles import open_session, wait_for_signal
 from services.mapper.service import MapperSettings
-from services.roles import open_session, wait_for_signal
+from services.runtime.logs import setup_logging
 
 log = logging.getLogger("sonarmap")
 
@@ -27,8 +27,8 @@ def mapper_settings(args: argparse.Namespace) -> MapperSettings:
 
 
 def cmd_mapper(args: argparse.Namespace) -> int:
-    from services.datadir import private_dir
     from services.mapper.node import MapperNode
+    from services.runtime.datadir import private_dir
 
     setup_logging(args.log_json)
     private_dir(args.data_dir)  # its snapshots hold the maps: 0700, as the ingest's and the server's

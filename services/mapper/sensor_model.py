@@ -18,8 +18,8 @@ from typing import Literal
 import numpy as np
 
 from schemas.grid import L_MAX
-from services.errors import BadRequestError
 from services.mapper.beam_model import prior_occupancy
+from services.runtime.errors import BadRequestError
 
 NoEcho = Literal["skip", "free"]
 

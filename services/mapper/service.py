@@ -25,10 +25,7 @@ import numpy as np
 from schemas.grid import TILE_CELLS
 from schemas.models import SENSOR_MODELS, UNCERTAIN_MODELS, FusionMode, OrderingName, SensorModelName, UncertainModel
 from schemas.wire import RobotConfig
-from services.datadir import atomic_write
-from services.errors import BadRequestError, NotFoundError
 from services.features.lines import WallSegment
-from services.geometry import K2_90
 from services.mapper.accounting import RobotAccount
 from services.mapper.assembly import (
     AnchorPolicy,
@@ -38,10 +35,9 @@ from services.mapper.assembly import (
     sigma_eff_m,
 )
 from services.mapper.dynamic import integrate_scan_layers
-from services.mapper.features import resolve_states
-from services.mapper.fusion import SensorLayout, integrate_scan
 from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
+from services.mapper.map_features import resolve_states
 from services.mapper.map_state import MapState
 from services.mapper.pose import MotionModel, PoseTracker
 from services.mapper.scan_prep import (
@@ -50,12 +46,17 @@ from services.mapper.scan_prep import (
     relative_covariance,
     uncertain_scan,
 )
+from services.mapper.sensor_fusion import SensorLayout, integrate_scan
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings, sensor_world_poses
 from services.mapper.update_uncertain import integrate_mapper_readings
-from services.observation import Observation
 from services.planning.topology import TopologyGraph
+from services.runtime.datadir import atomic_write
+from services.runtime.errors import BadRequestError, NotFoundError
+from services.runtime.geometry import K2_90
+from services.runtime.observation import Observation
+from services.runtime.snapshot_store import loads as snapshot_loads
 
 log = logging.getLogger("sonarmap.mapper")
 
@@ -798,7 +799,7 @@ class MapperService:
             data = state.dynamic.read_cells(ix0, iy0, width, height, state.last_stamp_ns)
             return data, ix0 * res, iy0 * res, state.version
 
-    # ------------------------------------------------------------------ snapshots (services/snapshot.py)
+    # ------------------------------------------------------------------ snapshots (services/embedded/snapshot.py)
 
     _SNAPSHOT_FIELDS = ("last_jseq", "readings_skipped", "readings_too_uncertain", "scan_seconds_total",
                         "assembly_seconds_total", "scan_seconds_buckets", "scans_timed")
@@ -821,7 +822,7 @@ class MapperService:
 
     def restore_bytes(self, data: bytes) -> None:
         """Load a snapshot's state (before any observation is applied; the file is our own)."""
-        state = pickle.loads(data)  # our own snapshot file, never input from the network
+        state = snapshot_loads(data)  # our own snapshot file, never input from the network
         for m in state["maps"].values():
             # The anchor policy is an operator's choice for the evidence to come, not part of the map's:
             # the current one applies (a snapshot from before "auto" existed says "hold").

@@ -17,8 +17,8 @@ import struct
 import numpy as np
 
 from schemas.grid import TILE_CELLS
-from services.errors import BadRequestError
 from services.mapper import kernels_assembly
+from services.runtime.errors import BadRequestError
 
 _INITIAL_CAPACITY = 4
 

@@ -9,10 +9,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from schemas.models import ConventionalModel
-from services.errors import BadRequestError
 from services.mapper import kernels
 from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
+from services.runtime.errors import BadRequestError
 
 Model = ConventionalModel
 

@@ -9,13 +9,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from schemas.models import UNCERTAIN_MODELS, OrderingName, UncertainModel
-from services.errors import BadRequestError
-from services.geometry import K2_90
 from services.mapper import kernels
 from services.mapper import kernels_uncertain as ku
 from services.mapper.sensor_model import SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
 from services.mapper.update import MAX_REACH_CELLS, _groups, _window, validated_readings
+from services.runtime.errors import BadRequestError
+from services.runtime.geometry import K2_90
 
 Ordering = OrderingName
 

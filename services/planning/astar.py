@@ -30,7 +30,6 @@ from typing import Literal
 
 import numpy as np
 
-from services.errors import BadRequestError
 from services.planning import kernels_astar as ka
 from services.planning.costmap import COST_INSCRIBED, COST_LETHAL, COST_MAX_GRADED, Costmap
 from services.planning.errors import (
@@ -40,6 +39,7 @@ from services.planning.errors import (
     PlanTimeoutError,
     StartBlockedError,
 )
+from services.runtime.errors import BadRequestError
 
 CostModel = Literal["octile", "uniform"]
 

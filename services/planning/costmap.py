@@ -35,8 +35,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from schemas.grid import FREE_THRESH, L_MAX, OCCUPIED_THRESH
-from services.errors import BadRequestError, RegionTooLargeError
 from services.planning import kernels_costmap as kc
+from services.runtime.errors import BadRequestError, RegionTooLargeError
 
 UnknownPolicy = Literal["allow", "penalise", "forbid"]
 

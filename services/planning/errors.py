@@ -1,6 +1,6 @@
-"""Errors of path planning; each derives from the services.errors class whose HTTP status it should get.
+"""Errors of path planning; each derives from the services.runtime.errors class whose HTTP status it should get.
 
-SonarmapError (services.errors)
+SonarmapError (services.runtime.errors)
  +-- BadRequestError (422)
  |    +-- PlanningRequestError     a planning request that cannot succeed (vfh.py raises it as is)
  |         +-- OutsideMapError     start or goal outside the costmap
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from services.errors import BadRequestError, UnavailableError
+from services.runtime.errors import BadRequestError, UnavailableError
 
 
 class PlanningRequestError(BadRequestError):

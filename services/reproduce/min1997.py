@@ -51,8 +51,8 @@ from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import integrate_readings, sensor_world_poses
 from services.mapper.update_uncertain import integrate_readings_uncertain
-from services.progress import Progress as ProgressBar
-from services.quality import WeightedMatch, blank_weighted_match, weighted_match
+from services.quality.scores import WeightedMatch, blank_weighted_match, weighted_match
+from services.runtime.progress import Progress as ProgressBar
 
 Geometry = Literal["G1", "G2"]
 Ordering = OrderingName

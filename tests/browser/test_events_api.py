@@ -26,7 +26,7 @@ from schemas.api import (
     ViewerRobot,
 )
 from services.api.routes_events import EventId
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from tests.browser.helpers import Event, LoggedMemoryBackend, Served, id_key, read_events, serve_backend
 
 pytestmark = pytest.mark.integration

@@ -12,7 +12,7 @@ import pytest
 
 from services.api.app import ApiSettings
 from services.api.auth import AuthSettings
-from services.api_keys import ensure_store
+from services.runtime.api_keys import ensure_store
 from tests.browser.conftest import BrowserPage
 from tests.browser.helpers import LoggedMemoryBackend, serve_backend
 from tests.browser.test_viewer_memory import _SET_VIEW, MAP, T, plan_map, robot

@@ -12,7 +12,7 @@ from clients.sim.robot import SimRobot
 from schemas.codec import encode
 from schemas.keys import KeySpace
 from schemas.zenoh_conf import zenoh_config_json5
-from services.embedded import EmbeddedBackend
+from services.embedded.backend import EmbeddedBackend
 from services.ingest.journal import Journal, PendingEntry
 from services.ingest.service import IngestService
 from services.mapper.service import MapperService

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from schemas.api import Problem
 from services.api.app import ApiSettings, create_app
-from services.embedded import EmbeddedBackend
+from services.embedded.backend import EmbeddedBackend
 from tests.asgi import SyncClient, open_client
 from tests.fuzz.conftest import MAP_ID, ROBOT_IDS
 from tests.fuzz.hostile import dumps, hostile_values

@@ -32,7 +32,7 @@ from schemathesis.generation import GenerationMode
 from services.api.app import ApiSettings, create_app
 from services.api.auth import AuthSettings, KeyStore, new_key
 from services.api.memory_backend import MemoryBackend
-from services.embedded import EmbeddedBackend
+from services.embedded.backend import EmbeddedBackend
 from tests.fuzz.conftest import MAP_ID, ROBOT_IDS
 
 MAX_EXAMPLES = 8

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from services.mapper.kernels_ir import IRModelParams, integrate_cleared, integrate_fused, integrate_ir
 from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams
 from services.mapper.tiles import TileMap

@@ -19,7 +19,7 @@ from schemas.wire import MAX_COORD_M, MountPose, Pose2D, RobotConfig, Scan, Sens
 from services.mapper.local_grid import LocalGrid
 from services.mapper.service import MapperService, MapperSettings
 from services.mapper.tiles import TileMap
-from services.observation import Observation
+from services.runtime.observation import Observation
 
 FUZZ = settings(max_examples=10, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

@@ -2,7 +2,7 @@
 bench/bench_fusion.py.
 
 A simulated run (clients/sim/fusion_world.py, fusion_corridor.py) is mapped several ways straight into
-TileMaps with services.mapper.fusion.integrate_scan, one scan after the other (no server: for one robot
+TileMaps with services.mapper.sensor_fusion.integrate_scan, one scan after the other (no server: for one robot
 the mapper's assembled global map is this direct update). Every reading is integrated, or with
 ``rate_limit`` only those of docs/algorithms.md §2.6: a sensor's reading counts if the sensor has moved a cell
 or turned 5 deg since its last counted one (a sonar with no echo is not counted, as the mapper's
@@ -24,7 +24,7 @@ import numpy as np
 from clients.sim.fusion_world import FusionMasks, FusionRun, FusionScores, score_map, scoring_masks, truth_grid
 from clients.sim.groundtruth import GroundTruth
 from schemas.models import FusionMode
-from services.mapper.fusion import FusionRules, SensorLayout, integrate_scan
+from services.mapper.sensor_fusion import FusionRules, SensorLayout, integrate_scan
 from services.mapper.tiles import TileMap
 from services.mapper.update import Model, sensor_world_poses
 

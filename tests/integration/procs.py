@@ -61,7 +61,7 @@ class _SonarmapProcess:
         return {"Authorization": f"Bearer {self.admin_key}"} if self.admin_key else {}
 
     def start(self, timeout_s: float = 180.0) -> Self:
-        cmd = [sys.executable, "-m", "services.cli", *self._argv()]
+        cmd = [sys.executable, "-m", "services.commands.cli", *self._argv()]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         ready = threading.Event()
@@ -182,7 +182,7 @@ def run_sim(endpoint: str, *args: str, timeout_s: float = 300.0, own_prefix: boo
     """``sonarmap sim``: robots sim1, sim2, ... unless ``args`` name a --robot-prefix, or ``own_prefix`` leaves the
     command its default (a random prefix per run)."""
     prefix = [] if own_prefix or "--robot-prefix" in args else ["--robot-prefix", "sim"]
-    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, *prefix, *args]
+    cmd = [sys.executable, "-m", "services.commands.cli", "sim", "--connect", endpoint, *prefix, *args]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False)
 
 

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.integration
 
 
 def sonarmap(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "services.commands.cli", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=120, check=False)
 
 
@@ -36,7 +36,7 @@ def test_every_command_has_a_description_and_every_default_is_shown() -> None:
     """Each subcommand's --help says what it does, and every option with a default names it."""
     import argparse
 
-    from services.cli import build_parser
+    from services.commands.cli import build_parser
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     missing = []

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.integration
 
 def serve_exit(data: Path) -> subprocess.CompletedProcess[str]:
     """``sonarmap serve`` expected to refuse at start: its exit code and output."""
-    cmd = [sys.executable, "-m", "services.cli", "serve", "--http-port", "0", "--zenoh-listen", "tcp/127.0.0.1:0",
+    cmd = [sys.executable, "-m", "services.commands.cli", "serve", "--http-port", "0", "--zenoh-listen", "tcp/127.0.0.1:0",
            "--data-dir", str(data)]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
 

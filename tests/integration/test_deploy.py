@@ -42,7 +42,7 @@ def test_systemd_units_run_the_roles() -> None:
 
 def test_one_host_topology_in_one_command(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "services.cli", "topology", "--router", endpoint, "--data-dir",
+    cmd = [sys.executable, "-m", "services.commands.cli", "topology", "--router", endpoint, "--data-dir",
            str(tmp_path / "data"), "--mapper", "m1=*", "--apis", "2", "--http-port", "0"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []

@@ -49,7 +49,7 @@ from clients.sim.groundtruth import FREE, GroundTruth
 from clients.sim.people import Crowd
 from clients.sim.world import point_segment_distance
 from services.mapper.dynamic import DYNAMIC_L_MAX, T_DECAY_S, DynamicLayer, integrate_scan_layers
-from services.mapper.fusion import SensorLayout
+from services.mapper.sensor_fusion import SensorLayout
 from services.mapper.tiles import TileMap
 from tests.integration.fusion_experiment import (
     BROKEN,

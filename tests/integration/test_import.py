@@ -51,7 +51,7 @@ def servers(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ServePro
 
 
 def sonarmap_import(endpoint: str, *args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "services.cli", "import", "--connect", endpoint, *args]
+    cmd = [sys.executable, "-m", "services.commands.cli", "import", "--connect", endpoint, *args]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
 
 

@@ -17,7 +17,7 @@ from schemas.wire import Ack, Pose2D, Reject, RejectReason, RobotConfig, Scan
 from schemas.zenoh_conf import zenoh_config_json5
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService, IngestSettings
-from services.observation import Observation
+from services.runtime.observation import Observation
 from tests.integration.procs import free_port, wait_until
 
 pytestmark = pytest.mark.integration

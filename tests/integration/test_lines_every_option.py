@@ -19,7 +19,7 @@ from clients.sim.people import Crowd
 from schemas.models import FusionMode, SensorModelName
 from schemas.presets import p3dx16
 from services.mapper.service import MapperService, MapperSettings
-from services.observation import Observation
+from services.runtime.observation import Observation
 
 pytestmark = pytest.mark.integration
 

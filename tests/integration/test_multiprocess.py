@@ -25,7 +25,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from schemas.keys import KeySpace
 from schemas.zenoh_conf import zenoh_config_json5
-from services.transport import get_one
+from services.runtime.transport import get_one
 from tests.integration.procs import ROOT, RoleProcess, Topology, serving, wait_until
 
 pytestmark = pytest.mark.integration
@@ -37,7 +37,7 @@ SCANS_PER_ROBOT = 150  # 15 simulated seconds at 10 Hz
 def run_fleets(endpoint: str) -> None:
     procs = []
     for map_id, (prefix, robots, seed) in FLEETS.items():
-        cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, "--robots", str(robots),
+        cmd = [sys.executable, "-m", "services.commands.cli", "sim", "--connect", endpoint, "--robots", str(robots),
                "--map-id", map_id, "--robot-prefix", prefix, "--duration", str(SCANS_PER_ROBOT / 10),
                "--speedup", "5", "--seed", seed]
         procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
@@ -106,7 +106,7 @@ def test_topology_matches_embedded_and_survives_replica_and_mapper_loss(tmp_path
 
 
 def _sim(endpoint: str, map_id: str, prefix: str, *, robots: int, scans: int, seed: str) -> None:
-    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", endpoint, "--robots", str(robots), "--map-id",
+    cmd = [sys.executable, "-m", "services.commands.cli", "sim", "--connect", endpoint, "--robots", str(robots), "--map-id",
            map_id, "--robot-prefix", prefix, "--duration", str(scans / 10), "--speedup", "5", "--seed", seed]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0 and " 0 unacked, 0 refused" in out.stdout + out.stderr, (out.stdout + out.stderr)[-2000:]

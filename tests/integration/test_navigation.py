@@ -148,7 +148,7 @@ def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: 
 
 
 def test_sim_navigate_command(server: ServeProcess) -> None:
-    cmd = [sys.executable, "-m", "services.cli", "sim", "--connect", server.zenoh_endpoint, "--api-key",
+    cmd = [sys.executable, "-m", "services.commands.cli", "sim", "--connect", server.zenoh_endpoint, "--api-key",
            str(server.admin_key), "--api-url", server.base_url, "--navigate-to", ",".join(str(v) for v in DEFAULT_GOAL),
            "--map-id", "nav-cli", "--robot-prefix", "cli", "--speedup", str(SPEEDUP), "--duration", "150"]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
@@ -158,7 +158,7 @@ def test_sim_navigate_command(server: ServeProcess) -> None:
     # Progress while it runs: where each robot is, every 10 simulated seconds and when one arrives.
     progress = [line for line in out.stdout.splitlines() if line.startswith("sonarmap sim: t=")]
     assert progress and "m to go" in progress[0] and "reached the goal" in progress[-1], out.stdout
-    bad_cmd = [sys.executable, "-m", "services.cli", "sim", "--navigate-to", "1,nan"]
+    bad_cmd = [sys.executable, "-m", "services.commands.cli", "sim", "--navigate-to", "1,nan"]
     bad = subprocess.run(bad_cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
     assert bad.returncode != 0 and "--navigate-to wants 2" in bad.stderr
     # Both runs were recorded by the server as robots of their own maps.

@@ -173,7 +173,7 @@ def test_live_samples_map_like_the_bag_import_and_the_map_comes_back_as_the_rest
 
             # The same run as a bag, imported with the robot's zenoh config and read back over HTTP.
             bag = write_bag(tmp_path, "mcap", config, scans, OPTIONS)
-            done = subprocess.run([sys.executable, "-m", "services.cli", "import", str(bag), "--zenoh-config",
+            done = subprocess.run([sys.executable, "-m", "services.commands.cli", "import", str(bag), "--zenoh-config",
                                    str(zenoh_file), "--robot-id", imported, "--map-id", imported, "--api-url",
                                    server.base_url, "--api-key", str(server.admin_key)],
                                   cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
@@ -235,7 +235,7 @@ def test_live_samples_map_like_the_bag_import_and_the_map_comes_back_as_the_rest
 
 def test_a_bad_robot_id_or_zenoh_config_is_a_clear_error(tmp_path: Path) -> None:
     def bridge(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "services.cli", "ros2-bridge", *args], cwd=ROOT,
+        return subprocess.run([sys.executable, "-m", "services.commands.cli", "ros2-bridge", *args], cwd=ROOT,
                               capture_output=True, text=True, timeout=60, check=False)
     bad_id = bridge("--robot-id", "a/b", "--connect", "tcp/127.0.0.1:9")
     assert bad_id.returncode == 2 and "error: --robot-id 'a/b' is not an id" in bad_id.stdout

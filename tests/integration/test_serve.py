@@ -21,7 +21,7 @@ from schemas.codec import decode, encode
 from schemas.keys import KeySpace
 from schemas.wire import Pose2D, Reject, RejectReason, RobotConfig, Scan
 from schemas.zenoh_conf import zenoh_config_json5
-from services.quality import blank_weighted_match, occupancy_scores, weighted_match
+from services.quality.scores import blank_weighted_match, occupancy_scores, weighted_match
 from tests.integration.procs import run_sim, serving, wait_until
 from tests.integration.test_lines_every_option import on_walls_fraction
 

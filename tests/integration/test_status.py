@@ -16,7 +16,7 @@ pytestmark = pytest.mark.integration
 
 
 def status(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", "status", *args], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "services.commands.cli", "status", *args], cwd=ROOT, capture_output=True,
                           text=True, timeout=60, check=False)
 
 
@@ -34,7 +34,7 @@ def test_status_prints_health_maps_and_robots_and_sims_never_share_ids(tmp_path:
         assert len(ids) == 4
         assert wait_until(lambda: {r["robot_id"] for r in srv.get_json("/v1/robots")["robots"]} == ids, 60)
         # One robot still driving while status measures scans/s.
-        live = subprocess.Popen([sys.executable, "-m", "services.cli", "sim", "--connect", srv.zenoh_endpoint,
+        live = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sim", "--connect", srv.zenoh_endpoint,
                                  "--robots", "1", "--robot-prefix", "live", "--duration", "600"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:

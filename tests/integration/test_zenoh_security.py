@@ -32,7 +32,7 @@ import zenoh
 from clients.fleet import FleetSettings, make_robots
 from clients.robot import RobotClient
 from schemas.keys import KeySpace
-from services.zenoh_security import add_secure_config, issue, load_or_create_ca
+from services.commands.secure_config import add_secure_config, issue, load_or_create_ca
 from tests.integration.procs import ROOT, RoleProcess, free_port, wait_until
 
 pytestmark = pytest.mark.integration
@@ -369,7 +369,7 @@ def test_server_and_robot_under_tls_and_acl(tmp_path: Path) -> None:
         for p in procs:
             started.append(p.start(120))
         # `sonarmap sim --secure`: each simulated robot under its own certificate and password ...
-        sim_cmd = [sys.executable, "-m", "services.cli", "sim", "--secure", str(out), "--robot-prefix", "s",
+        sim_cmd = [sys.executable, "-m", "services.commands.cli", "sim", "--secure", str(out), "--robot-prefix", "s",
                    "--map-id", "lab2", "--duration", "3", "--speedup", "5"]
         run = subprocess.run([*sim_cmd, "--robots", "2"], cwd=ROOT, capture_output=True, text=True, timeout=120,
                              check=False)

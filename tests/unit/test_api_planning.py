@@ -18,7 +18,7 @@ from services.api.backend import LocalGridData, Region
 from services.api.cache import Bbox
 from services.api.memory_backend import MemoryBackend
 from services.api.nav_path import headings
-from services.errors import NotFoundError
+from services.runtime.errors import NotFoundError
 from services.planning.costmap import COST_INSCRIBED, COST_LETHAL, build_costmap, costmap_to_rgb
 from tests.asgi import SyncClient, open_client
 

@@ -162,7 +162,7 @@ def test_refused_credentials_are_rate_limited_per_address() -> None:
 
 
 def test_a_revoked_key_stops_working_without_a_restart(tmp_path: Path) -> None:
-    from services.cli import main
+    from services.commands.cli import main
 
     path = tmp_path / "keys.json"
     store, _ = ensure_store(path)

@@ -30,7 +30,7 @@ from clients.sim.robot import generate_arrays
 from clients.sim.sonar import SonarModel, mount_array, sensor_world_poses, simulate_ranges
 from schemas.presets import PRESETS
 from schemas.wire import SensorSpec
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from services.features import kernels_hough as kh
 from services.features.lines import (
     LineExtractor,

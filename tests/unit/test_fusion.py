@@ -16,7 +16,7 @@ import pytest
 
 from clients.sim.fusion_world import IR_ON_SONARS, p3dx16_ir8
 from schemas.wire import SensorSpec
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from services.mapper.dynamic import (
     DYNAMIC_L_MAX,
     T_DECAY_S,
@@ -24,7 +24,7 @@ from services.mapper.dynamic import (
     integrate_scan_layers,
     navigation_probability,
 )
-from services.mapper.fusion import (
+from services.mapper.sensor_fusion import (
     CHI2_1_99,
     FusionRules,
     SensorLayout,

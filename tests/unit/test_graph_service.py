@@ -7,9 +7,9 @@ from collections import Counter
 import pytest
 
 from clients.sim.robot import SimRobot
-from services.errors import BadRequestError, NotFoundError
+from services.runtime.errors import BadRequestError, NotFoundError
 from services.mapper.service import MapperService
-from services.observation import Observation
+from services.runtime.observation import Observation
 from services.planning.errors import NoPathError
 
 

@@ -1,6 +1,6 @@
 """Which code each process may load, checked on the full import closure (tests/import_graph.py).
 
-A role's process builds the ``sonarmap`` parser (services/cli.py and the modules it registers
+A role's process builds the ``sonarmap`` parser (services/commands/cli.py and the modules it registers
 subcommands from), then imports its role module and runs it. Its closure may hold only its own package,
 the domain packages it serves, ``schemas/`` and the shared runtime below; the ingest loads no numba and
 no web framework, and nothing the api loads is the mapper's.
@@ -16,21 +16,26 @@ import pytest
 
 from tests.import_graph import closure, imports_of, local_modules, module_level_cycles
 
-# Shared runtime: errors, logging, files, the zenoh session and its flags, the codec between roles, the
-# snapshot files, the API key store (read by ``sonarmap keys``, the api and the launchers), geometry.
-SHARED = {
-    "services", "services.errors", "services.logs", "services.datadir", "services.transport",
-    "services.observation", "services.snapshot_store", "services.flags", "services.roles", "services.geometry",
-    "services.api_keys", "services.progress",
-    # the parser every process builds, and the modules it registers subcommands from
-    "services.cli", "services.keys_cli", "services.status", "services.topology", "services.zenoh_security",
+# services/runtime: errors, logging, files, the frames between roles, the snapshot files, the API key
+# store (read by ``sonarmap keys``, the api and the launchers), geometry, progress lines.
+RUNTIME = ("services.runtime",)
+# The parser every process builds (services/commands/cli.py) and the modules it registers subcommands
+# from; not services/commands/run.py, which the other subcommands name as strings.
+PARSER = {
+    "services", "services.commands", "services.commands.cli", "services.commands.flags", "services.commands.roles",
+    "services.commands.keys", "services.commands.status", "services.commands.launch", "services.commands.secure_config",
 }  # fmt: skip
+
+
+def _shared(module: str) -> bool:
+    return module in PARSER or _inside(module, RUNTIME)
+
 
 ROLES = {
     # role: (entry module, packages and modules it may load besides SHARED and schemas)
     "ingest": ("services.ingest.role", ("services.ingest",)),
     "mapper": ("services.mapper.role", ("services.mapper", "services.features", "services.planning")),
-    "api": ("services.api.role", ("services.api", "services.planning", "services.quality", "services.truth_io")),
+    "api": ("services.api.role", ("services.api", "services.planning", "services.quality")),
 }
 FORBIDDEN_THIRD_PARTY = {
     "ingest": {"numba", "fastapi", "starlette", "uvicorn"},
@@ -44,8 +49,8 @@ def _inside(module: str, prefixes: tuple[str, ...]) -> bool:
 
 
 def test_the_parser_every_process_builds_loads_no_role() -> None:
-    local, third = closure(["services.cli"])
-    strays = sorted(m for m in local if m not in SHARED and not _inside(m, ("schemas",)))
+    local, third = closure(["services.commands.cli"])
+    strays = sorted(m for m in local if not _shared(m) and not _inside(m, ("schemas",)))
     assert not strays, strays
     assert not third & {"numba", "numpy", "fastapi", "starlette", "uvicorn", "pydantic"}, sorted(third)
 
@@ -53,14 +58,14 @@ def test_the_parser_every_process_builds_loads_no_role() -> None:
 @pytest.mark.parametrize("role", sorted(ROLES))
 def test_a_role_loads_only_its_own_package_schemas_and_shared_runtime(role: str) -> None:
     entry, own = ROLES[role]
-    local, third = closure(["services.cli", entry])
-    strays = sorted(m for m in local if m not in SHARED and not _inside(m, ("schemas", *own)))
+    local, third = closure(["services.commands.cli", entry])
+    strays = sorted(m for m in local if not _shared(m) and not _inside(m, ("schemas", *own)))
     assert not strays, f"sonarmap {role} loads {strays}"
     assert not third & FORBIDDEN_THIRD_PARTY[role], sorted(third & FORBIDDEN_THIRD_PARTY[role])
 
 
 def test_numba_in_the_api_comes_from_planning_kernels_only() -> None:
-    local, _ = closure(["services.cli", "services.api.role"])
+    local, _ = closure(["services.commands.cli", "services.api.role"])
     importers = sorted(m for m in local if "numba" in imports_of(m))
     assert importers, "the api plans with the jitted planning kernels"
     assert all(m.startswith("services.planning.kernels_") for m in importers), importers
@@ -103,12 +108,12 @@ def test_the_closure_follows_lazy_imports_and_skips_typing_only_ones() -> None:
 
 
 def test_every_subcommand_names_a_function_that_exists() -> None:
-    """services/cli.py names implementations as ``"module:function"``: each must be a top-level function of
+    """services/commands/cli.py names implementations as ``"module:function"``: each must be a top-level function of
     a module in the tree (read with ast, so nothing of the role is imported here)."""
     import argparse
     import ast
 
-    from services.cli import build_parser
+    from services.commands.cli import build_parser
     from tests.import_graph import module_file
 
     parser = build_parser()

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from services.mapper import beam_model, kernels
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap

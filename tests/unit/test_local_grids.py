@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from clients.sim.robot import SimRobot
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from services.mapper.assembly import reduce_cells, resolution_factor, sigma_eff_m
 from services.mapper.local_grid import MAX_LOCAL_TILES
 from services.mapper.service import MapperService, MapperSettings
 from services.mapper.tiles import FIXED_SCALE
-from services.observation import Observation
+from services.runtime.observation import Observation
 
 LOCALISED = (0.01, 0.0025)
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from clients.sim.robot import SimRobot
-from services.errors import BadRequestError, NotFoundError, RegionTooLargeError
+from services.runtime.errors import BadRequestError, NotFoundError, RegionTooLargeError
 from services.mapper.service import MapperService, MapperSettings
-from services.observation import Observation
+from services.runtime.observation import Observation
 
 
 def observations(map_id: str, robot_id: str, n: int, seed: int) -> list[Observation]:
@@ -182,7 +182,7 @@ def test_every_registered_model_maps_and_the_command_line_offers_exactly_them() 
     """schemas/models.py is the one list of sensor models: each maps walls and free space from robots that
     report exact poses (a zero pose_covariance), and the parser's --model choices are that list."""
     from schemas.models import SENSOR_MODEL_NAMES, SENSOR_MODELS
-    from services.cli import build_parser
+    from services.commands.cli import build_parser
 
     obs = observations("a", "r1", 40, 6)
     zero = {"pose_covariance": [0.0] * 9}

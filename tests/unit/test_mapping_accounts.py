@@ -15,7 +15,7 @@ import pytest
 from clients.sim.robot import SimRobot
 from services.mapper.map_state import MapState
 from services.mapper.service import MapperService, MapperSettings
-from services.observation import Observation
+from services.runtime.observation import Observation
 
 LOCALISED = (0.01, 0.0025)
 # A localiser that has lost track: 10 cm and 1 deg, far over half a 5 cm cell at the window's edge.

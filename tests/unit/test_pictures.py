@@ -19,7 +19,7 @@ from services.api.cache import Bbox
 from services.api.map_pictures import LINE_RGB
 from services.api.memory_backend import MemoryBackend
 from services.api.picture import NEUTRAL_RGB, ORIGIN_RGB, PictureOptions, nice_step
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from services.planning.costmap import PALETTE
 from tests.asgi import SyncClient, open_client
 

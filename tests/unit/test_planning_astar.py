@@ -13,7 +13,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from services.errors import BadRequestError, UnavailableError
+from services.runtime.errors import BadRequestError, UnavailableError
 from services.planning import astar
 from services.planning import kernels_astar as ka
 from services.planning.astar import PlanResult, plan_cells, plan_path

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from schemas.grid import FREE_THRESH, L_MAX, OCCUPIED_THRESH
-from services.errors import BadRequestError, RegionTooLargeError
+from services.runtime.errors import BadRequestError, RegionTooLargeError
 from services.planning import kernels_costmap as kc
 from services.planning.costmap import (
     COST_INSCRIBED,

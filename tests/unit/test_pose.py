@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from services.errors import BadRequestError
-from services.geometry import K2_90, ellipse90
+from services.runtime.errors import BadRequestError
+from services.runtime.geometry import K2_90, ellipse90
 from services.mapper.pose import (
     C_MOVE_REAL,
     C_MOVE_SIM,

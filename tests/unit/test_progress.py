@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from services.progress import Progress
+from services.runtime.progress import Progress
 
 
 class Tty(io.StringIO):

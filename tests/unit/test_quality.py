@@ -3,20 +3,19 @@
 from __future__ import annotations
 
 import math
-import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from services.errors import BadRequestError
-from services.quality import (
+from services.quality.scores import (
     align_to_truth,
     blank_weighted_match,
     occupancy_scores,
     weighted_match,
 )
+from services.runtime.errors import BadRequestError
 
 ROOT = Path(__file__).resolve().parents[2]
 TRUTH_4X3: dict[str, Any] = {
@@ -145,5 +144,7 @@ def test_align_refuses_mismatched_grids() -> None:
 
 
 def test_quality_imports_no_clients() -> None:
-    src = (ROOT / "services" / "quality.py").read_text()
-    assert not re.search(r"^\s*(import\s+clients|from\s+clients)\b", src, re.MULTILINE)
+    from tests.import_graph import closure
+
+    local, _ = closure(["services.quality.scores", "services.quality.truth_io"])
+    assert not [m for m in local if m.split(".")[0] == "clients"]

@@ -12,8 +12,8 @@ from services.api.app import ApiSettings, create_app
 from services.api.backend import Region
 from services.api.memory_backend import MemoryBackend
 from services.api.render import encode_png_grey, render_pgm
-from services.errors import BadRequestError
-from services.truth_io import decode_npy, decode_pgm, decode_png
+from services.runtime.errors import BadRequestError
+from services.quality.truth_io import decode_npy, decode_pgm, decode_png
 from tests.asgi import SyncClient, open_client
 
 TRUTH = np.full((40, 30), -1, np.int8)

@@ -21,8 +21,8 @@ from clients.sim.reallike import ScenarioRun, scenario
 from clients.sim.scoring import MapScores, Scorer
 from services.api.render import probabilities
 from services.mapper.service import MapperService, MapperSettings
-from services.observation import Observation
-from services.quality import align_to_truth
+from services.runtime.observation import Observation
+from services.quality.scores import align_to_truth
 
 pytestmark = pytest.mark.slow
 

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from services.errors import BadRequestError
-from services.geometry import K2_90, ellipse90
+from services.runtime.errors import BadRequestError
+from services.runtime.geometry import K2_90, ellipse90
 from services.mapper import kernels_uncertain as ku
 from services.mapper.pose import C_MOVE_SIM, C_TURN_SIM, MotionModel, PoseTracker
 from services.mapper.scan_prep import (

@@ -6,11 +6,12 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from services.errors import JournalError, StartupError
 from services.ingest.journal import Journal, PendingEntry
-from services.snapshot_store import SnapshotStore, choose
+from services.runtime.errors import JournalError, StartupError
+from services.runtime.snapshot_store import SnapshotStore, choose
 
 
 def journal_with(path: Path, rows: int) -> Journal:
@@ -127,3 +128,28 @@ def test_data_dir_and_files_are_private(tmp_path: Path) -> None:
     fresh.append([PendingEntry("r1", "scan", 1, 0, b"{}")])
     for suffix in ("", "-wal", "-shm"):
         assert Path(str(fresh.path) + suffix).stat().st_mode & 0o777 == 0o600, suffix
+
+
+def test_a_snapshot_pickled_before_a_module_moved_still_loads(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Snapshots pickle classes by module path: one written when Trajectories lived in
+    services/mapper/features.py (renamed map_features.py) loads, through RENAMED_MODULES."""
+    import pickle
+    import sys
+
+    from services.mapper import map_features
+    from services.runtime.snapshot_store import RENAMED_MODULES, loads
+
+    assert RENAMED_MODULES["services.mapper.features"] == "services.mapper.map_features"
+    traj = map_features.Trajectories()
+    traj.note("r1", np.array([1.0, 2.0, 0.5]))
+    # Pickle it as the old layout did: the class found under its old module name.
+    monkeypatch.setitem(sys.modules, "services.mapper.features", map_features)
+    monkeypatch.setattr(map_features.Trajectories, "__module__", "services.mapper.features")
+    old = pickle.dumps({"trajectories": traj}, protocol=5)
+    monkeypatch.undo()
+    assert b"services.mapper.features" in old and "services.mapper.features" not in sys.modules
+    with pytest.raises(ModuleNotFoundError):
+        pickle.loads(old)
+    back = loads(old)["trajectories"]
+    assert isinstance(back, map_features.Trajectories)
+    assert pickle.dumps(back, protocol=5) == pickle.dumps(traj, protocol=5)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from schemas.grid import TILE_CELLS
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 from services.mapper import kernels_assembly
 from services.mapper.tiles import TileMap, add_to_both
 

@@ -1,11 +1,11 @@
-"""Observation batches between the ingest and mapper roles (services/transport.py): what goes in comes out."""
+"""Observation batches between the ingest and mapper roles (services/runtime/transport.py): what goes in comes out."""
 
 from __future__ import annotations
 
 from clients.sim.robot import SimRobot
 from schemas.codec import encode
-from services.observation import Observation
-from services.transport import decode_observations, encode_observations, observation_blobs
+from services.runtime.observation import Observation
+from services.runtime.transport import decode_observations, encode_observations, observation_blobs
 
 
 def test_a_batch_round_trips_and_forwards_the_journaled_scan_json_unchanged() -> None:

@@ -14,8 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from services.errors import BadRequestError
-from services.geometry import K2_90
+from services.runtime.errors import BadRequestError
+from services.runtime.geometry import K2_90
 from services.mapper import kernels
 from services.mapper import kernels_uncertain as ku
 from services.mapper.sensor_model import SonarModelParams

@@ -51,7 +51,7 @@ def test_every_documented_example_validates_and_is_accepted() -> None:
 
 
 def test_sonarmap_schema_prints_the_published_schemas(capsys: pytest.CaptureFixture[str]) -> None:
-    from services.cli import main
+    from services.commands.cli import main
 
     assert main(["schema"]) == 0
     printed = json.loads(capsys.readouterr().out)

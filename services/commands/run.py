@@ -1,4 +1,4 @@
-"""The implementations of the ``sonarmap`` subcommands other than the roles (services/cli.py builds their
+"""The implementations of the ``sonarmap`` subcommands other than the roles (services/commands/cli.py builds their
 parsers; each is imported only when its subcommand runs)."""
 
 from __future__ import annotations
@@ -12,15 +12,15 @@ import threading
 import time
 
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
-from services.logs import setup_logging
+from services.runtime.logs import setup_logging
 
 log = logging.getLogger("sonarmap")
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from services.embedded.server import EmbeddedServer
+    from services.embedded.settings import ServerSettings
     from services.mapper.role import mapper_settings
-    from services.server import EmbeddedServer
-    from services.settings import ServerSettings
 
     settings = ServerSettings(
         http_host=args.http_host, http_port=args.http_port,
@@ -35,7 +35,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     setup_logging(settings.log_json)
     server = EmbeddedServer(settings)
 
-    from services.progress import Progress
+    from services.runtime.progress import Progress
 
     bar = Progress("journal replay (entries)")
 

@@ -1,7 +1,7 @@
 """``sonarmap`` command line: one subcommand per runnable, every flag documented in --help.
 
 This module only builds the parser. Each subcommand names its implementation as ``"module:function"``
-(services/commands.py, services/ingest/role.py, services/mapper/role.py, services/api/role.py, ...), which
+(services/commands/run.py, services/ingest/role.py, services/mapper/role.py, services/api/role.py, ...), which
 ``main`` imports once the subcommand is known: ``sonarmap ingest`` loads the ingest's modules, never the
 mapper's numba kernels or the api's FastAPI (tests/unit/test_import_rules.py).
 """
@@ -17,8 +17,8 @@ from pathlib import Path
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
-from services.errors import StartupError
-from services.flags import FUSIONS, MODELS, add_auth_flags, add_mapping_flags, add_robot_access_flags
+from services.commands.flags import FUSIONS, MODELS, add_auth_flags, add_mapping_flags, add_robot_access_flags
+from services.runtime.errors import StartupError
 
 __all__ = ["FUSIONS", "MODELS", "SWITCH_INTERVAL_S", "build_parser", "main"]
 
@@ -62,7 +62,7 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "shutdown; default 60); a restart loads the newest and replays the journal after it")
     p.add_argument("--snapshot-rows", type=int, default=1000, help="journal rows between snapshots (default 1000)")
     p.add_argument("--no-snapshot-on-shutdown", action="store_true", help="do not snapshot when stopping")
-    p.set_defaults(func="services.commands:cmd_serve")
+    p.set_defaults(func="services.commands.run:cmd_serve")
 
 
 def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -112,7 +112,7 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--api-url", default="http://127.0.0.1:8080",
                    help="with --navigate-to: the server's HTTP API (default http://127.0.0.1:8080)")
     p.add_argument("--api-key", default=None, help="with --navigate-to: an API key with the read and plan scopes")
-    p.set_defaults(func="services.commands:cmd_sim")
+    p.set_defaults(func="services.commands.run:cmd_sim")
 
 
 def _add_import(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -138,7 +138,7 @@ def _add_import(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
                    help="readings within this many ms of a firing's first reading belong to it (default 50)")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
     add_robot_access_flags(p, "the import")
-    p.set_defaults(func="services.commands:cmd_import")
+    p.set_defaults(func="services.commands.run:cmd_import")
 
 
 def _add_ros2_bridge(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -187,14 +187,14 @@ def _add_ros2_bridge(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument("--status-every", type=float, default=10.0, help="seconds between summary lines (default 10)")
     p.add_argument("--key-prefix", default=DEFAULT_PREFIX, help="zenoh key prefix (default sonarmap)")
     add_robot_access_flags(p, "the bridge")
-    p.set_defaults(func="services.commands:cmd_ros2_bridge")
+    p.set_defaults(func="services.commands.run:cmd_ros2_bridge")
 
 
 def _add_schema(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("schema", help="print the JSON Schemas of the wire messages",
                        description="Print the JSON Schema of every wire message (or one: config, scan, ack, reject).")
     p.add_argument("name", nargs="?", choices=["config", "scan", "ack", "reject"], help="one message only")
-    p.set_defaults(func="services.commands:cmd_schema")
+    p.set_defaults(func="services.commands.run:cmd_schema")
 
 
 def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -204,7 +204,7 @@ def _add_groundtruth(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument("--world", default="office", help="office, room, min1997_g1, min1997_g2 (default office)")
     p.add_argument("--resolution", type=float, default=0.05, help="cell size in metres (default 0.05)")
     p.add_argument("--out", type=Path, required=True, help="output path without extension")
-    p.set_defaults(func="services.commands:cmd_groundtruth")
+    p.set_defaults(func="services.commands.run:cmd_groundtruth")
 
 
 def _add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -214,7 +214,7 @@ def _add_reproduce(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
                        "--help' for its options (--seeds N, --geometry, --ordering, --json, --out DIR).")
     p.add_argument("paper", choices=["min1997"], help="which reproduction")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of the reproduction")
-    p.set_defaults(func="services.commands:cmd_reproduce")
+    p.set_defaults(func="services.commands.run:cmd_reproduce")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -230,20 +230,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_schema(sub)
     _add_groundtruth(sub)
     _add_reproduce(sub)
-    from services.roles import add_api, add_ingest, add_mapper, add_router
+    from services.commands.roles import add_api, add_ingest, add_mapper, add_router
 
     add_ingest(sub)
     add_mapper(sub)
     add_api(sub)
     add_router(sub)
-    from services.keys_cli import add_keys
-    from services.status import add_status
-    from services.topology import add_topology
+    from services.commands.keys import add_keys
+    from services.commands.launch import add_topology
+    from services.commands.status import add_status
 
     add_topology(sub)
     add_status(sub)
     add_keys(sub)
-    from services.zenoh_security import add_secure_config
+    from services.commands.secure_config import add_secure_config
 
     add_secure_config(sub)
     return parser

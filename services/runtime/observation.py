@@ -1,7 +1,7 @@
 """An accepted scan as the mapper receives it: journal position, the robot's config and the scan.
 
 ``scan_json`` is the scan's wire JSON as journaled, when the ingest has it: the multi-process topology
-forwards those bytes to the mapper instead of encoding the scan again (services/transport.py).
+forwards those bytes to the mapper instead of encoding the scan again (services/runtime/transport.py).
 """
 
 from __future__ import annotations

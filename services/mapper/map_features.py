@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from services.errors import BadRequestError
 from services.features.lines import LineExtractor, WallSegment
 from services.planning.topology import TopologyGraph, discretise_trajectory, grid_classifier
+from services.runtime.errors import BadRequestError
 
 # Samples kept per robot: 50,000 x 5 cm = 2.5 km of path.
 MAX_SAMPLES = 50_000

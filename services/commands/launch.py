@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN
-from services.logs import setup_logging
+from services.runtime.logs import setup_logging
 
 log = logging.getLogger("sonarmap.topology")
 
@@ -36,8 +36,8 @@ class Child:
     ready: threading.Event = field(default_factory=threading.Event)
 
     def start(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "services.cli", *self.argv], stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", *self.argv],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         threading.Thread(target=self._pump, name=f"out-{self.name}", daemon=True).start()
 
     def _pump(self) -> None:
@@ -168,7 +168,7 @@ def busy_ports(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_topology(args: argparse.Namespace) -> int:
-    from services.api_keys import ensure_store
+    from services.runtime.api_keys import ensure_store
 
     setup_logging(False)
     # Before anything starts: a taken port would otherwise surface as one child failing after the others ran.

@@ -16,8 +16,8 @@ import zenoh
 
 from schemas.keys import DEFAULT_PREFIX
 from schemas.zenoh_conf import DEFAULT_SERVER_LISTEN, zenoh_config_json5
-from services.flags import add_auth_flags, add_mapping_flags
-from services.logs import setup_logging
+from services.commands.flags import add_auth_flags, add_mapping_flags
+from services.runtime.logs import setup_logging
 
 log = logging.getLogger("sonarmap")
 

@@ -48,11 +48,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas.models import FUSION_MODES, FusionMode
 from schemas.wire import SensorSpec
-from services.errors import BadRequestError
 from services.mapper.kernels_ir import IRModelParams, integrate_cleared, integrate_fused, integrate_ir
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import Model, integrate_readings, sensor_world_poses
+from services.runtime.errors import BadRequestError
 
 Criterion = Literal["trace", "det"]
 CHI2_1_99 = 6.63

@@ -8,11 +8,11 @@ from typing import Any
 from schemas.api import Ellipse, Health, MapSummary, RobotState
 from services.api.accounts import merge_accounts
 from services.api.backend import MAX_REGION_CELLS, ChangeBatch, LocalGridData, Region, TileData
-from services.errors import NotFoundError
-from services.geometry import ellipse90
 from services.ingest.service import IngestService
 from services.mapper.regions import region_at
 from services.mapper.service import MapperService
+from services.runtime.errors import NotFoundError
+from services.runtime.geometry import ellipse90
 
 
 class EmbeddedBackend:

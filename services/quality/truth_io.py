@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 
 from schemas.grid import FREE_THRESH, OCCUPIED_THRESH
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 
 TruthFormat = Literal["npy", "pgm", "png"]
 MAX_TRUTH_CELLS = 4096 * 4096

@@ -1,5 +1,5 @@
 """Snapshot files with the journal position they include: the store each role keeps its state in (the
-ingest its validation state, a mapper its maps, the embedded server both: services/snapshot.py). A
+ingest its validation state, a mapper its maps, the embedded server both: services/embedded/snapshot.py). A
 restart loads the newest and replays only the journal rows after its position, and the result equals,
 bit for bit, the state of a run that never stopped.
 
@@ -18,6 +18,7 @@ snapshot already covers, and the scans acked under them would be lost at the nex
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
 import pickle
 import re
@@ -26,8 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from services.datadir import atomic_write, private_dir, private_file
-from services.errors import StartupError
+from services.runtime.datadir import atomic_write, private_dir, private_file
+from services.runtime.errors import StartupError
 
 if TYPE_CHECKING:
     from services.ingest.journal import Journal
@@ -38,6 +39,49 @@ FORMAT = "sonarmap.snapshot/2"
 LEGACY_FORMAT = "sonarmap.snapshot/1"  # a bare pickle without checksum (loaded, with a warning)
 KEEP = 2
 _NAME = re.compile(r"^snapshot-(\d{12})\.pkl$")
+
+
+# Modules renamed since snapshots were first written (old dotted name -> new). A snapshot pickles objects
+# by module path, so one written before a rename must have its classes looked up at their new homes.
+RENAMED_MODULES = {
+    "services.cli": "services.commands.cli",
+    "services.commands": "services.commands.run",
+    "services.flags": "services.commands.flags",
+    "services.keys_cli": "services.commands.keys",
+    "services.status": "services.commands.status",
+    "services.topology": "services.commands.launch",
+    "services.zenoh_security": "services.commands.secure_config",
+    "services.roles": "services.commands.roles",
+    "services.warmup": "services.commands.warmup",
+    "services.errors": "services.runtime.errors",
+    "services.logs": "services.runtime.logs",
+    "services.datadir": "services.runtime.datadir",
+    "services.transport": "services.runtime.transport",
+    "services.observation": "services.runtime.observation",
+    "services.snapshot_store": "services.runtime.snapshot_store",
+    "services.api_keys": "services.runtime.api_keys",
+    "services.progress": "services.runtime.progress",
+    "services.geometry": "services.runtime.geometry",
+    "services.server": "services.embedded.server",
+    "services.embedded": "services.embedded.backend",
+    "services.snapshot": "services.embedded.snapshot",
+    "services.settings": "services.embedded.settings",
+    "services.quality": "services.quality.scores",
+    "services.truth_io": "services.quality.truth_io",
+    "services.mapper.features": "services.mapper.map_features",
+    "services.mapper.fusion": "services.mapper.sensor_fusion",
+}
+
+
+class _Unpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        return super().find_class(RENAMED_MODULES.get(module, module), name)
+
+
+def loads(data: bytes) -> Any:
+    """Unpickle part of a snapshot (our own file, never network input), classes of renamed modules found
+    where they live now."""
+    return _Unpickler(io.BytesIO(data)).load()
 
 
 @dataclass(frozen=True)
@@ -112,12 +156,12 @@ def _encode(data: dict[str, Any]) -> bytes:
 def _decode(raw: bytes) -> Any:
     header = f"{FORMAT}\n".encode()
     if not raw.startswith(header):
-        return pickle.loads(raw)  # a legacy snapshot: our own file, never network input
+        return loads(raw)  # a legacy snapshot: our own file, never network input
     digest, body = raw[len(header) : len(header) + 64], raw[len(header) + 65 :]
     if hashlib.sha256(body).hexdigest().encode() != digest:
         msg = "checksum mismatch (the file was damaged after it was written)"
         raise ValueError(msg)
-    return pickle.loads(body)  # checked: our own file, as written
+    return loads(body)  # checked: our own file, as written
 
 
 def choose(store: SnapshotStore, journal: Journal) -> tuple[int, dict[str, Any]] | None:

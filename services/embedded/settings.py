@@ -31,7 +31,7 @@ class ServerSettings:
     api_keys_path: Path | None = None
     # Requests without a key may read (GET); writes and plans still need a key with the scope.
     open_read: bool = False
-    # Snapshots (services/snapshot.py): every this many seconds once the journal grew by min_rows, and
+    # Snapshots (services/embedded/snapshot.py): every this many seconds once the journal grew by min_rows, and
     # at shutdown; 0 turns the schedule off.
     snapshot_every_s: float = 60.0
     snapshot_min_rows: int = 1000

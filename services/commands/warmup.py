@@ -6,7 +6,7 @@ It drives a few scans of a simulated robot through the mapper with every sensor 
 simulator's ray casting, pose tracking, the scan preparation, the update kernels, the assembly and the
 wall-line features.
 
-    python -m services.warmup
+    python -m services.commands.warmup
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import time
 from clients.sim.robot import SimRobot
 from schemas.models import SENSOR_MODEL_NAMES
 from services.mapper.service import MapperService, MapperSettings
-from services.observation import Observation
+from services.runtime.observation import Observation
 
 # The default first, then the rest (each compiles its own kernels).
 MODELS = ("uncertainty", *(m for m in SENSOR_MODEL_NAMES if m != "uncertainty"))

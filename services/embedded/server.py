@@ -14,13 +14,13 @@ from schemas.keys import KeySpace
 from schemas.zenoh_conf import zenoh_config_json5
 from services.api.app import ApiSettings, create_app
 from services.api.auth import AuthSettings, ensure_store
-from services.embedded import EmbeddedBackend
+from services.embedded.backend import EmbeddedBackend
+from services.embedded.settings import ServerSettings
+from services.embedded.snapshot import Snapshotter, restore
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.mapper.service import MapperService
-from services.settings import ServerSettings
-from services.snapshot import Snapshotter, restore
-from services.snapshot_store import SnapshotStore, choose
+from services.runtime.snapshot_store import SnapshotStore, choose
 
 log = logging.getLogger("sonarmap.server")
 

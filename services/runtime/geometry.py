@@ -8,7 +8,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 
 # chi-square quantile, 2 dof, 0.90: the 90% ellipse is d^T C^-1 d <= K2_90 (1.6).
 K2_90 = -2.0 * math.log(0.10)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from services.errors import BadRequestError
+from services.runtime.errors import BadRequestError
 
 TRUTH_OCCUPIED, TRUTH_FREE, TRUTH_EXCLUDED = 1, 0, -1
 

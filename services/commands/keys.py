@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from services.api_keys import SCOPES, KeyStore, new_key
+from services.runtime.api_keys import SCOPES, KeyStore, new_key
 
 
 def add_keys(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -27,8 +27,8 @@ import zenoh
 
 from schemas.codec import decode, encode
 from schemas.wire import RobotConfig, Scan
-from services.errors import BadRequestError, NotFoundError, RegionTooLargeError, SonarmapError, UnavailableError
-from services.observation import Observation
+from services.runtime.errors import BadRequestError, NotFoundError, RegionTooLargeError, SonarmapError, UnavailableError
+from services.runtime.observation import Observation
 
 log = logging.getLogger("sonarmap.transport")
 

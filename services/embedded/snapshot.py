@@ -3,7 +3,7 @@
 A snapshot is taken at a quiescent point: the ingest holds no batch half done (its batch lock) and the
 mapper has applied every released observation. It holds the ingest's validation state (watermarks,
 configs, counters) and the mapper's maps, local grids, pose trackers and features. The files and their
-checks against the journal: services/snapshot_store.py.
+checks against the journal: services/runtime/snapshot_store.py.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.mapper.service import MapperService
-from services.snapshot_store import SnapshotInfo, SnapshotStore
+from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore
 
 log = logging.getLogger("sonarmap.snapshot")
 

@@ -1,0 +1,1 @@
+"""``sonarmap serve``: ingest, mapper and api in one process."""

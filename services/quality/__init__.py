@@ -1,0 +1,1 @@
+"""Map quality: scores against a ground truth, and reading truth files."""

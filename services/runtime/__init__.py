@@ -1,0 +1,1 @@
+"""Code every process shares: errors, logging, files, the frames between roles, snapshots, API keys."""
