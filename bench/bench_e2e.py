@@ -150,7 +150,7 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
         "journal_scans": journal_rows - sent["robots"], "integrated": integrated,
         "lost": sent["sent"] - integrated, "sustained": integrated / span,
         "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-        "server_cpu_s_per_s": cpu / span, "readings_skipped": mapper.readings_skipped,
+        "server_cpu_s_per_s": cpu / span, "readings_skipped": mapper.integrator.readings_skipped,
         "refused": totals.get("refused", 0), "overloaded": totals.get("overloaded", 0),
         "duplicates": totals.get("duplicates", 0),
     }

@@ -52,13 +52,13 @@ def main() -> None:
     def run(batch: int, model: str) -> tuple[float, float, float]:
         m = MapperService(MapperSettings(model=model))  # type: ignore[arg-type]
         m.apply(obs[:warm])  # compile or load the kernels, allocate the first tiles
-        a0 = m.assembly_seconds_total
+        a0 = m.integrator.assembly_seconds_total
         t0 = time.perf_counter()
         for i in range(warm, len(obs), batch):
             m.apply(obs[i : i + batch])
         wall = time.perf_counter() - t0
         n = len(obs) - warm
-        return n / wall, (m.assembly_seconds_total - a0) / n, wall / n
+        return n / wall, (m.integrator.assembly_seconds_total - a0) / n, wall / n
 
     print(f"{args.robots} robots x {args.scans_per_robot} scans, interleaved; one core; medians of {args.runs} runs")
     print(f"{'model':>12} {'batch':>6} {'scans/s':>9} {'us/scan':>8} {'assembly us':>12} {'share':>6}")

@@ -165,27 +165,45 @@ def transport_stages(released: list[Any], batch: int) -> dict[str, int]:
 
 
 MAPPER_STAGES: list[tuple[str, str, str]] = [
-    # (module or class path, attribute, label)
+    # (module or class path, attribute, label); a path missing at a commit is skipped, so the table runs on
+    # older commits too (before the split of services/mapper/service.py, the features/fusion renames).
     ("services.mapper.service:MapperService", "_track", "pose tracking"),
+    ("services.mapper.integration:ScanIntegrator", "_track", "pose tracking"),
     ("services.mapper.service:MapperService", "_relative_cov", "pose tracking"),
+    ("services.mapper.integration:ScanIntegrator", "_relative_cov", "pose tracking"),
     ("services.mapper.service", "sensor_covariances", "pose tracking"),  # older commits
+    ("services.mapper.integration", "sensor_covariances", "pose tracking"),  # older commits
     ("services.mapper.service", "prepare_scan", "scan prep"),
+    ("services.mapper.integration", "prepare_scan", "scan prep"),
     ("services.mapper.service", "uncertain_scan", "scan prep"),  # also the sensor covariances
+    ("services.mapper.integration", "uncertain_scan", "scan prep"),  # also the sensor covariances
     ("services.mapper.service", "integrate_readings_uncertain", "kernel wrapper"),
+    ("services.mapper.integration", "integrate_readings_uncertain", "kernel wrapper"),
     ("services.mapper.service", "integrate_mapper_readings", "kernel wrapper"),
+    ("services.mapper.integration", "integrate_mapper_readings", "kernel wrapper"),
     ("services.mapper.service", "integrate_readings", "kernel wrapper"),
+    ("services.mapper.integration", "integrate_readings", "kernel wrapper"),
     ("services.mapper.kernels_uncertain", "_update_uncertain", "kernel"),
     ("services.mapper.kernels", "_update_halting", "kernel"),
     ("services.mapper.kernels", "_update_simplified", "kernel"),
     ("services.mapper.service:MapperService", "_fuse", "assembly"),
+    ("services.mapper.integration:ScanIntegrator", "_fuse", "assembly"),
     ("services.mapper.service:MapperService", "_feed_lines", "line returns"),
+    ("services.mapper.integration:ScanIntegrator", "_feed_lines", "line returns"),
     ("services.mapper.map_features:Trajectories", "note", "trajectories"),
+    ("services.mapper.features:Trajectories", "note", "trajectories"),
     ("services.mapper.service", "integrate_scan", "fusion"),
+    ("services.mapper.integration", "integrate_scan", "fusion"),
     ("services.mapper.service", "integrate_ir", "fusion"),
+    ("services.mapper.integration", "integrate_ir", "fusion"),
     ("services.mapper.service", "integrate_scan_layers", "dynamic layer"),
+    ("services.mapper.integration", "integrate_scan_layers", "dynamic layer"),
     ("services.mapper.service:MapperService", "_holds", "accounting"),
+    ("services.mapper.integration:ScanIntegrator", "_holds", "accounting"),
     ("services.mapper.service:MapperService", "_decided", "accounting"),
+    ("services.mapper.integration:ScanIntegrator", "_decided", "accounting"),
     ("services.mapper.service:MapperService", "_skipped", "accounting"),
+    ("services.mapper.integration:ScanIntegrator", "_skipped", "accounting"),
     ("services.mapper.map_state:MapState", "publish_accounts", "publish"),
     ("services.mapper.map_state:MapState", "flush_changes", "publish"),
     ("services.mapper.map_state:MapState", "publish", "publish"),

@@ -17,7 +17,6 @@ import numpy as np
 
 from services.features.lines import LineExtractor, WallSegment
 from services.planning.topology import TopologyGraph, discretise_trajectory, grid_classifier
-from services.runtime.errors import BadRequestError
 
 # Samples kept per robot: 50,000 x 5 cm = 2.5 km of path.
 MAX_SAMPLES = 50_000
@@ -82,33 +81,6 @@ class GraphCache(_Picklable):
         with self._lock:
             self._built = (version, graph)
         return graph
-
-
-def resolve_states(graph: TopologyGraph, spec: dict[str, Any], what: str) -> list[str]:
-    """States named by a route request: ``{"state": id}``, ``{"states": [ids]}`` or a region
-    ``{"x_m", "y_m", "radius_m"}`` (every node whose mean position lies inside; for a start, the
-    nearest node to the point)."""
-    nodes = {n["id"]: n for n in graph.to_dict()["nodes"]}
-    if "state" in spec or "states" in spec:
-        ids = [spec["state"]] if "state" in spec else list(spec["states"])
-        unknown = [s for s in ids if s not in nodes]
-        if unknown:
-            msg = f"{what}: unknown state(s) {unknown[:5]}"
-            raise BadRequestError(msg)
-        return [str(s) for s in ids]
-    x, y = float(spec["x_m"]), float(spec["y_m"])
-    placed = [(math.hypot(n["position"][0] - x, n["position"][1] - y), s) for s, n in nodes.items() if n["position"]]
-    if not placed:
-        msg = "the map's state graph has no nodes yet (no robot has driven far enough)"
-        raise BadRequestError(msg)
-    radius = spec.get("radius_m")
-    if radius is None:
-        return [min(placed)[1]]
-    inside = sorted(s for d, s in placed if d <= float(radius))
-    if not inside:
-        msg = f"{what}: no graph node within {float(radius):.2f} m of ({x:.2f}, {y:.2f})"
-        raise BadRequestError(msg)
-    return inside
 
 
 # Scans of one robot whose returns are handed to the extractor in one call (a call costs about as much

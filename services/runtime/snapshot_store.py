@@ -73,9 +73,16 @@ RENAMED_MODULES = {
 }
 
 
+# Classes that moved to another module on their own: (old module, name) -> new module.
+MOVED_CLASSES = {
+    ("services.mapper.service", "_SensorTable"): "services.mapper.integration",
+}
+
+
 class _Unpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
-        return super().find_class(RENAMED_MODULES.get(module, module), name)
+        module = MOVED_CLASSES.get((module, name), RENAMED_MODULES.get(module, module))
+        return super().find_class(module, name)
 
 
 def loads(data: bytes) -> Any:

@@ -100,7 +100,7 @@ def test_uncertainty_model_maps_differ_and_too_uncertain_readings_are_skipped() 
     assert halting.get_map("a").tiles.digest() != uncertain.get_map("a").tiles.digest()
     strict = MapperService(MapperSettings(model="uncertainty", max_position_ellipse_m=1e-6))
     strict.apply(obs)
-    assert strict.readings_too_uncertain > 0
+    assert strict.integrator.readings_too_uncertain > 0
 
 
 def _ir_observations(n: int) -> list[Observation]:
@@ -172,7 +172,7 @@ def test_kernel_threads_give_the_serial_map_bit_for_bit(model: str) -> None:
     for robot_id in a.locals:
         assert a.locals[robot_id].tiles.digest() == b.locals[robot_id].tiles.digest()
     assert a.readings_integrated == b.readings_integrated > 0
-    assert threaded._pool is not None  # the threads did run
+    assert threaded.integrator._pool is not None  # the threads did run
     threaded.stop()
     with pytest.raises(BadRequestError):
         MapperSettings(integrate_threads=0)

@@ -147,7 +147,7 @@ def test_counts_per_reason_rate_limit_repeated_pose_no_echo() -> None:
     counts = account(slow)["not_mapped"]
     assert counts["rate_limit"] > 10 * echoes and "repeated_pose" not in counts
     assert account(slow)["mapped"] + counts["rate_limit"] == 20 * echoes
-    assert service.readings_skipped == 19 * echoes + 20 * silent  # the global counter agrees
+    assert service.integrator.readings_skipped == 19 * echoes + 20 * silent  # the global counter agrees
 
 
 def test_too_uncertain_readings_are_counted_per_robot() -> None:
@@ -155,7 +155,7 @@ def test_too_uncertain_readings_are_counted_per_robot() -> None:
     strict = MapperService(MapperSettings(model="uncertainty", max_position_ellipse_m=1e-6))
     strict.apply(obs)
     acc = account(strict)
-    assert acc["not_mapped"]["too_uncertain"] == strict.readings_too_uncertain > 0
+    assert acc["not_mapped"]["too_uncertain"] == strict.integrator.readings_too_uncertain > 0
     assert "held" not in acc["not_mapped"]  # the uncertainty model's anchor is certain: nothing is held
     balanced(strict, obs)
 

@@ -153,3 +153,20 @@ def test_a_snapshot_pickled_before_a_module_moved_still_loads(monkeypatch: pytes
     back = loads(old)["trajectories"]
     assert isinstance(back, map_features.Trajectories)
     assert pickle.dumps(back, protocol=5) == pickle.dumps(traj, protocol=5)
+
+
+def test_a_sensor_table_pickled_when_it_lived_in_the_service_module_still_loads(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The mapper's per-robot tables moved from services/mapper/service.py to integration.py."""
+    import pickle
+
+    from services.mapper import integration, service
+    from services.runtime.snapshot_store import loads
+
+    monkeypatch.setattr(service, "_SensorTable", integration._SensorTable, raising=False)
+    monkeypatch.setattr(integration._SensorTable, "__module__", "services.mapper.service")
+    old = pickle.dumps(integration._SensorTable, protocol=5)
+    monkeypatch.undo()
+    assert b"services.mapper.service" in old and not hasattr(service, "_SensorTable")
+    assert loads(old) is integration._SensorTable
