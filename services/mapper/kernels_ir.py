@@ -44,12 +44,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from schemas.grid import L_MAX
 from services.mapper import beam_model as bm
-from services.mapper.kernels import _HALF_MAX, _halting_lambda_into, _inv_sigma_phi2, _inv_sigma_phi2_band
+from services.mapper.kernels_common import HALF_MAX, halting_lambda_into, inv_sigma_phi2, inv_sigma_phi2_band, kernel
 from services.mapper.sensor_model import (
     MAX_BEAM_WIDTH_RAD,
     P_A0,
@@ -74,13 +73,12 @@ I_NO_ECHO_WEIGHT = 2
 I_L_MAX = 3
 I_SIZE = 4
 
-_kernel = njit(cache=True, nogil=True, error_model="numpy")
 _F64 = NDArray[np.float64]
 _SQRT1_2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
 
 
-@_kernel
+@kernel
 def _cell_offset(ix: int, iy: int, lut: np.ndarray, tx0: int, ty0: int, tc: int) -> int:
     """Flat pool offset of cell (ix, iy), -1 if its tile is outside the window or not allocated."""
     tx = ix // tc - tx0
@@ -93,7 +91,7 @@ def _cell_offset(ix: int, iy: int, lut: np.ndarray, tx0: int, ty0: int, tc: int)
     return int((slot * tc + (iy - (ty + ty0) * tc)) * tc + (ix - (tx + tx0) * tc))
 
 
-@_kernel
+@kernel
 def _trace(
     x_m: float, y_m: float, ang: float, length_m: float, res_m: float,
     cix: np.ndarray, ciy: np.ndarray, t_in: np.ndarray, t_out: np.ndarray,
@@ -130,7 +128,7 @@ def _trace(
     return n
 
 
-@_kernel
+@kernel
 def _update_ir(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, rmax: np.ndarray, params: np.ndarray,
@@ -160,12 +158,12 @@ def _update_ir(
     return total
 
 
-@_kernel
+@kernel
 def _phi_cdf(x: float) -> float:
     return 0.5 * (1.0 + math.erf(x * _SQRT1_2))
 
 
-@_kernel
+@kernel
 def _beam_cells(
     sx: float, sy: float, th: float, length: float, ir_beam: float, res_m: float, rng: float, sig: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
@@ -196,7 +194,7 @@ def _beam_cells(
     return wx[:m], wy[:m], ww[:m]
 
 
-@_kernel
+@kernel
 def _insertion_order(r: np.ndarray, phi: np.ndarray, n: int) -> np.ndarray:
     """Stable order of the first n cells by (r, phi): generation order breaks the remaining ties."""
     perm = np.arange(n)
@@ -210,7 +208,7 @@ def _insertion_order(r: np.ndarray, phi: np.ndarray, n: int) -> np.ndarray:
     return perm
 
 
-@_kernel
+@kernel
 def _update_fused(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, sigmas: np.ndarray, sonar_beam: np.ndarray, ir_beam: np.ndarray,
@@ -231,8 +229,8 @@ def _update_fused(
         win = ws * sig
         reach = rng + win + e_max
         half = 0.5 * sonar_beam[k]
-        isp2, isp2_band = _inv_sigma_phi2(params, sonar_beam[k]), _inv_sigma_phi2_band(params, sonar_beam[k])
-        hw = min(half + 2.0 * _INV_SQRT3 * e_max / max(rng - win - e_max, rmin[k], 0.5 * res_m), _HALF_MAX)
+        isp2, isp2_band = inv_sigma_phi2(params, sonar_beam[k]), inv_sigma_phi2_band(params, sonar_beam[k])
+        hw = min(half + 2.0 * _INV_SQRT3 * e_max / max(rng - win - e_max, rmin[k], 0.5 * res_m), HALF_MAX)
         cleared = clear_m[k] >= 0.0
         if cleared:
             wx, wy, ww = _beam_cells(sx, sy, th, min(clear_m[k], reach), ir_beam[k], res_m, 0.0, 0.0)
@@ -308,7 +306,7 @@ def _update_fused(
             old[j] = flat[b_off[i]]
             a_s[j], w_s[j] = b_a[i], b_w[i]
             q[j] = min(a_s[j] * bm.occupancy(old[j], l0) + b * (1.0 - bm.occupancy(old[j], l0)), qmax)
-        _halting_lambda_into(q, a_s, b_s, w_s, nb, lam)
+        halting_lambda_into(q, a_s, b_s, w_s, nb, lam)
         for j in range(nb):
             lv = math.log(min(max(lam[j], 2.0**-30), 2.0**30))
             flat[b_off[perm[j]]] = min(max(old[j] + lv, -lmax), lmax)

@@ -2,9 +2,10 @@
 services.mapper.update_uncertain.
 
 Same contract as services.mapper.kernels (arrays in, tile pool written in place, never raise, readings in
-order), reusing its geometry and math helpers. Per reading the wrapper passes a row of ``unc``: the
-kappa-scaled position block S and heading variance s_tt of the sensor pose (option B of 3.4), an extra
-range variance v0, lambda_max(S) and the unscaled position covariance (for the probit Pblk of 3.3).
+order), with the same geometry and math helpers (services.mapper.kernels_common). Per reading the wrapper
+passes a row of ``unc``: the kappa-scaled position block S and heading variance s_tt of the sensor pose
+(option B of 3.4), an extra range variance v0, lambda_max(S) and the unscaled position covariance (for
+the probit Pblk of 3.3).
 Case 4 (3.8) is the same kernel with S = 0, s_tt = 0 and v0 = a_maj^2.
 
 Per cell of the expanded footprint F' (r, phi at the nominal pose, u the unit vector sensor -> cell, e its
@@ -28,8 +29,8 @@ do, which Eq. 20 gives exactly, and the others are evaluated with the band at w 
   outside the band enter through prefix and suffix sums; all terms are scaled by their maximum (num and
   den are linear in them), which plays the part of the cancelled reach probability S.
 
-The numba cache does not track callees in other modules: after editing kernels.py, clear the cache of
-this module too (or touch this file).
+The numba cache does not track callees in other modules: after editing kernels_common.py, clear the cache
+of this module too (or touch this file).
 """
 # ruff: noqa: PLR0917  (numba kernels: arrays and scalars in, positionally)
 
@@ -41,21 +42,22 @@ import numpy as np
 from numba import njit
 
 from services.mapper import beam_model as bm
-from services.mapper.kernels import (
-    _HALF_MAX,
-    _atan_small,
-    _cols,
-    _edge,
-    _empty_evidence_into,
-    _exp_neg,
-    _inv_sigma_phi2,
-    _inv_sigma_phi2_band,
-    _log_lambda,
-    _padded,
-    _row_span,
-    _sector_cells,
-    _sigma_r,
-    _sort_band,
+from services.mapper.kernels_common import (
+    HALF_MAX,
+    atan_small,
+    empty_evidence_into,
+    inv_sigma_phi2,
+    inv_sigma_phi2_band,
+    kernel,
+    log_lambda,
+    row_slices,
+    row_span,
+    sector_cells,
+    sigma_r,
+    sort_band,
+    vec_kernel,
+    wedge,
+    window_box,
 )
 from services.mapper.sensor_model import (
     P_A0,
@@ -81,8 +83,6 @@ N_UNC = 9
 O_ORDER, O_K, O_BAND, O_NEAR = range(4)
 N_OPTS = 4
 
-_kernel = njit(cache=True, nogil=True, error_model="numpy")
-_vec_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 # The soft-order sums over band cells: reassociation lets them vectorise (still one fixed code path).
 _sum_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "reassoc"})
 _R_FLOOR = 0.3
@@ -99,7 +99,7 @@ _ATAN_T_MAX = 0.66
 _PHI_NARROW = 2.0 * math.atan(_ATAN_T_MAX) - 1e-6
 
 
-@_kernel
+@kernel
 def _covariances_plainly_valid(covs: np.ndarray, out: np.ndarray) -> bool:
     """True if every (3, 3) block of ``covs`` is finite, symmetric to 1e-9 of its largest entry and, once
     symmetrised into ``out``, has all seven principal minors >= 0 (positive semi-definite): the public
@@ -131,7 +131,7 @@ def _covariances_plainly_valid(covs: np.ndarray, out: np.ndarray) -> bool:
     return True
 
 
-@_kernel
+@kernel
 def _terms_and_reach(
     case4: bool, covs: np.ndarray, kappa: float, k2_90: float, ranges: np.ndarray, echo: np.ndarray,
     rmax: np.ndarray, sigma_r_rel: float, sigma_r_abs_m: float, window_sigmas: float, res_m: float,
@@ -162,19 +162,19 @@ def _terms_and_reach(
     return ok
 
 
-@_kernel
+@kernel
 def _atan_pos(t: float) -> float:
     """atan(t) for t >= 0 (Cephes range reduction onto the rational atan of the conventional kernel)."""
     big = t > _TAN_3PI_8
     mid = t > 0.66
     x = -1.0 / t if big else ((t - 1.0) / (t + 1.0) if mid else t)
     y0 = 0.5 * math.pi if big else (0.25 * math.pi if mid else 0.0)
-    return y0 + _atan_small(x)
+    return y0 + atan_small(x)
 
 
-@_kernel
+@kernel
 def _log_unit(x: float) -> float:
-    """ln x for 2^-31 < x <= 1 to 1e-15: kernels._log_pos without its downward stages (x never exceeds 1)."""
+    """ln x for 2^-31 < x <= 1 to 1e-15: kernels_common.log_pos without its downward stages (x never exceeds 1)."""
     m = x
     k = 0.0
     for j, sc in _UP_STAGES:
@@ -189,21 +189,21 @@ def _log_unit(x: float) -> float:
     return 2.0 * w * p + k * _LN2
 
 
-@_kernel
+@kernel
 def _p_ord(d: float, k: float) -> float:
     """Logistic 1 / (1 + exp(-k d)) of 3.2 (d in cell diagonals); exactly 0.5 at d = 0."""
-    e = _exp_neg(-k * abs(d))
+    e = bm.exp_neg(-k * abs(d))
     return 1.0 / (1.0 + e) if d >= 0.0 else e / (1.0 + e)
 
 
-@_kernel
+@kernel
 def _pblk_probit(d0: float, gx: float, gy: float, pxx: float, pxy: float, pyy: float, k: float) -> float:
     """Probit form of Eq. 18 (3.3 item 2): d linearised as d0 + g^T (x - mu), x ~ N(mu, P)."""
     sd2 = max(gx * gx * pxx + 2.0 * gx * gy * pxy + gy * gy * pyy, 0.0)
     return _p_ord(d0, k / math.sqrt(1.0 + math.pi * k * k * sd2 / 8.0))
 
 
-@_kernel
+@kernel
 def _blk(rk: float, rc: float, uxk: float, uyk: float, uxc: float, uyc: float, k: float, inv_diag: float,
          pxx: float, pxy: float, pyy: float, near: float) -> float:  # fmt: skip
     """B[k, c] = P(cell k blocks cell c) inside the band: probit Pblk where (r_k + r_c) / 2 <= near, else
@@ -213,14 +213,14 @@ def _blk(rk: float, rc: float, uxk: float, uyk: float, uxc: float, uyc: float, k
                         f * pxx, f * pxy, f * pyy, k)  # fmt: skip
 
 
-@_kernel
+@kernel
 def _quad_max(m: float, rho: float, delta: float, hw: float) -> float:
     """max of m + rho cos(x) over x in [delta - hw, delta + hw] (rho >= 0)."""
     d = abs(math.atan2(math.sin(delta), math.cos(delta)))
     return m + rho * (1.0 if d <= hw else math.cos(d - hw))
 
 
-@_kernel
+@kernel
 def _rings(half: float, reach: float, th: float, sxx: float, sxy: float, syy: float, stt: float,
            ext2: float, cap: float, rad: np.ndarray, hh: np.ndarray) -> int:  # fmt: skip
     """Rings [rad[j-1], rad[j]) covering the expanded cone, each with a bound hh[j] on its half-angle.
@@ -254,7 +254,7 @@ def _rings(half: float, reach: float, th: float, sxx: float, sxy: float, syy: fl
     return n
 
 
-@_kernel
+@kernel
 def _reach_unc(rng: float, echo: bool, rmin: float, rmax: float, res_m: float, v0: float, lam: float,
                stt: float, params: np.ndarray) -> tuple[float, float, float]:  # fmt: skip
     """(outer radius of the expanded footprint's cell centres, -1 if the reading is skipped; a bound ext2
@@ -266,25 +266,25 @@ def _reach_unc(rng: float, echo: bool, rmin: float, rmax: float, res_m: float, v
             return float(params[P_FREE_RANGE_FRAC] * rmax), 0.0, math.pi
         return -1.0, 0.0, math.pi
     e_max = res_m * _SQRT1_2
-    sig = _sigma_r(rng, params)
+    sig = sigma_r(rng, params)
     win = params[P_WINDOW_SIGMAS] * math.sqrt(sig * sig + v0 + lam)
     r_near = max(rng - win - e_max, rmin, 0.5 * res_m)
     ext2 = e_max * e_max / (3.0 * r_near * r_near)
-    cap = _HALF_MAX if (stt <= 0.0 and lam <= 0.0) else math.pi
+    cap = HALF_MAX if (stt <= 0.0 and lam <= 0.0) else math.pi
     return float(rng + win + e_max), ext2, cap
 
 
-@_kernel
+@kernel
 def _rings_box(sx: float, sy: float, th: float, rad: np.ndarray, hh: np.ndarray, nr: int,
                res_m: float) -> tuple[int, int, int, int]:  # fmt: skip
-    ix0, iy0, ix1, iy1 = _sector_cells(sx, sy, th, hh[0] + _MARGIN, rad[0] + _MARGIN, res_m)
+    ix0, iy0, ix1, iy1 = sector_cells(sx, sy, th, hh[0] + _MARGIN, rad[0] + _MARGIN, res_m)
     for j in range(1, nr):
-        a, b, c, d = _sector_cells(sx, sy, th, hh[j] + _MARGIN, rad[j] + _MARGIN, res_m)
+        a, b, c, d = sector_cells(sx, sy, th, hh[j] + _MARGIN, rad[j] + _MARGIN, res_m)
         ix0, iy0, ix1, iy1 = min(ix0, a), min(iy0, b), max(ix1, c), max(iy1, d)
     return ix0, iy0, ix1, iy1
 
 
-@_kernel
+@kernel
 def _footprint_bboxes_unc(
     res_m: float, poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
     rmin: np.ndarray, rmax: np.ndarray, unc: np.ndarray, params: np.ndarray,
@@ -336,7 +336,7 @@ def _cell_class(
     return cls, tau2, (sig2 if band else -1.0), e
 
 
-@_vec_kernel
+@vec_kernel
 def _seg_expanded(
     n: int, cls: np.ndarray, rr: np.ndarray, pp: np.ndarray, tt: np.ndarray, vv: np.ndarray, ee: np.ndarray,
     dx0: float, res_m: float, dy: float, c: float, s: float, wide: bool, half: float, rin2: float, rng: float,
@@ -370,7 +370,7 @@ def _seg_expanded(
             r2 = dx * dx + dy * dy
             r = math.sqrt(r2)
             den = r + dot
-            phi = 2.0 * _atan_small(min(abs(crs) / den if den > 0.0 else 1.0, _ATAN_T_MAX))
+            phi = 2.0 * atan_small(min(abs(crs) / den if den > 0.0 else 1.0, _ATAN_T_MAX))
             cls[k], tt[k], vv[k], ee[k] = _cell_class(dx, dy, r2, r, phi, half, rin2, rng, rcoll2, free2,
                                                       has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2, half_cell,
                                                       cap)  # fmt: skip
@@ -385,17 +385,17 @@ def _a_of(phi: float, half: float, tau2: float, e: float, r: float, a0: float, b
     return b + (a0 - b) * bm.angular_factor(phi, half, bm.angular_sd(e, r, tau2), isp2)
 
 
-@_vec_kernel
+@vec_kernel
 def _empty_a(phi: np.ndarray, tau2: np.ndarray, a: np.ndarray, a0: float, b: float, isp2: float) -> None:
     """a = P(H | o) of empty-region cells: the beam profile at the cell's centre bearing, convolved with
     N(0, tau^2) (3.4; the profile's Gaussian, uncut, so the closed form needs no Phi). At tau = 0 this is
     the conventional kernel's tabulated evidence."""
     for j in range(phi.shape[0]):
         k = 1.0 / (1.0 + tau2[j] * isp2)
-        a[j] = b + (a0 - b) * math.sqrt(k) * _exp_neg(-0.5 * phi[j] * phi[j] * k * isp2)
+        a[j] = b + (a0 - b) * math.sqrt(k) * bm.exp_neg(-0.5 * phi[j] * phi[j] * k * isp2)
 
 
-@_vec_kernel
+@vec_kernel
 def _band_terms_unc(
     r: np.ndarray, phi: np.ndarray, tau2: np.ndarray, v: np.ndarray, e: np.ndarray, lv: np.ndarray,
     a: np.ndarray, q: np.ndarray, w: np.ndarray, rng: float, half: float, a0: float, b: float, qmax: float,
@@ -406,7 +406,7 @@ def _band_terms_unc(
     for j in range(r.shape[0]):
         vj = v[j]
         k = 1.0 / (1.0 + tau2[j] * isp2)
-        a_centre = b + (a0 - b) * math.sqrt(k) * _exp_neg(-0.5 * phi[j] * phi[j] * k * isp2)
+        a_centre = b + (a0 - b) * math.sqrt(k) * bm.exp_neg(-0.5 * phi[j] * phi[j] * k * isp2)
         # An empty cell evaluated with the band (soft orders) keeps its empty-region P(H | o) (_empty_a).
         aj = _a_of(phi[j], half, tau2[j], e[j], r[j], a0, b, isp2_band) if vj > 0.0 else a_centre
         a[j] = aj
@@ -415,11 +415,11 @@ def _band_terms_unc(
         w[j] = wj if vj > 0.0 else 0.0
 
 
-@_kernel
+@kernel
 def _halting_lambda_perm(
     q: np.ndarray, a: np.ndarray, w: np.ndarray, b: float, perm: np.ndarray, n: int, lam: np.ndarray
 ) -> None:
-    """kernels._halting_lambda_into (2.4) on cells taken in the order perm[:n]; lam[j] belongs to cell
+    """kernels_common.halting_lambda_into (2.4) on cells taken in the order perm[:n]; lam[j] belongs to cell
     perm[j]. The passes are sequential, so reading through perm costs less than gathering first."""
     u = 0.0
     for j in range(n - 1, -1, -1):
@@ -511,7 +511,7 @@ def _soft_lambda_into(
         lam[i] = num / den if den > 0.0 else (np.inf if num > 0.0 else 1.0)
 
 
-@_kernel
+@kernel
 def _update_uncertain(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
@@ -525,9 +525,8 @@ def _update_uncertain(
     reading, and all updates are applied together.
     """
     tc = tile_cells
-    nty, ntx = lut.shape
-    wx0, wy0 = tx0 * tc, ty0 * tc
-    wx1, wy1 = wx0 + ntx * tc - 1, wy0 + nty * tc - 1
+    _, wy0, _, wy1 = window_box(lut, tx0, ty0, tc)
+    slices = np.empty((lut.shape[1], 4), dtype=np.int64)
     inv_res = 1.0 / res_m
     flat = pool.reshape(pool.size)
     lmax, a0, b, qmax = params[P_L_MAX], params[P_A0], params[P_B], params[P_Q_MAX]
@@ -566,18 +565,13 @@ def _update_uncertain(
         c, s = math.cos(th), math.sin(th)
         nr = _rings(half, reach, th, sxx, sxy, syy, stt, ext2, hcap, rad, hh)
         for j in range(nr):
-            hj = hh[j] + _MARGIN
-            if hj < 0.5 * math.pi:
-                ee[j, 0], kk[j, 0] = _edge(math.sin(th + hj), -math.cos(th + hj))
-                ee[j, 1], kk[j, 1] = _edge(-math.sin(th - hj), math.cos(th - hj))
-            else:
-                ee[j, 0] = ee[j, 1] = 0
+            ee[j, 0], kk[j, 0], ee[j, 1], kk[j, 1] = wedge(th, hh[j] + _MARGIN)
         rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
         _, by0, _, by1 = _rings_box(sx, sy, th, rad, hh, nr, res_m)
         sig_r2 = 0.0
         r_coll = 0.0
         if has_echo:
-            sig = _sigma_r(rng, params)
+            sig = sigma_r(rng, params)
             sig_r2 = sig * sig
             r_coll = rng - ws * math.sqrt(sig_r2 + v0 + lam_s) - e_max
             # Every w > 0 cell lies at r >= r_coll, on a ring no wider than r_coll's: bound its u^T S u
@@ -624,60 +618,51 @@ def _update_uncertain(
             dy = (iy + 0.5) * res_m - sy
             lo, hi = np.inf, -np.inf
             for j in range(nr):
-                xa, xb = _row_span(dy, rad[j] + _MARGIN, ee[j, 0], kk[j, 0], ee[j, 1], kk[j, 1])
+                xa, xb = row_span(dy, rad[j] + _MARGIN, ee[j, 0], kk[j, 0], ee[j, 1], kk[j, 1])
                 if xa <= xb:
                     lo, hi = min(lo, xa), max(hi, xb)
-            if lo > hi:
-                continue
-            ty = iy // tc
-            ly = iy - ty * tc
-            ix, cb = _cols(sx, lo, hi, inv_res, wx0, wx1)
-            while ix <= cb:
-                tx = ix // tc
-                end = min(cb, tx * tc + tc - 1)
-                slot = lut[ty - ty0, tx - tx0]
-                if slot >= 0:
-                    pa, pb = _padded(ix - tx * tc, end - tx * tc, tc)
-                    dx0 = (tx * tc + pa + 0.5) * res_m - sx
-                    # The slice's nearest cell to the sensor bounds its tau, hence its half-angle.
-                    xn = min(max(0.0, dx0), dx0 + (pb - pa) * res_m)
-                    r_n2 = max(xn * xn + dy * dy, _R_FLOOR**2)
-                    wide = half + 2.0 * math.sqrt(stt + ext2 + lam_s / r_n2) > _PHI_NARROW
-                    _seg_expanded(pb - pa + 1, cls, rr, pp, tt, vv, ee_, dx0, res_m, dy, c, s, wide, half, rin2,
-                                  rng, rcoll2, free2, has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2,
-                                  hcap)  # fmt: skip
-                    base = (slot * tc + ly) * tc + pa
-                    for j in range(pb - pa + 1):
-                        cl = cls[j]
-                        if cl == 1.0:
-                            if ne < cap:
-                                eoff[ne], ep[ne], et[ne] = base + j, pp[j], tt[j]
-                                ne += 1
-                        elif cl == 2.0 and nb < cap:
-                            br[nb], bp[nb], bt[nb], bv[nb], be[nb] = rr[j], pp[j], tt[j], vv[j], ee_[j]
-                            bl[nb] = flat[base + j]
-                            if near > 0.0:  # unit vectors only for the probit Pblk (else bx, by stay 0)
-                                inv_r = 1.0 / rr[j]
-                                bx[nb], by[nb] = (dx0 + j * res_m) * inv_r, dy * inv_r
-                            boff[nb] = base + j
-                            nw += 1 if vv[j] > 0.0 else 0
-                            nb += 1
-                ix = end + 1
+            ly = iy - iy // tc * tc
+            for q in range(row_slices(iy, lo, hi, sx, inv_res, lut, tx0, ty0, tc, slices)):
+                slot, pa, pb, ixa = slices[q, 0], slices[q, 1], slices[q, 2], slices[q, 3]
+                dx0 = (ixa + 0.5) * res_m - sx
+                # The slice's nearest cell to the sensor bounds its tau, hence its half-angle.
+                xn = min(max(0.0, dx0), dx0 + (pb - pa) * res_m)
+                r_n2 = max(xn * xn + dy * dy, _R_FLOOR**2)
+                wide = half + 2.0 * math.sqrt(stt + ext2 + lam_s / r_n2) > _PHI_NARROW
+                _seg_expanded(pb - pa + 1, cls, rr, pp, tt, vv, ee_, dx0, res_m, dy, c, s, wide, half, rin2,
+                              rng, rcoll2, free2, has_echo, sxx, sxy, syy, stt, v0, sig_r2, ws2,
+                              hcap)  # fmt: skip
+                base = (slot * tc + ly) * tc + pa
+                for j in range(pb - pa + 1):
+                    cl = cls[j]
+                    if cl == 1.0:
+                        if ne < cap:
+                            eoff[ne], ep[ne], et[ne] = base + j, pp[j], tt[j]
+                            ne += 1
+                    elif cl == 2.0 and nb < cap:
+                        br[nb], bp[nb], bt[nb], bv[nb], be[nb] = rr[j], pp[j], tt[j], vv[j], ee_[j]
+                        bl[nb] = flat[base + j]
+                        if near > 0.0:  # unit vectors only for the probit Pblk (else bx, by stay 0)
+                            inv_r = 1.0 / rr[j]
+                            bx[nb], by[nb] = (dx0 + j * res_m) * inv_r, dy * inv_r
+                        boff[nb] = base + j
+                        nw += 1 if vv[j] > 0.0 else 0
+                        nb += 1
         if has_echo and nw == 0:
             continue
         total += ne + nb
-        isp2 = _inv_sigma_phi2(params, beam_width_rad[k])
+        isp2 = inv_sigma_phi2(params, beam_width_rad[k])
         _empty_a(ep[:ne], et[:ne], ea, a0, b, isp2)
         # Long echoes are often multipath: their free evidence falls with the echo's range.
         g_read = weight * bm.free_weight(rng if has_echo else reach, free_full, free_zero)
-        _empty_evidence_into(ea[:ne], ev, log1mb, g_read)
+        empty_evidence_into(ea[:ne], ev, log1mb, g_read)
         for j in range(ne):
             flat[eoff[j]] = min(max(flat[eoff[j]] + ev[j], -lmax), lmax)
         if nb == 0:
             continue
         _band_terms_unc(br[:nb], bp[:nb], bt[:nb], bv[:nb], be[:nb], bl[:nb], ba, bq, bw, rng, half, a0, b, qmax, l0,
-                        isp2, _inv_sigma_phi2_band(params, beam_width_rad[k]))  # fmt: skip
-        _sort_band(br, bp, nb, max(r_coll, 0.0), reach, cnt, perm)
+                        isp2, inv_sigma_phi2_band(params, beam_width_rad[k]))  # fmt: skip
+        sort_band(br, bp, nb, max(r_coll, 0.0), reach, cnt, perm)
         if order == ORDER_HARD:
             _halting_lambda_perm(bq, ba, bw, b, perm, nb, lam)
         else:
@@ -686,7 +671,7 @@ def _update_uncertain(
                 sr[j], sa[j], sq[j], sw[j], sx_[j], sy_[j] = br[i], ba[i], bq[i], bw[i], bx[i], by[i]
             _soft_lambda_into(sr, sq, sa, sw, sx_, sy_, nb, b, k_ord, inv_diag, band, unc[k, U_PXX],
                               unc[k, U_PXY], unc[k, U_PYY], near, lam, work)  # fmt: skip
-        _log_lambda(lam[:nb])
+        log_lambda(lam[:nb])
         for j in range(nb):
             i = perm[j]
             # Empty cells evaluated with the band (soft orders) carry the reading's free weight too.

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from schemas.models import ConventionalModel
-from services.mapper import kernels
+from services.mapper import kernels, kernels_common
 from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
 from services.runtime.errors import BadRequestError
@@ -153,7 +153,7 @@ def integrate_readings(  # noqa: PLR0917 (the mapper calls it positionally)
     tc = tilemap.tile_cells
     total = 0
     for lo, hi in _groups(boxes, tc):
-        ix0, iy0, ix1, iy1, live = kernels._union_box(boxes, lo, hi)
+        ix0, iy0, ix1, iy1, live = kernels_common.union_box(boxes, lo, hi)
         if live == 0:
             continue
         pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, (ix0, iy0, ix1, iy1))
@@ -185,7 +185,7 @@ def _lut_entries(box: tuple[int, int, int, int], tc: int) -> int:
 def _groups(boxes: np.ndarray, tc: int) -> list[tuple[int, int]]:
     """Consecutive reading ranges [lo, hi) whose union box needs at most _MAX_LUT_ENTRIES table slots."""
     n = boxes.shape[0]
-    *box, live = kernels._union_box(boxes, 0, n)
+    *box, live = kernels_common.union_box(boxes, 0, n)
     if live == 0 or _lut_entries((box[0], box[1], box[2], box[3]), tc) <= _MAX_LUT_ENTRIES:
         return [(0, n)]
     out: list[tuple[int, int]] = []
@@ -214,7 +214,7 @@ def _window(
     tc = tilemap.tile_cells
     ix0, iy0, ix1, iy1 = union
     tx0, ty0 = ix0 // tc, iy0 // tc
-    need = kernels._tiles_needed(boxes, lo, hi, tc, tx0, ty0, iy1 // tc - ty0 + 1, ix1 // tc - tx0 + 1)
+    need = kernels_common.tiles_needed(boxes, lo, hi, tc, tx0, ty0, iy1 // tc - ty0 + 1, ix1 // tc - tx0 + 1)
     if need.all():
         return tilemap.window(ix0, iy0, ix1, iy1)
     ty, tx = np.nonzero(need)

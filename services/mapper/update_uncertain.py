@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from schemas.models import UNCERTAIN_MODELS, OrderingName, UncertainModel
-from services.mapper import kernels
+from services.mapper import kernels_common
 from services.mapper import kernels_uncertain as ku
 from services.mapper.sensor_model import SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
@@ -182,7 +182,7 @@ def _integrate(  # noqa: PLR0917
     tc = tilemap.tile_cells
     total = 0
     for lo, hi in _groups(boxes, tc):
-        ix0, iy0, ix1, iy1, live = kernels._union_box(boxes, lo, hi)
+        ix0, iy0, ix1, iy1, live = kernels_common.union_box(boxes, lo, hi)
         if live == 0:
             continue
         pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, (ix0, iy0, ix1, iy1))

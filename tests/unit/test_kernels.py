@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from services.runtime.errors import BadRequestError
-from services.mapper import beam_model, kernels
+from services.mapper import beam_model, kernels_common
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
 from services.mapper.update import Model, integrate_readings, sensor_world_poses
@@ -437,27 +437,27 @@ def test_recursion_matches_enumeration(n: int) -> None:
         w[rng.random(n) < 0.3] = 0.0
         w[-1] = 0.5
         q = a * p_occ + b * (1.0 - p_occ)
-        lam = kernels._halting_lambda(q, a, b, w)
+        lam = kernels_common.halting_lambda(q, a, b, w)
         np.testing.assert_allclose(lam, _enumerate_lambda(p_occ, a, b, w), rtol=1e-12, atol=0.0)
         np.testing.assert_allclose(lam, _twin_recursion(q, a, b, w)[0], rtol=1e-13, atol=0.0)
 
 
 def test_recursion_zero_over_zero_is_one() -> None:
-    lam = kernels._halting_lambda(np.full(3, 0.5), np.full(3, 0.9), np.full(3, 0.02), np.zeros(3))
+    lam = kernels_common.halting_lambda(np.full(3, 0.5), np.full(3, 0.9), np.full(3, 0.02), np.zeros(3))
     assert (lam == 1.0).all()
 
 
 def test_math_helpers_are_accurate() -> None:
     @np.vectorize
     def atan(t: float) -> float:
-        return float(kernels._atan_small(t))
+        return float(kernels_common.atan_small(t))
 
     t = np.linspace(0.0, 0.66, 2001)
     assert np.abs(atan(t) - np.arctan(t)).max() < 3e-16
     y = -np.linspace(0.0, 60.0, 3001)
-    assert np.abs(np.vectorize(kernels._exp_neg)(y) / np.exp(y) - 1.0).max() < 1e-13
+    assert np.abs(np.vectorize(beam_model.exp_neg)(y) / np.exp(y) - 1.0).max() < 1e-13
     x = np.exp(np.linspace(-20.5, 20.5, 3001))
-    assert np.abs(np.vectorize(kernels._log_pos)(x) - np.log(x)).max() < 2e-15
+    assert np.abs(np.vectorize(kernels_common.log_pos)(x) - np.log(x)).max() < 2e-15
 
 
 def test_beam_terms_are_accurate() -> None:

@@ -16,7 +16,7 @@ import pytest
 
 from services.runtime.errors import BadRequestError
 from services.runtime.geometry import K2_90
-from services.mapper import kernels
+from services.mapper import kernels_common
 from services.mapper import kernels_uncertain as ku
 from services.mapper.sensor_model import SonarModelParams
 from services.mapper.tiles import TileMap
@@ -182,7 +182,7 @@ def test_eq20_matches_enumeration(ordering: str, n: int) -> None:
         np.testing.assert_allclose(direct, _enumerate(p_occ, a, b, w, blk), rtol=1e-12)
         np.testing.assert_allclose(_incremental(q, a, b, w, blk), direct, rtol=1e-12)
         if ordering == "hard":  # Eq. 20 with a hard order is Eq. 5: the S/E/U recursion of 2.4
-            np.testing.assert_allclose(kernels._halting_lambda(q, a, b, w), direct, rtol=1e-12)
+            np.testing.assert_allclose(kernels_common.halting_lambda(q, a, b, w), direct, rtol=1e-12)
 
 
 def test_permuted_recursion_matches_sorted_recursion() -> None:
@@ -195,7 +195,7 @@ def test_permuted_recursion_matches_sorted_recursion() -> None:
         qs[perm], as_[perm], ws[perm] = q, a, w
         lam = np.empty(n)
         ku._halting_lambda_perm(qs, as_, ws, 0.02, perm, n, lam)
-        np.testing.assert_allclose(lam, kernels._halting_lambda(q, a, b, w), rtol=1e-13)
+        np.testing.assert_allclose(lam, kernels_common.halting_lambda(q, a, b, w), rtol=1e-13)
 
 
 def test_math_helpers_are_accurate() -> None:
