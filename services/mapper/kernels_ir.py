@@ -40,7 +40,6 @@ found by enumerating the reading's bounding box, with libm calls.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,7 +62,7 @@ from services.mapper.sensor_model import (
     packed_params,
 )
 from services.mapper.tiles import TileMap
-from services.mapper.update import MAX_REACH_CELLS, _echo_u8, _float_array, _groups, _window, check_positions
+from services.mapper.update import MAX_REACH_CELLS, _echo_u8, _float_array, check_positions, run_windows
 from services.runtime.errors import BadRequestError
 
 # Layout of the packed IR parameters (services.mapper.sensor_fusion.IRModelParams).
@@ -372,22 +371,6 @@ def _boxes(poses: _F64, reach: _F64, res: float) -> NDArray[np.int64]:
     return out
 
 
-_WindowCall = Callable[[NDArray[np.float32], NDArray[np.int32], int, int, int, int], int]
-
-
-def _run_windows(tilemap: TileMap, boxes: NDArray[np.int64], call: _WindowCall) -> int:
-    """Run ``call(pool, lut, tx0, ty0, lo, hi)`` over groups of readings sharing one window."""
-    total = 0
-    tc = tilemap.tile_cells
-    for lo, hi in _groups(boxes, tc):
-        union = (int(boxes[lo:hi, 0].min()), int(boxes[lo:hi, 1].min()),
-                 int(boxes[lo:hi, 2].max()), int(boxes[lo:hi, 3].max()))  # fmt: skip
-        pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, union)
-        total += call(pool, lut, tx0, ty0, lo, hi)
-        tilemap.mark_touched(*union)
-    return total
-
-
 def integrate_ir(
     tilemap: TileMap,
     sensor_poses: ArrayLike,
@@ -427,7 +410,7 @@ def integrate_ir(
         return int(_update_ir(pool, lut, tx0, ty0, tilemap.tile_cells, res, poses[lo:hi], ranges[lo:hi],
                               echo_u8[lo:hi], rmax[lo:hi], packed))  # fmt: skip
 
-    return _run_windows(tilemap, boxes, call)
+    return run_windows(tilemap, boxes, call)
 
 
 def _halting_readings(
@@ -459,7 +442,7 @@ def _halting_readings(
         return int(_update_fused(pool, lut, tx0, ty0, tilemap.tile_cells, res, p[lo:hi], r[lo:hi], sg[lo:hi],
                                  bm[lo:hi], ib[lo:hi], rn[lo:hi], cl[lo:hi], packed))  # fmt: skip
 
-    return _run_windows(tilemap, boxes, call)
+    return run_windows(tilemap, boxes, call)
 
 
 def _check_params(params: SonarModelParams) -> None:

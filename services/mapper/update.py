@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,29 +152,31 @@ def integrate_readings(  # noqa: PLR0917 (the mapper calls it positionally)
     boxes = kernels._footprint_bboxes(code, res, poses, ranges, echo_u8, beam, rmin, rmax, packed)
     kernel = kernels._update_halting if code == kernels.MODEL_HALTING else kernels._update_simplified
     tc = tilemap.tile_cells
+
+    def call(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, lo: int, hi: int) -> int:  # noqa: PLR0917
+        return int(kernel(pool, lut, tx0, ty0, tc, res, poses[lo:hi], ranges[lo:hi], echo_u8[lo:hi], beam[lo:hi],
+                          rmin[lo:hi], rmax[lo:hi], packed))  # fmt: skip
+
+    return run_windows(tilemap, boxes, call)
+
+
+# A kernel over readings [lo, hi) in one window: (pool, lut, tx0, ty0, lo, hi) -> cell updates.
+WindowCall = Callable[[np.ndarray, np.ndarray, int, int, int, int], int]
+
+
+def run_windows(tilemap: TileMap, boxes: np.ndarray, call: WindowCall) -> int:
+    """The window driver of every update: ``call`` once per group of consecutive readings (``_groups``) whose
+    footprint boxes (n, 5) [ix0, iy0, ix1, iy1, live] share one window, over the union of the group's live
+    boxes (only the tiles some box meets are allocated); the union is marked touched. Returns the calls'
+    total. Groups without a live box are skipped."""
+    tc = tilemap.tile_cells
     total = 0
     for lo, hi in _groups(boxes, tc):
         ix0, iy0, ix1, iy1, live = kernels_common.union_box(boxes, lo, hi)
         if live == 0:
             continue
         pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, (ix0, iy0, ix1, iy1))
-        total += int(
-            kernel(
-                pool,
-                lut,
-                tx0,
-                ty0,
-                tc,
-                res,
-                poses[lo:hi],
-                ranges[lo:hi],
-                echo_u8[lo:hi],
-                beam[lo:hi],
-                rmin[lo:hi],
-                rmax[lo:hi],
-                packed,
-            )
-        )
+        total += call(pool, lut, tx0, ty0, lo, hi)
         tilemap.mark_touched(ix0, iy0, ix1, iy1)
     return total
 

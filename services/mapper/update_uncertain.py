@@ -9,11 +9,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from schemas.models import UNCERTAIN_MODELS, OrderingName, UncertainModel
-from services.mapper import kernels_common
 from services.mapper import kernels_uncertain as ku
 from services.mapper.sensor_model import SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
-from services.mapper.update import MAX_REACH_CELLS, _groups, _window, validated_readings
+from services.mapper.update import MAX_REACH_CELLS, run_windows, validated_readings
 from services.runtime.errors import BadRequestError
 from services.runtime.geometry import K2_90
 
@@ -180,18 +179,13 @@ def _integrate(  # noqa: PLR0917
     opts = _opts(ordering, k_ord)
     boxes = ku._footprint_bboxes_unc(res, poses, ranges, echo_u8, beam, rmin, rmax, unc, packed)
     tc = tilemap.tile_cells
-    total = 0
-    for lo, hi in _groups(boxes, tc):
-        ix0, iy0, ix1, iy1, live = kernels_common.union_box(boxes, lo, hi)
-        if live == 0:
-            continue
-        pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, (ix0, iy0, ix1, iy1))
+
+    def call(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, lo: int, hi: int) -> int:  # noqa: PLR0917
         sl = slice(lo, hi)
-        cells = ku._update_uncertain(pool, lut, tx0, ty0, tc, res, poses[sl], ranges[sl], echo_u8[sl], beam[sl],
-                                     rmin[sl], rmax[sl], unc[sl], packed, opts)  # fmt: skip
-        total += int(cells)
-        tilemap.mark_touched(ix0, iy0, ix1, iy1)
-    return total
+        return int(ku._update_uncertain(pool, lut, tx0, ty0, tc, res, poses[sl], ranges[sl], echo_u8[sl], beam[sl],
+                                        rmin[sl], rmax[sl], unc[sl], packed, opts))  # fmt: skip
+
+    return run_windows(tilemap, boxes, call)
 
 
 @functools.lru_cache(maxsize=64)
