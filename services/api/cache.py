@@ -8,9 +8,10 @@ that result instead of encoding the same bytes again.
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+
+from services.runtime.lru import SizedLRU
 
 Bbox = tuple[float, float, float, float]
 
@@ -47,19 +48,17 @@ class CacheStats:
     misses: int
 
 
+def _body_bytes(value: Rendered) -> int:
+    return len(value.body)
+
+
 class RenderCache:
     """LRU bounded by entry count and total body bytes; bodies above max_bytes are never kept."""
 
     def __init__(self, max_entries: int, max_bytes: int) -> None:
-        if max_entries < 0 or max_bytes < 0:
-            msg = f"cache limits must be >= 0, got {max_entries} entries, {max_bytes} bytes"
-            raise ValueError(msg)
-        self._max_entries = max_entries
-        self._max_bytes = max_bytes
         self._lock = threading.Lock()
-        self._entries: OrderedDict[RenderKey, Rendered] = OrderedDict()
+        self._entries: SizedLRU[RenderKey, Rendered] = SizedLRU(max_entries, max_bytes, _body_bytes, "bytes")
         self._inflight: dict[RenderKey, _Flight] = {}
-        self._bytes = 0
         self._hits = 0
         self._misses = 0
 
@@ -67,13 +66,12 @@ class RenderCache:
         with self._lock:
             value = self._entries.get(key)
             if value is not None:
-                self._entries.move_to_end(key)
                 self._hits += 1
             return value
 
     def put(self, key: RenderKey, value: Rendered) -> None:
         with self._lock:
-            self._put_locked(key, value)
+            self._entries.put(key, value)
 
     def get_or_render(self, key: RenderKey, render: Callable[[], Rendered]) -> Rendered:
         """The cached value of key, else render() once however many threads ask concurrently.
@@ -86,7 +84,6 @@ class RenderCache:
             with self._lock:
                 value = self._entries.get(key)
                 if value is not None:
-                    self._entries.move_to_end(key)
                     self._hits += 1
                     return value
                 flight = self._inflight.get(key)
@@ -111,29 +108,15 @@ class RenderCache:
             raise
         with self._lock:
             del self._inflight[key]
-            self._put_locked(replace(key, version=value.version), value)
+            self._entries.put(replace(key, version=value.version), value)
         flight.value = value
         flight.done.set()
         return value
 
-    def _put_locked(self, key: RenderKey, value: Rendered) -> None:
-        size = len(value.body)
-        if self._max_entries == 0 or size > self._max_bytes:
-            return
-        old = self._entries.pop(key, None)
-        if old is not None:
-            self._bytes -= len(old.body)
-        self._entries[key] = value
-        self._bytes += size
-        while len(self._entries) > self._max_entries or self._bytes > self._max_bytes:
-            _, evicted = self._entries.popitem(last=False)
-            self._bytes -= len(evicted.body)
-
     def stats(self) -> CacheStats:
         with self._lock:
-            return CacheStats(len(self._entries), self._bytes, self._hits, self._misses)
+            return CacheStats(len(self._entries), self._entries.size, self._hits, self._misses)
 
     def clear(self) -> None:
         with self._lock:
             self._entries.clear()
-            self._bytes = 0

@@ -10,11 +10,11 @@ result simply replaces the first.
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from services.planning.costmap import Costmap, UnknownPolicy
+from services.runtime.lru import SizedLRU
 
 Bbox = tuple[float, float, float, float]
 
@@ -48,16 +48,14 @@ class CacheStats:
     misses: int
 
 
+def _cells(value: Costmap) -> int:
+    return int(value.cost.size)
+
+
 class CostmapCache:
     def __init__(self, max_entries: int = DEFAULT_ENTRIES, max_cells: int = DEFAULT_CELLS) -> None:
-        if max_entries < 0 or max_cells < 0:
-            msg = f"cache limits must be >= 0, got {max_entries} entries, {max_cells} cells"
-            raise ValueError(msg)
-        self._max_entries = max_entries
-        self._max_cells = max_cells
         self._lock = threading.Lock()
-        self._entries: OrderedDict[CostmapKey, Costmap] = OrderedDict()
-        self._cells = 0
+        self._entries: SizedLRU[CostmapKey, Costmap] = SizedLRU(max_entries, max_cells, _cells, "cells")
         self._hits = 0
         self._misses = 0
 
@@ -67,23 +65,12 @@ class CostmapCache:
             if value is None:
                 self._misses += 1
                 return None
-            self._entries.move_to_end(key)
             self._hits += 1
             return value
 
     def put(self, key: CostmapKey, value: Costmap) -> None:
-        size = value.cost.size
         with self._lock:
-            if self._max_entries == 0 or size > self._max_cells:
-                return
-            old = self._entries.pop(key, None)
-            if old is not None:
-                self._cells -= old.cost.size
-            self._entries[key] = value
-            self._cells += size
-            while len(self._entries) > self._max_entries or self._cells > self._max_cells:
-                _, evicted = self._entries.popitem(last=False)
-                self._cells -= evicted.cost.size
+            self._entries.put(key, value)
 
     def get_or_build(
         self, key: CostmapKey, build: Callable[[], tuple[CostmapKey, Costmap]]
@@ -99,4 +86,4 @@ class CostmapCache:
 
     def stats(self) -> CacheStats:
         with self._lock:
-            return CacheStats(len(self._entries), self._cells, self._hits, self._misses)
+            return CacheStats(len(self._entries), self._entries.size, self._hits, self._misses)
