@@ -1,4 +1,5 @@
-"""Named dependencies of the routes: the backend, the render cache, and parsed query parameters.
+"""Named dependencies of the routes: the backend, the render cache, app services made on first use
+(``lazy_state``), and parsed query parameters.
 
 create_app stores the backend and cache on ``app.state``; nothing here is a module-level singleton.
 The dependencies are ``async def`` because they never block: FastAPI would run a plain ``def``
@@ -8,7 +9,8 @@ dependency in the threadpool, one thread hop each per request.
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from collections.abc import Callable
+from typing import Annotated, TypeVar, cast
 
 from fastapi import Depends, Path, Query, Request
 
@@ -32,6 +34,19 @@ async def get_backend(request: Request) -> MapBackend:
 async def get_render_cache(request: Request) -> RenderCache:
     cache: RenderCache = request.app.state.render_cache
     return cache
+
+
+T = TypeVar("T")
+
+
+def lazy_state(request: Request, name: str, make: Callable[[], T]) -> T:
+    """``app.state.<name>``, made by ``make()`` on first use. For ``async def`` dependencies: they run on the
+    event loop, so no other request can make a second one in between."""
+    value = getattr(request.app.state, name, None)
+    if value is None:
+        value = make()
+        setattr(request.app.state, name, value)
+    return cast(T, value)
 
 
 def parse_bbox(text: str | None) -> Bbox | None:

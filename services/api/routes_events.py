@@ -47,7 +47,7 @@ from schemas.api import (
     ViewerRobot,
 )
 from services.api.backend import MapBackend
-from services.api.deps import BackendDep, MapIdPath
+from services.api.deps import BackendDep, MapIdPath, lazy_state
 from services.api.routes_planning import PlanningDep
 from services.api.routes_tiles import _tile_versions  # the snapshot of /updates, shared
 from services.runtime.errors import BadRequestError
@@ -115,11 +115,8 @@ class PlanBoard:
 
 
 async def get_plan_board(request: Request) -> PlanBoard:
-    board: PlanBoard | None = getattr(request.app.state, "plan_board", None)
-    if board is None:
-        board = PlanBoard()
-        request.app.state.plan_board = board
-    return board
+    """The app's board of published plans, made on first use."""
+    return lazy_state(request, "plan_board", PlanBoard)
 
 
 PlanBoardDep = Annotated[PlanBoard, Depends(get_plan_board)]

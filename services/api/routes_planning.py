@@ -25,7 +25,7 @@ from schemas.api import (
     UnknownPolicyName,
 )
 from services.api.costmap_render import costmap_npy
-from services.api.deps import BackendDep, BboxDep, MapIdPath, PictureDep, RobotIdPath
+from services.api.deps import BackendDep, BboxDep, MapIdPath, PictureDep, RobotIdPath, lazy_state
 from services.api.map_pictures import costmap_png, title_text
 from services.api.nav_path import nav_path
 from services.api.planning_service import PlanningService
@@ -44,12 +44,9 @@ _PROBLEMS: dict[int | str, dict[str, Any]] = {
 
 async def get_planning_service(request: Request) -> PlanningService:
     """The app's PlanningService, made on first use (on the event loop, so only once)."""
-    service: PlanningService | None = getattr(request.app.state, "planning", None)
-    if service is None:
-        service = PlanningService(request.app.state.backend,
-                                  max_concurrent=request.app.state.settings.max_concurrent_plans)
-        request.app.state.planning = service
-    return service
+    state = request.app.state
+    return lazy_state(request, "planning",
+                      lambda: PlanningService(state.backend, max_concurrent=state.settings.max_concurrent_plans))
 
 
 PlanningDep = Annotated[PlanningService, Depends(get_planning_service)]

@@ -16,6 +16,7 @@ from fastapi import APIRouter, Depends, Path, Request
 from starlette.responses import Response
 
 from schemas.api import Problem
+from services.api.deps import lazy_state
 from services.api.routes_maps import CACHE_CONTROL, if_none_match
 from services.api.viewer import asset_root
 from services.runtime.errors import NotFoundError
@@ -84,11 +85,7 @@ class ViewerAssets:
 
 async def get_viewer_assets(request: Request) -> ViewerAssets:
     """The app's assets, read on first use (on the event loop, so only once)."""
-    assets: ViewerAssets | None = getattr(request.app.state, "viewer_assets", None)
-    if assets is None:
-        assets = ViewerAssets()
-        request.app.state.viewer_assets = assets
-    return assets
+    return lazy_state(request, "viewer_assets", ViewerAssets)
 
 
 ViewerAssetsDep = Annotated[ViewerAssets, Depends(get_viewer_assets)]
