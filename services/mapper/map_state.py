@@ -38,6 +38,38 @@ CHANGE_LOG = 4096
 MAX_HELD_BOXES = 64
 
 
+def cell_range(
+    bbox_m: tuple[float, float, float, float] | None, resolution_m: float, touched: tuple[int, int, int, int] | None
+) -> tuple[int, int, int, int] | None:
+    """Inclusive cell range (ix0, iy0, ix1, iy1) at ``resolution_m`` of the cells meeting bbox; None: the
+    ``touched`` bounds (None result: the map is empty). Raises BadRequestError on a bad bbox."""
+    if bbox_m is None:
+        return touched
+    x0, y0, x1, y1 = bbox_m
+    if not all(math.isfinite(v) for v in bbox_m) or x1 <= x0 or y1 <= y0:
+        msg = "bbox must be finite with x_max > x_min and y_max > y_min"
+        raise BadRequestError(msg)
+    res = resolution_m
+    return math.floor(x0 / res), math.floor(y0 / res), math.ceil(x1 / res) - 1, math.ceil(y1 / res) - 1
+
+
+def region_cells(
+    bbox_m: tuple[float, float, float, float] | None, resolution_m: float, touched: tuple[int, int, int, int] | None,
+    max_cells: int,
+) -> tuple[int, int, int, int] | None:
+    """(ix0, iy0, width, height) of ``cell_range``, None for an empty map; RegionTooLargeError past
+    ``max_cells`` cells (checked before anything is read)."""
+    cells = cell_range(bbox_m, resolution_m, touched)
+    if cells is None:
+        return None
+    ix0, iy0, ix1, iy1 = cells
+    width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
+    if width * height > max_cells:
+        msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
+        raise RegionTooLargeError(msg)
+    return ix0, iy0, width, height
+
+
 def _area(b: Box) -> int:
     return (b[2] - b[0] + 1) * (b[3] - b[1] + 1)
 
@@ -260,14 +292,7 @@ class MapState:
         self, bbox_m: tuple[float, float, float, float] | None, touched: tuple[int, int, int, int] | None
     ) -> tuple[int, int, int, int] | None:
         """Inclusive cell range of bbox (None: the touched bounds; None result: the map is empty)."""
-        if bbox_m is None:
-            return touched
-        x0, y0, x1, y1 = bbox_m
-        if not all(math.isfinite(v) for v in bbox_m) or x1 <= x0 or y1 <= y0:
-            msg = "bbox must be finite with x_max > x_min and y_max > y_min"
-            raise BadRequestError(msg)
-        res = self.tiles.resolution_m
-        return math.floor(x0 / res), math.floor(y0 / res), math.ceil(x1 / res) - 1, math.ceil(y1 / res) - 1
+        return cell_range(bbox_m, self.tiles.resolution_m, touched)
 
     def _version_of(self, cells: tuple[int, int, int, int] | None, versions: dict[tuple[int, int], int]) -> int:
         if cells is None:
@@ -288,15 +313,7 @@ class MapState:
         self, bbox_m: tuple[float, float, float, float] | None, max_cells: int
     ) -> tuple[int, int, int, int] | None:
         """(ix0, iy0, width, height) of the cells meeting bbox, None for an empty map (lock held)."""
-        cells = self._cell_range(bbox_m, self.tiles.touched_cell_bounds())
-        if cells is None:
-            return None
-        ix0, iy0, ix1, iy1 = cells
-        width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
-        if width * height > max_cells:
-            msg = f"region of {width} x {height} cells exceeds the limit of {max_cells} cells"
-            raise RegionTooLargeError(msg)
-        return ix0, iy0, width, height
+        return region_cells(bbox_m, self.tiles.resolution_m, self.tiles.touched_cell_bounds(), max_cells)
 
     def read_region(self, bbox_m: tuple[float, float, float, float] | None, max_cells: int) -> tuple[
         np.ndarray, float, float, int
