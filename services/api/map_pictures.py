@@ -16,7 +16,6 @@ import numpy as np
 
 from services.api import render
 from services.api.backend import Region
-from services.api.costmap_render import encode_png_rgb
 from services.api.picture import (
     NEUTRAL_RGB,
     LegendEntry,
@@ -31,6 +30,7 @@ from services.api.picture import (
 )
 from services.planning.costmap import COST_INSCRIBED, PALETTE, Costmap, costmap_to_rgb
 from services.runtime.errors import BadRequestError
+from services.runtime.png import encode_png_grey, encode_png_rgb
 
 LINE_RGB = (220, 30, 30)
 GRID_LEGEND: tuple[LegendEntry, ...] = (
@@ -76,7 +76,7 @@ def _frame(region: Region) -> MapFrame:
 def _finish(image: np.ndarray, frame: MapFrame, options: PictureOptions, legend: Sequence[LegendEntry],
             title: str) -> bytes:  # fmt: skip
     picture = decorate(upscale(image, options.scale), frame, options, legend, title)
-    return render.encode_png_grey(picture) if picture.ndim == 2 else encode_png_rgb(np.ascontiguousarray(picture))
+    return encode_png_grey(picture) if picture.ndim == 2 else encode_png_rgb(np.ascontiguousarray(picture))
 
 
 def grid_png(region: Region, options: PictureOptions, title: str = "", legend: Sequence[LegendEntry] = GRID_LEGEND

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import io
 import json
-import struct
 import zipfile
-import zlib
 
 import numpy as np
 
 from schemas.grid import FREE_THRESH, L_MAX, OCCUPIED_THRESH
 from services.api.backend import Region
+from services.runtime.png import encode_png_grey
 
 # Grey of a never-observed cell, as in ROS map images (map_saver writes unknown as 205).
 UNKNOWN_SHADE = 205
@@ -27,12 +26,6 @@ PGM_OCCUPIED = 0
 PGM_FREE = 254
 PGM_UNKNOWN = 205
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# Level 3: on map-like tiles it is ~30% faster than the default 6 for ~4% more bytes. Above ~1 M pixels
-# level 1: large regions are downloads, not interactive tiles.
-_ZLIB_LEVEL_SMALL = 3
-_ZLIB_LEVEL_LARGE = 1
-_LARGE_PIXELS = 1 << 20
 # Fixed timestamp for zip members so an export's bytes depend only on the map content.
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 
@@ -63,37 +56,6 @@ def trinary_shades(log_odds: np.ndarray) -> np.ndarray:
     shades[p < FREE_THRESH] = PGM_FREE
     shades[log_odds == 0.0] = PGM_UNKNOWN
     return np.ascontiguousarray(shades[::-1])
-
-
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    crc = zlib.crc32(data, zlib.crc32(kind)) & 0xFFFFFFFF
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
-
-
-def encode_png_grey(image: np.ndarray) -> bytes:
-    """8-bit greyscale PNG of (h, w) uint8 pixels, row 0 at the top. Raises ValueError if empty."""
-    if image.ndim != 2 or image.dtype != np.uint8:
-        msg = f"expected a 2-D uint8 image, got {image.ndim}-D {image.dtype}"
-        raise ValueError(msg)
-    height, width = image.shape
-    if height == 0 or width == 0:
-        msg = "a PNG needs at least one pixel"
-        raise ValueError(msg)
-    # Filter type 0 (None) on every row: maps are long runs of equal shades, which deflate
-    # compresses well without a predictor, and it keeps encoding a single memcpy.
-    raw = np.zeros((height, width + 1), dtype=np.uint8)
-    raw[:, 1:] = image
-    level = _ZLIB_LEVEL_LARGE if image.size > _LARGE_PIXELS else _ZLIB_LEVEL_SMALL
-    # IHDR: width, height, bit depth 8, colour type 0 (grey), compression 0, filter 0, no interlace.
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    return b"".join(
-        (
-            _PNG_SIGNATURE,
-            _png_chunk(b"IHDR", ihdr),
-            _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), level)),
-            _png_chunk(b"IEND", b""),
-        )
-    )
 
 
 def render_png(region: Region) -> bytes:

@@ -1,4 +1,4 @@
-"""Dependency-free PNG figures: numpy rasterisation, a 5 x 7 pixel font and an RGB PNG encoder (zlib).
+"""Dependency-free PNG figures: numpy rasterisation, a 5 x 7 pixel font and an RGB PNG encoder (runtime/png.py).
 
 - ``plot_wm_vs_distance``: weighted match against distance travelled, one colour per case (like
   [S1] Fig. 7): the median over seeds as a thick line, each seed as a thin pale line, the blank-map
@@ -12,11 +12,11 @@ Images are (h, w, 3) uint8 arrays with row 0 at the top; ``encode_png_rgb`` writ
 from __future__ import annotations
 
 import math
-import struct
-import zlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+
+from services.runtime import png
 
 Colour = tuple[int, int, int]
 
@@ -41,34 +41,10 @@ CASE_NAMES: dict[int, str] = {
     4: "CASE 4: WIDENED OLD MODEL",
 }
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def _chunk(kind: bytes, data: bytes) -> bytes:
-    crc = zlib.crc32(data, zlib.crc32(kind)) & 0xFFFFFFFF
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
-
-
 def encode_png_rgb(image: np.ndarray) -> bytes:
-    """8-bit RGB PNG of ``image`` (h, w, 3) uint8, row 0 at the top."""
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        msg = f"expected an (h, w, 3) uint8 image, got shape {image.shape} {image.dtype}"
-        raise ValueError(msg)
-    h, w, _ = image.shape
-    if h == 0 or w == 0:
-        msg = "a PNG needs at least one pixel"
-        raise ValueError(msg)
-    raw = np.zeros((h, 1 + 3 * w), dtype=np.uint8)  # filter byte 0 (None) per row
-    raw[:, 1:] = image.reshape(h, 3 * w)
-    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # depth 8, colour type 2 (RGB)
-    return b"".join(
-        (
-            _PNG_SIGNATURE,
-            _chunk(b"IHDR", ihdr),
-            _chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)),
-            _chunk(b"IEND", b""),
-        )
-    )
+    """8-bit RGB PNG of ``image`` (h, w, 3) uint8, row 0 at the top (services/runtime/png.py, zlib level 6:
+    figures are written once, so the smaller file wins)."""
+    return png.encode_png_rgb(image, level=6)
 
 
 # -- 5 x 7 font ----------------------------------------------------------------------------------------

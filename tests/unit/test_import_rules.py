@@ -17,7 +17,8 @@ import pytest
 from tests.import_graph import closure, imports_of, local_modules, module_level_cycles
 
 # services/runtime: errors, logging, files, the frames between roles, the snapshot files, the API key
-# store (read by ``sonarmap keys``, the api and the launchers), geometry, progress lines.
+# store (read by ``sonarmap keys``, the api and the launchers), geometry, progress lines, a sized LRU
+# (the render and costmap caches), the PNG encoder.
 RUNTIME = ("services.runtime",)
 # The parser every process builds (services/commands/cli.py) and the modules it registers subcommands
 # from; not services/commands/run.py, which the other subcommands name as strings.
