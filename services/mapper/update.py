@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from schemas.models import ConventionalModel
-from services.mapper import kernels
+from services.mapper import kernels, kernels_common
 from services.mapper.sensor_model import MAX_BEAM_WIDTH_RAD, SonarModelParams, packed_params
 from services.mapper.tiles import TileMap
 from services.runtime.errors import BadRequestError
@@ -151,29 +152,31 @@ def integrate_readings(  # noqa: PLR0917 (the mapper calls it positionally)
     boxes = kernels._footprint_bboxes(code, res, poses, ranges, echo_u8, beam, rmin, rmax, packed)
     kernel = kernels._update_halting if code == kernels.MODEL_HALTING else kernels._update_simplified
     tc = tilemap.tile_cells
+
+    def call(pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, lo: int, hi: int) -> int:  # noqa: PLR0917
+        return int(kernel(pool, lut, tx0, ty0, tc, res, poses[lo:hi], ranges[lo:hi], echo_u8[lo:hi], beam[lo:hi],
+                          rmin[lo:hi], rmax[lo:hi], packed))  # fmt: skip
+
+    return run_windows(tilemap, boxes, call)
+
+
+# A kernel over readings [lo, hi) in one window: (pool, lut, tx0, ty0, lo, hi) -> cell updates.
+WindowCall = Callable[[np.ndarray, np.ndarray, int, int, int, int], int]
+
+
+def run_windows(tilemap: TileMap, boxes: np.ndarray, call: WindowCall) -> int:
+    """The window driver of every update: ``call`` once per group of consecutive readings (``_groups``) whose
+    footprint boxes (n, 5) [ix0, iy0, ix1, iy1, live] share one window, over the union of the group's live
+    boxes (only the tiles some box meets are allocated); the union is marked touched. Returns the calls'
+    total. Groups without a live box are skipped."""
+    tc = tilemap.tile_cells
     total = 0
     for lo, hi in _groups(boxes, tc):
-        ix0, iy0, ix1, iy1, live = kernels._union_box(boxes, lo, hi)
+        ix0, iy0, ix1, iy1, live = kernels_common.union_box(boxes, lo, hi)
         if live == 0:
             continue
         pool, lut, tx0, ty0 = _window(tilemap, boxes, lo, hi, (ix0, iy0, ix1, iy1))
-        total += int(
-            kernel(
-                pool,
-                lut,
-                tx0,
-                ty0,
-                tc,
-                res,
-                poses[lo:hi],
-                ranges[lo:hi],
-                echo_u8[lo:hi],
-                beam[lo:hi],
-                rmin[lo:hi],
-                rmax[lo:hi],
-                packed,
-            )
-        )
+        total += call(pool, lut, tx0, ty0, lo, hi)
         tilemap.mark_touched(ix0, iy0, ix1, iy1)
     return total
 
@@ -185,7 +188,7 @@ def _lut_entries(box: tuple[int, int, int, int], tc: int) -> int:
 def _groups(boxes: np.ndarray, tc: int) -> list[tuple[int, int]]:
     """Consecutive reading ranges [lo, hi) whose union box needs at most _MAX_LUT_ENTRIES table slots."""
     n = boxes.shape[0]
-    *box, live = kernels._union_box(boxes, 0, n)
+    *box, live = kernels_common.union_box(boxes, 0, n)
     if live == 0 or _lut_entries((box[0], box[1], box[2], box[3]), tc) <= _MAX_LUT_ENTRIES:
         return [(0, n)]
     out: list[tuple[int, int]] = []
@@ -214,7 +217,7 @@ def _window(
     tc = tilemap.tile_cells
     ix0, iy0, ix1, iy1 = union
     tx0, ty0 = ix0 // tc, iy0 // tc
-    need = kernels._tiles_needed(boxes, lo, hi, tc, tx0, ty0, iy1 // tc - ty0 + 1, ix1 // tc - tx0 + 1)
+    need = kernels_common.tiles_needed(boxes, lo, hi, tc, tx0, ty0, iy1 // tc - ty0 + 1, ix1 // tc - tx0 + 1)
     if need.all():
         return tilemap.window(ix0, iy0, ix1, iy1)
     ty, tx = np.nonzero(need)
