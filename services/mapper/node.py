@@ -16,36 +16,32 @@ so it serves the same bytes as before the stop without re-mapping the whole jour
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
 
+from schemas import mapper_queries as mq
+from schemas.api import RouteResult, StateGraph
 from schemas.keys import KeySpace
 from schemas.wire import RobotConfig
 from services.mapper.regions import region_at
 from services.mapper.service import MapperService, MapperSettings
 from services.runtime.datadir import atomic_write
-from services.runtime.errors import BadRequestError, NotFoundError, UnavailableError
+from services.runtime.errors import NotFoundError, UnavailableError
 from services.runtime.observation import Observation
 from services.runtime.progress import Progress
+from services.runtime.queries import Answer, QueryHandler, QueryTable
 from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore
-from services.runtime.transport import (
-    Handler,
-    QueryServer,
-    array_frame,
-    decode_observations,
-    frame,
-    get_one,
-    int_param,
-    param,
-    raise_error,
-)
+from services.runtime.transport import Handler, QueryServer, decode_observations, frame, get_one, raise_error
 
 log = logging.getLogger("sonarmap.mapper")
 
@@ -53,17 +49,6 @@ log = logging.getLogger("sonarmap.mapper")
 MAX_REGION_CELLS = 4096 * 4096
 SYNC_EVERY_S = 5.0
 CATCHUP_PAGE = 4096
-
-
-def parse_bbox(text: str | None) -> tuple[float, float, float, float] | None:
-    if text is None:
-        return None
-    try:
-        x0, y0, x1, y1 = (float(v) for v in text.split(","))
-    except ValueError:
-        msg = "bbox must be four comma-separated numbers"
-        raise BadRequestError(msg) from None
-    return x0, y0, x1, y1
 
 
 class MapperNode:
@@ -111,9 +96,10 @@ class MapperNode:
             self._subs.append(self._session.declare_subscriber(key, self._on_observations))
         map_keys = [self._keys.map_query("*", "*")] if "*" in self.owned else [
             self._keys.map_query(m, "*") for m in self.owned]
-        routes: dict[str, Handler] = dict.fromkeys(map_keys, self._q_map)
-        routes[self._keys.robot_query("*", "*")] = self._q_robot
-        routes[self._keys.mapper_query(self.node_id, "*")] = self._q_node
+        tables = self.query_tables()
+        routes: dict[str, Handler] = dict.fromkeys(map_keys, tables["map"].route())
+        routes[self._keys.robot_query("*", "*")] = tables["robot"].route()
+        routes[self._keys.mapper_query(self.node_id, "*")] = tables["mapper"].route()
         self._queries = QueryServer(self._session, routes)
         self._worker = threading.Thread(target=self._run, name="mapper-node", daemon=True)
         self._worker.start()
@@ -332,111 +318,123 @@ class MapperNode:
             pub.put(frame({"map_id": map_id, "version": version, "tiles": tiles}))
 
     # ------------------------------------------------------------------ queryables
+    # One handler per entry of schemas/mapper_queries.py's MAPPER_QUERIES (the table HANDLERS below);
+    # services/runtime/queries.py parses each request through its model and frames the reply.
 
-    def _q_map(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
-        key = str(query.key_expr)
-        parts = key.split("/")
-        map_id, op = parts[-3], parts[-1]
-        mapper = self.mapper
-        if map_id == "*":  # a listing: one reply per map held here
-            if op != "summary":
-                msg = "only summaries can be listed"
-                raise BadRequestError(msg)
-            return [(self._keys.map_query(m, "summary"), frame(mapper.get_map(m).summary().model_dump(mode="json")))
-                    for m in mapper.map_ids() if self.owns(m)]
-        state = mapper.get_map(map_id)  # NotFoundError -> 404 reply
-        bbox = parse_bbox(param(query, "bbox"))
-        if op == "summary":
-            return [(key, frame(state.summary().model_dump(mode="json")))]
-        if op == "region_version":
-            return [(key, frame({"version": state.region_version(bbox)}))]
-        if op == "region":
-            data, ox, oy, version = state.read_region(bbox, MAX_REGION_CELLS)
-            return [(key, array_frame({"origin": [ox, oy], "resolution_m": state.tiles.resolution_m,
-                                       "version": version}, data))]
-        if op == "dynamic":
-            data, ox, oy, version = mapper.read_dynamic(map_id, bbox, MAX_REGION_CELLS)
-            return [(key, array_frame({"origin": [ox, oy], "resolution_m": state.local_res_m,
-                                       "version": version}, data))]
-        if op == "tile":
-            tile, version = mapper.read_tile(map_id, int_param(query, "tx", 0), int_param(query, "ty", 0))
-            return [(key, array_frame({"version": version, "resolution_m": state.tiles.resolution_m,
-                                       "tile_cells": state.tiles.tile_cells}, tile))]
-        if op == "changes":
-            records, complete = mapper.changes_since(map_id, int_param(query, "since", 0))
-            return [(key, frame({"records": [[v, [list(t) for t in ts]] for v, ts in records],
-                                 "complete": complete, "version": state.summary().version}))]
-        if op == "contributions":
-            return [(key, frame({"weights": mapper.contributions(map_id)}))]
-        if op == "weight":
-            robot_id = param(query, "robot") or ""
-            try:
-                weight = float(param(query, "weight") or "0")
-            except ValueError:
-                msg = "weight must be a number"
-                raise BadRequestError(msg) from None
-            return [(key, frame({"version": mapper.set_contribution_weight(map_id, robot_id, weight)}))]
-        if op == "lines":
-            segments, version = mapper.lines(map_id)
-            return [(key, frame({"segments": [s.to_dict() for s in segments], "version": version}))]
-        if op == "graph":
-            try:
-                smoothing = float(param(query, "smoothing") or "0")
-            except ValueError:
-                smoothing = float("nan")
-            return [(key, frame(mapper.graph(map_id, smoothing)))]
-        if op == "graph_route":
-            try:
-                request = json.loads(query.payload.to_bytes() if query.payload is not None else b"{}")
-                start, goal, smoothing = request["start"], request["goal"], float(request.get("smoothing", 0))
-            except (ValueError, KeyError, TypeError):
-                msg = "graph_route wants a JSON body with start, goal and smoothing"
-                raise BadRequestError(msg) from None
-            return [(key, frame(mapper.graph_route(map_id, start, goal, smoothing)))]
-        if op == "render_at":
-            try:
-                res = float(param(query, "resolution_m") or "nan")
-            except ValueError:
-                res = float("nan")
-            if not res > 0:
-                msg = "resolution_m must be a positive number"
-                raise BadRequestError(msg)
-            region = region_at(mapper, map_id, res, bbox)
-            return [(key, array_frame({"origin": [region.origin_x_m, region.origin_y_m], "resolution_m": res,
-                                       "version": region.version}, region.log_odds))]
-        msg = f"unknown map query {op!r}"
-        raise NotFoundError(msg)
+    def _held(self) -> list[str]:
+        return [m for m in self.mapper.map_ids() if self.owns(m)]
 
-    def _q_robot(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
-        key = str(query.key_expr)
-        parts = key.split("/")
-        robot_id, op = parts[-3], parts[-1]
-        if op == "pose":
-            tracked = self.mapper.robot_pose(robot_id)
-            if tracked is None:
-                msg = f"robot {robot_id!r} is not tracked here"
-                raise NotFoundError(msg)
-            pose, cov = tracked
-            # What became of its readings on the maps held here (the api sums over maps, not replicas).
-            accounts, current = self.mapper.robot_accounts(robot_id)
-            return [(key, frame({"pose": [float(v) for v in pose], "covariance": [float(v) for v in np.ravel(cov)],
-                                 "accounts": accounts, "map_id": current}))]
-        if op == "local-grid":
-            blurred = param(query, "blurred") == "1"
-            map_id, data, ox, oy, res, pose, cov = self.mapper.local_grid(robot_id, blurred=blurred)
-            return [(key, array_frame({"map_id": map_id, "origin": [ox, oy], "resolution_m": res,
-                                       "anchor_pose": [float(v) for v in pose],
-                                       "anchor_covariance": [float(v) for v in np.ravel(cov)]}, data))]
-        msg = f"unknown robot query {op!r}"
-        raise NotFoundError(msg)
+    def _q_summary(self, map_id: str, _: mq.SummaryRequest) -> Answer:
+        return self.mapper.get_map(map_id).summary(), None  # NotFoundError -> 404 reply
 
-    def _q_node(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
-        key = str(query.key_expr)
-        return [(key, frame({
-            "node_id": self.node_id, "owned": list(self.owned), "maps": self.mapper.map_ids(),
-            "expected": dict(self._expected), "lag": self.mapper.lag, "last_jseq": self.mapper.last_jseq,
-            "applied": self.mapper.applied, "caught_up": self.caught_up.is_set(),
-            "snapshot_floor": self.snapshot_floor(),
-            "stats": {k: (v if k != "scan_seconds_buckets" else [[1e308 if e == float("inf") else e, n] for e, n in v])
-                      for k, v in self.mapper.stats().items()},
-        }))]
+    def _q_region_version(self, map_id: str, request: mq.RegionVersionRequest) -> Answer:
+        return mq.RegionVersionReply(version=self.mapper.get_map(map_id).region_version(request.bbox)), None
+
+    def _q_region(self, map_id: str, request: mq.RegionRequest) -> Answer:
+        state = self.mapper.get_map(map_id)
+        data, ox, oy, version = state.read_region(request.bbox, MAX_REGION_CELLS)
+        return mq.RegionReply(origin=(ox, oy), resolution_m=state.tiles.resolution_m, version=version), data
+
+    def _q_dynamic(self, map_id: str, request: mq.DynamicRequest) -> Answer:
+        state = self.mapper.get_map(map_id)
+        data, ox, oy, version = self.mapper.read_dynamic(map_id, request.bbox, MAX_REGION_CELLS)
+        return mq.DynamicReply(origin=(ox, oy), resolution_m=state.local_res_m, version=version), data
+
+    def _q_tile(self, map_id: str, request: mq.TileRequest) -> Answer:
+        state = self.mapper.get_map(map_id)
+        tile, version = self.mapper.read_tile(map_id, request.tx, request.ty)
+        return mq.TileReply(version=version, resolution_m=state.tiles.resolution_m,
+                            tile_cells=state.tiles.tile_cells), tile
+
+    def _q_changes(self, map_id: str, request: mq.ChangesRequest) -> Answer:
+        state = self.mapper.get_map(map_id)
+        records, complete = self.mapper.changes_since(map_id, request.since)
+        return mq.ChangesReply(records=[(v, list(ts)) for v, ts in records], complete=complete,
+                               version=state.summary().version), None
+
+    def _q_contributions(self, map_id: str, _: mq.ContributionsRequest) -> Answer:
+        self.mapper.get_map(map_id)
+        return mq.ContributionsReply(weights=self.mapper.contributions(map_id)), None
+
+    def _q_weight(self, map_id: str, request: mq.WeightRequest) -> Answer:
+        self.mapper.get_map(map_id)
+        return mq.WeightReply(version=self.mapper.set_contribution_weight(map_id, request.robot, request.weight)), None
+
+    def _q_lines(self, map_id: str, _: mq.LinesRequest) -> Answer:
+        self.mapper.get_map(map_id)
+        segments, version = self.mapper.lines(map_id)
+        return mq.LinesReply.model_validate({"segments": [s.to_dict() for s in segments], "version": version}), None
+
+    def _q_graph(self, map_id: str, request: mq.GraphRequest) -> Answer:
+        self.mapper.get_map(map_id)
+        return StateGraph.model_validate(self.mapper.graph(map_id, request.smoothing)), None
+
+    def _q_graph_route(self, map_id: str, request: mq.GraphRouteRequest) -> Answer:
+        self.mapper.get_map(map_id)
+        route = self.mapper.graph_route(map_id, request.start.model_dump(exclude_none=True),
+                                        request.goal.model_dump(exclude_none=True), request.smoothing)
+        return RouteResult.model_validate(route), None
+
+    def _q_render_at(self, map_id: str, request: mq.RenderAtRequest) -> Answer:
+        self.mapper.get_map(map_id)
+        region = region_at(self.mapper, map_id, request.resolution_m, request.bbox)
+        return mq.RenderAtReply(origin=(region.origin_x_m, region.origin_y_m), resolution_m=request.resolution_m,
+                                version=region.version), region.log_odds
+
+    def _q_pose(self, robot_id: str, _: mq.PoseRequest) -> Answer:
+        tracked = self.mapper.robot_pose(robot_id)
+        if tracked is None:
+            msg = f"robot {robot_id!r} is not tracked here"
+            raise NotFoundError(msg)
+        pose, cov = tracked
+        # What became of its readings on the maps held here (the api sums over maps, not replicas).
+        accounts, current = self.mapper.robot_accounts(robot_id)
+        return mq.PoseReply(pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+                            covariance=[float(v) for v in np.ravel(cov)], accounts=accounts, map_id=current), None
+
+    def _q_local_grid(self, robot_id: str, request: mq.LocalGridRequest) -> Answer:
+        map_id, data, ox, oy, res, pose, cov = self.mapper.local_grid(robot_id, blurred=request.blurred)
+        return mq.LocalGridReply(map_id=map_id, origin=(ox, oy), resolution_m=res,
+                                 anchor_pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+                                 anchor_covariance=[float(v) for v in np.ravel(cov)]), data
+
+    def _q_health(self, _node_id: str, _: mq.HealthRequest) -> Answer:
+        # Histogram edges: infinity as 1e308, so that the header stays plain JSON.
+        stats = {k: (v if k != "scan_seconds_buckets" else [[1e308 if e == float("inf") else e, n] for e, n in v])
+                 for k, v in self.mapper.stats().items()}
+        return mq.HealthReply(
+            node_id=self.node_id, owned=list(self.owned), maps=self.mapper.map_ids(), expected=dict(self._expected),
+            lag=self.mapper.lag, last_jseq=self.mapper.last_jseq, applied=self.mapper.applied,
+            caught_up=self.caught_up.is_set(), snapshot_floor=self.snapshot_floor(), stats=stats,
+        ), None
+
+    def query_tables(self) -> dict[mq.Scope, QueryTable]:
+        """This node's handlers of HANDLERS, bound, as one QueryTable per scope."""
+        bound: dict[mq.Scope, dict[str, QueryHandler]] = {"map": {}, "robot": {}, "mapper": {}}
+        for op, handler in HANDLERS.items():
+            bound[mq.MAPPER_QUERIES[op].scope][op] = functools.partial(handler, self)
+        return {
+            "map": QueryTable("map", bound["map"], self._keys.map_query, held=self._held),
+            "robot": QueryTable("robot", bound["robot"], self._keys.robot_query),
+            "mapper": QueryTable("mapper", bound["mapper"], self._keys.mapper_query, held=lambda: [self.node_id]),
+        }
+
+
+# op -> the MapperNode method answering it: every entry of MAPPER_QUERIES has one (tests/unit/test_mapper_queries.py).
+HANDLERS: dict[str, Callable[[MapperNode, str, Any], Answer]] = {
+    mq.SUMMARY.op: MapperNode._q_summary,
+    mq.REGION_VERSION.op: MapperNode._q_region_version,
+    mq.REGION.op: MapperNode._q_region,
+    mq.DYNAMIC.op: MapperNode._q_dynamic,
+    mq.TILE.op: MapperNode._q_tile,
+    mq.CHANGES.op: MapperNode._q_changes,
+    mq.CONTRIBUTIONS.op: MapperNode._q_contributions,
+    mq.WEIGHT.op: MapperNode._q_weight,
+    mq.LINES.op: MapperNode._q_lines,
+    mq.GRAPH.op: MapperNode._q_graph,
+    mq.GRAPH_ROUTE.op: MapperNode._q_graph_route,
+    mq.RENDER_AT.op: MapperNode._q_render_at,
+    mq.POSE.op: MapperNode._q_pose,
+    mq.LOCAL_GRID.op: MapperNode._q_local_grid,
+    mq.HEALTH.op: MapperNode._q_health,
+}
