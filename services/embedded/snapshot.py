@@ -16,6 +16,7 @@ from typing import Any
 from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.mapper.service import MapperService
+from services.runtime import snapshot_store
 from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore
 
 log = logging.getLogger("sonarmap.snapshot")
@@ -40,12 +41,7 @@ def take(ingest: IngestService, mapper: MapperService, journal: Journal, store: 
 
 def restore(ingest: IngestService, mapper: MapperService, found: tuple[int, dict[str, Any]] | None) -> int:
     """Load the snapshot ``choose`` found into fresh services; returns its journal position (0: none)."""
-    if found is None:
-        return 0
-    jseq, data = found
-    ingest.restore_bytes(data["ingest"])
-    mapper.restore_bytes(data["mapper"])
-    return jseq
+    return snapshot_store.restore(found, {"ingest": ingest.restore_bytes, "mapper": mapper.restore_bytes})
 
 
 class Snapshotter:

@@ -41,7 +41,7 @@ from services.ingest.journal import Journal
 from services.ingest.service import IngestService
 from services.runtime.errors import NotFoundError
 from services.runtime.observation import Observation
-from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore, choose
+from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore, choose, restore
 from services.runtime.snapshot_store import loads as snapshot_loads
 from services.runtime.transport import (
     QueryServer,
@@ -229,13 +229,13 @@ class IngestNode:
         if self._store is None:
             return
         found = choose(self._store, self._journal)  # StartupError when they do not fit
-        if found is None:
-            return
-        jseq, data = found
-        self.service.restore_bytes(data["ingest"])
-        self.releases = snapshot_loads(data["releases"])  # our own snapshot file, never network input
-        self._mapper_floors = {k: v for k, v in dict(data.get("mappers", {})).items() if k not in self._forget}
-        self.restored_jseq = jseq
+        self.restored_jseq = restore(found, {"ingest": self.service.restore_bytes, "releases": self._restore_releases})
+        if found is not None:
+            data = found[1]
+            self._mapper_floors = {k: v for k, v in dict(data.get("mappers", {})).items() if k not in self._forget}
+
+    def _restore_releases(self, data: bytes) -> None:
+        self.releases = snapshot_loads(data)  # our own snapshot file, never network input
 
     def maybe_snapshot(self, *, force: bool = False) -> SnapshotInfo | None:
         """Snapshot if the journal moved (by ``snapshot_min_rows`` unless ``force``)."""

@@ -40,7 +40,7 @@ from services.runtime.errors import NotFoundError, UnavailableError
 from services.runtime.observation import Observation
 from services.runtime.progress import Progress
 from services.runtime.queries import Answer, QueryHandler, QueryTable
-from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore
+from services.runtime.snapshot_store import SnapshotInfo, SnapshotStore, restore
 from services.runtime.transport import Handler, QueryServer, decode_observations, frame, get_one, raise_error
 
 log = logging.getLogger("sonarmap.mapper")
@@ -160,7 +160,7 @@ class MapperNode:
             log.warning("snapshot %d is of mapper %s, not %s: ignored", handed, data.get("node_id"), self.node_id)
             return
         t0 = time.monotonic()
-        self.mapper.restore_bytes(data["mapper"])
+        restore(found, {"mapper": self.mapper.restore_bytes})
         self._expected = {str(k): int(v) for k, v in dict(data["expected"]).items()}
         self._snapshot_at = self.restored_from = handed
         log.info("mapper %s: snapshot of %d observations loaded in %.2f s (maps %s)", self.node_id, handed,

@@ -22,7 +22,7 @@ import io
 import logging
 import pickle
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -82,6 +82,22 @@ def loads(data: bytes) -> Any:
     """Unpickle part of a snapshot (our own file, never network input), classes of renamed modules found
     where they live now."""
     return _Unpickler(io.BytesIO(data)).load()
+
+
+def restore(found: tuple[int, dict[str, Any]] | None, parts: Mapping[str, Callable[[bytes], object]]) -> int:
+    """Hand each named part of the snapshot ``found`` (``choose``'s or ``SnapshotStore.latest``'s answer) to
+    its restorer, in the order given; returns the snapshot's position (0: none found, nothing restored).
+
+    The one restore path of every role (``serve``'s combined snapshot, the ingest node's, a mapper node's):
+    each restorer unpickles its part with ``loads`` (directly or through a service's ``restore_bytes``), so
+    classes of renamed modules are found wherever the snapshot was written from.
+    """
+    if found is None:
+        return 0
+    position, data = found
+    for name, restore_part in parts.items():
+        restore_part(data[name])
+    return position
 
 
 @dataclass(frozen=True)
