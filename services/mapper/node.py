@@ -5,7 +5,8 @@ It subscribes to the released observations of the maps it owns, applies them in 
 mapper keeps its maps in memory and rebuilds them from the journal), when a batch arrives ahead of
 the expected number, and every few seconds as a check, so a notice lost with a zenoh link costs
 latency, never data. After each batch it announces the tiles that changed; its queryables answer the
-api's reads (summaries, regions, tiles, changes, local grids, poses) and the admin re-weighting.
+api's reads (summaries, regions, tiles, changes, local grids, poses) and the admin re-weighting,
+one handler per operation of schemas/mapper_queries.py's table (``HANDLERS``).
 
 Snapshots (``snapshot_dir``): every ``snapshot_every_s`` once ``snapshot_min_obs`` more observations were
 applied, and at shutdown, the worker waits for the mapper to apply all it submitted and writes its maps,
