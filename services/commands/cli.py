@@ -1,8 +1,8 @@
 """``sonarmap`` command line: one subcommand per runnable, every flag documented in --help.
 
 This module only builds the parser. Each subcommand names its implementation as ``"module:function"``
-(services/commands/run.py, services/ingest/role.py, services/mapper/role.py, services/api/role.py, ...), which
-``main`` imports once the subcommand is known: ``sonarmap ingest`` loads the ingest's modules, never the
+(in services/commands/: run.py, ingest.py, mapper.py, api.py, ...), which ``main`` imports once the
+subcommand is known: ``sonarmap ingest`` loads the ingest's modules, never the
 mapper's numba kernels or the api's FastAPI (tests/unit/test_import_rules.py).
 """
 

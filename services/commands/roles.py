@@ -115,7 +115,7 @@ def add_ingest(sub: SubParsers[argparse.ArgumentParser]) -> None:
                    "ingest's restart nor any mapper it has heard from can still need)")
     p.add_argument("--forget-mapper", action="append", default=[], metavar="NODE_ID",
                    help="a decommissioned mapper whose last snapshot position no longer holds compaction back")
-    p.set_defaults(func="services.ingest.role:cmd_ingest")
+    p.set_defaults(func="services.commands.ingest:cmd_ingest")
 
 
 # ---------------------------------------------------------------------------------------- mapper
@@ -138,7 +138,7 @@ def add_mapper(sub: SubParsers[argparse.ArgumentParser]) -> None:
                    help="observations applied between snapshots (default 1000)")
     p.add_argument("--no-snapshots", action="store_true", help="keep no snapshots (a restart re-maps the journal)")
     add_mapping_flags(p)
-    p.set_defaults(func="services.mapper.role:cmd_mapper")
+    p.set_defaults(func="services.commands.mapper:cmd_mapper")
 
 
 # ---------------------------------------------------------------------------------------- api
@@ -154,6 +154,6 @@ def add_api(sub: SubParsers[argparse.ArgumentParser]) -> None:
     p.add_argument("--data-dir", type=Path, default=Path("sonarmap-data"),
                    help="where the API key store lives (default ./sonarmap-data)")
     add_auth_flags(p)
-    p.set_defaults(func="services.api.role:cmd_api")
+    p.set_defaults(func="services.commands.api:cmd_api")
 
 

@@ -18,9 +18,9 @@ log = logging.getLogger("sonarmap")
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from services.commands.mapper import mapper_settings
     from services.embedded.server import EmbeddedServer
     from services.embedded.settings import ServerSettings
-    from services.mapper.role import mapper_settings
 
     settings = ServerSettings(
         http_host=args.http_host, http_port=args.http_port,

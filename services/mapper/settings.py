@@ -1,5 +1,5 @@
 """The mapper's settings: model, resolution, fusion, local grids, anchor policy, limits (one frozen dataclass,
-shared by ``sonarmap serve`` and ``sonarmap mapper``; services/mapper/role.py builds it from the flags)."""
+shared by ``sonarmap serve`` and ``sonarmap mapper``; services/commands/mapper.py builds it from the flags)."""
 
 from __future__ import annotations
 

@@ -25,13 +25,25 @@ import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from services.runtime.datadir import atomic_write, private_dir, private_file
 from services.runtime.errors import StartupError
 
-if TYPE_CHECKING:
-    from services.ingest.journal import Journal
+
+class Journal(Protocol):
+    """What ``choose`` reads of the ingest's journal (services/ingest/journal.py): its file, identity,
+    last position, how far it was compacted, and whether it was just created."""
+
+    path: Path
+    journal_id: int
+    created: bool
+
+    @property
+    def last_jseq(self) -> int: ...
+
+    @property
+    def compacted_to(self) -> int: ...
 
 log = logging.getLogger("sonarmap.snapshot")
 

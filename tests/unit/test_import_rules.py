@@ -1,7 +1,8 @@
 """Which code each process may load, checked on the full import closure (tests/import_graph.py).
 
 A role's process builds the ``sonarmap`` parser (services/commands/cli.py and the modules it registers
-subcommands from), then imports its role module and runs it. Its closure may hold only its own package,
+subcommands from), then imports its role's command (services/commands/ingest.py, mapper.py, api.py) and
+runs it. Its closure may hold only its own package,
 the domain packages it serves, ``schemas/`` and the shared runtime below; the ingest loads no numba and
 no web framework, and nothing the api loads is the mapper's.
 
@@ -34,9 +35,9 @@ def _shared(module: str) -> bool:
 
 ROLES = {
     # role: (entry module, packages and modules it may load besides SHARED and schemas)
-    "ingest": ("services.ingest.role", ("services.ingest",)),
-    "mapper": ("services.mapper.role", ("services.mapper", "services.features", "services.planning")),
-    "api": ("services.api.role", ("services.api", "services.planning", "services.quality")),
+    "ingest": ("services.commands.ingest", ("services.ingest",)),
+    "mapper": ("services.commands.mapper", ("services.mapper", "services.features", "services.planning")),
+    "api": ("services.commands.api", ("services.api", "services.planning", "services.quality")),
 }
 FORBIDDEN_THIRD_PARTY = {
     "ingest": {"numba", "fastapi", "starlette", "uvicorn"},
@@ -60,13 +61,13 @@ def test_the_parser_every_process_builds_loads_no_role() -> None:
 def test_a_role_loads_only_its_own_package_schemas_and_shared_runtime(role: str) -> None:
     entry, own = ROLES[role]
     local, third = closure(["services.commands.cli", entry])
-    strays = sorted(m for m in local if not _shared(m) and not _inside(m, ("schemas", *own)))
+    strays = sorted(m for m in local if m != entry and not _shared(m) and not _inside(m, ("schemas", *own)))
     assert not strays, f"sonarmap {role} loads {strays}"
     assert not third & FORBIDDEN_THIRD_PARTY[role], sorted(third & FORBIDDEN_THIRD_PARTY[role])
 
 
 def test_numba_in_the_api_comes_from_planning_kernels_only() -> None:
-    local, _ = closure(["services.commands.cli", "services.api.role"])
+    local, _ = closure(["services.commands.cli", "services.commands.api"])
     importers = sorted(m for m in local if "numba" in imports_of(m))
     assert importers, "the api plans with the jitted planning kernels"
     assert all(m.startswith("services.planning.kernels_") for m in importers), importers
@@ -105,7 +106,7 @@ def test_the_closure_follows_lazy_imports_and_skips_typing_only_ones() -> None:
     local, third = closure(["services.ingest.node"])
     assert "services.ingest.journal" in local and "sqlite3" in third
     assert "services.mapper.service" not in imports_of("services.mapper.map_state")
-    assert "services.mapper.service" in imports_of("services.mapper.role")
+    assert "services.mapper.service" in imports_of("services.commands.mapper")
 
 
 def test_every_subcommand_names_a_function_that_exists() -> None:
