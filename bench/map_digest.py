@@ -22,7 +22,11 @@ import hashlib
 from clients.sim.fusion_world import FusionRobot, default_crowd, fusion_office
 from clients.sim.robot import SimRobot
 from services.mapper.service import MapperService, MapperSettings
-from services.runtime.observation import Observation
+
+try:
+    from services.runtime.observation import Observation
+except ImportError:  # a checkout from before services/runtime/ (run this file from there to compare)
+    from services.observation import Observation  # type: ignore[no-redef]
 
 MODELS = ("uncertainty", "halting", "simplified", "case4")
 
