@@ -10,8 +10,9 @@ scored with clients/sim/scoring.py: occupied precision within 0.2 m of a true su
 observable walls within 0.2 m, F1, false-free share (observable walls read p < 0.35) and coverage. The naive
 axis-only baseline (clients/sim/naive.py) is built from the same scans on the same grid and scored the same
 way. Models: ``default`` is ``MapperSettings()`` as shipped (at each resolution); the others name
-``MapperSettings(model=...)``. Figures are medians over seeds; ``F1/naive`` is the median of the per-seed
-ratios.
+``MapperSettings(model=...)``; ``truth_poses`` (opt-in) is the default mapper fed every scan at the robot's
+true pose while the naive map keeps the odometry: the bound on what correcting the drift could buy. Figures
+are medians over seeds; ``F1/naive`` is the median of the per-seed ratios.
 
 Targets (issue 13), judged on the ``default`` model at each resolution measured: F1 >= 1.5 x the naive F1
 in every scenario, and false-free share <= 0.03 in every scenario.
@@ -44,12 +45,16 @@ from clients.sim.groundtruth import EXCLUDED, FREE, OCCUPIED, GroundTruth, groun
 from clients.sim.naive import naive_logodds, probabilities
 from clients.sim.reallike import SCENARIOS, ScenarioRun, scenario
 from clients.sim.scoring import F1_RATIO_TARGET, FALSE_FREE_TARGET, MapScores, Scorer
+from schemas.wire import Pose2D
 from services.api.render import encode_png_grey, grey_shades
 from services.mapper.service import MapperService, MapperSettings
-from services.runtime.observation import Observation
 from services.quality.scores import align_to_truth
+from services.runtime.observation import Observation
 
 MODELS = ("default", "halting", "simplified", "uncertainty", "case4")
+# Opt-in row: the default mapper fed each scan at the robot's TRUE pose (the naive baseline keeps the
+# odometry): what a perfect localiser would give, the bound on what correcting drift can buy.
+TRUTH_POSES = "truth_poses"
 RESOLUTIONS_M = (0.05, 0.10)
 SEEDS = (0, 1, 2)
 BATCH = 64
@@ -59,6 +64,19 @@ def settings_for(model: str, resolution_m: float) -> MapperSettings:
     """``default``: MapperSettings() as shipped at that resolution; else that model with the defaults."""
     base = replace(MapperSettings(), resolution_m=resolution_m)
     return base if model == "default" else replace(base, model=model)  # type: ignore[arg-type]
+
+
+def truth_pose_observations(run: ScenarioRun) -> list[Observation]:
+    """The run's scans with ``odom`` replaced by the true pose at each firing (``TRUTH_POSES``)."""
+    seen = dict.fromkeys(run.configs, 0)
+    out = []
+    for k, (rid, scan) in enumerate(run.scans):
+        x, y, yaw = (float(v) for v in run.true_poses[rid][seen[rid]])
+        seen[rid] += 1
+        odom = Pose2D(x_m=x, y_m=y, yaw_rad=math.atan2(math.sin(yaw), math.cos(yaw)))
+        cfg = run.configs[rid]
+        out.append(Observation(k + 1, rid, cfg.map_id, cfg, scan.model_copy(update={"odom": odom})))
+    return out
 
 
 def observations(run: ScenarioRun) -> list[Observation]:
@@ -137,7 +155,10 @@ def run_one(name: str, seed: int, resolutions: list[float], models: list[str], p
         panels = {}
         for model in models:
             t0 = time.perf_counter()
-            logodds = mapper_logodds(run, obs, settings_for(model, res), truth)
+            if model == TRUTH_POSES:
+                logodds = mapper_logodds(run, truth_pose_observations(run), settings_for("default", res), truth)
+            else:
+                logodds = mapper_logodds(run, obs, settings_for(model, res), truth)
             out.append(Result(name, seed, res, model, scorer.score(probabilities(logodds)), time.perf_counter() - t0))
             panels[model] = logodds
         print(f"  {name} seed {seed} {res * 100:.0f} cm: {len(run.scans)} scans of {len(run.configs)} robot(s) "
@@ -160,7 +181,7 @@ def summarise(results: list[Result]) -> list[dict[str, Any]]:
     """One row per (scenario, resolution, model): medians over seeds, the F1 ratio to the same seed's naive."""
     naive = {(r.scenario, r.seed, r.resolution_m): r.scores.f1 for r in results if r.model == "naive"}
     order = {name: k for k, name in enumerate(dict.fromkeys(r.scenario for r in results))}
-    rank = {m: k for k, m in enumerate(("naive", *MODELS))}
+    rank = {m: k for k, m in enumerate(("naive", *MODELS, TRUTH_POSES))}
     keys = sorted({(r.scenario, r.resolution_m, r.model) for r in results},
                   key=lambda k: (order[k[0]], k[1], rank[k[2]]))  # fmt: skip
     rows = []
@@ -235,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated (default: all)")
     ap.add_argument("--seeds", default=",".join(map(str, SEEDS)))
-    ap.add_argument("--models", default=",".join(MODELS), help=f"of {', '.join(MODELS)}")
+    ap.add_argument("--models", default=",".join(MODELS),
+                    help=f"of {', '.join(MODELS)}, and {TRUTH_POSES} (the default mapper at the true poses)")
     ap.add_argument("--resolutions", default=",".join(map(str, RESOLUTIONS_M)), help="metres")
     ap.add_argument("--json", type=Path, default=None, help="also write results and verdicts as JSON")
     ap.add_argument("--png", type=Path, default=None, help="write map | naive | truth images to this folder")
@@ -245,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         if n not in SCENARIOS:
             ap.error(f"unknown scenario {n!r}; known: {', '.join(SCENARIOS)}")
     for m in models:
-        if m not in MODELS:
+        if m not in (*MODELS, TRUTH_POSES):
             ap.error(f"unknown model {m!r}; known: {', '.join(MODELS)}")
     seeds = [int(v) for v in _csv(args.seeds)]
     resolutions = [float(v) for v in _csv(args.resolutions)]

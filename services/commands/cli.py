@@ -170,6 +170,9 @@ def _add_ros2_bridge(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument("--base-frame", default="base_link", help="the robot's frame in tf (default base_link)")
     p.add_argument("--window-ms", type=float, default=50.0,
                    help="readings within this many ms of a firing's first reading belong to it (default 50)")
+    p.add_argument("--idle-close-ms", type=float, default=150.0,
+                   help="close a firing that misses sensors when no reading came for this many ms of wall time "
+                   "(longer than --window-ms; raise it on a loaded host or a bursty link; default 150)")
     p.add_argument("--distro", choices=["humble", "jazzy"], default=None,
                    help="message definitions tried first (both are tried: Jazzy's Range has a variance field) and, "
                    "for rmw_zenoh, the type hash of the /map key: humble writes TypeHashNotSupported (default jazzy "

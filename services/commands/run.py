@@ -178,6 +178,8 @@ def cmd_ros2_bridge(args: argparse.Namespace) -> int:
     setup_logging(False)
     if not args.window_ms > 0 or not args.status_every > 0:
         raise SystemExit("sonarmap ros2-bridge: --window-ms and --status-every must be positive")
+    if not args.idle_close_ms > args.window_ms:
+        raise SystemExit("sonarmap ros2-bridge: --idle-close-ms must be longer than --window-ms")
     if args.map_every < 1.0:
         raise SystemExit("sonarmap ros2-bridge: --map-every is 1 s at least")
     domain = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
@@ -186,7 +188,8 @@ def cmd_ros2_bridge(args: argparse.Namespace) -> int:
     bridge = BridgeSettings(
         robot_id=args.robot_id, keys=keys, map_id=args.map_id, range_topics=parse_topics(args.range_topics),
         odom_topic=args.odom_topic, tf_static_topic=args.tf_static_topic, distro=distro, key_prefix=args.key_prefix,
-        live=LiveSettings(base_frame=args.base_frame, window_ns=int(args.window_ms * 1e6)),
+        live=LiveSettings(base_frame=args.base_frame, window_ns=int(args.window_ms * 1e6),
+                          idle_close_s=args.idle_close_ms / 1000.0),
     )
     settings = BridgeCliSettings(
         bridge=bridge, connect=tuple(args.connect or [DEFAULT_SERVER_LISTEN]), zenoh_config=args.zenoh_config,

@@ -154,7 +154,10 @@ def test_live_samples_map_like_the_bag_import_and_the_map_comes_back_as_the_rest
         topics = ["--range-topics", "/sonar"] if layout == "rmw_zenoh" else []
         bridge = BridgeProcess([*where, "--robot-id", robot, "--map-id", robot, "--layout", layout, *topics,
                                 "--api-url", server.base_url, "--api-key", str(server.admin_key),
-                                "--status-every", "1"]).start()
+                                "--status-every", "1",
+                                # Firings close when all sensors read; one that misses some closes after this
+                                # idle time, so a stall of a loaded machine must not split one in two.
+                                "--idle-close-ms", "3000"]).start()
         try:
             assert talker.wait_matched("/sonar", RANGE) and talker.wait_matched("/odom", "nav_msgs/msg/Odometry")
             # Bad samples among the good: garbage bytes, and a std_msgs/String on the sonar topic.
