@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from schemas.models import FUSION_MODES, ORDERINGS, SENSOR_MODEL_NAMES, SENSOR_MODELS, SensorModel
+from schemas.models import FUSION_MODES, ORDERINGS, SENSOR_MODEL_NAMES, SENSOR_MODELS
 
 MODELS: list[str] = list(SENSOR_MODEL_NAMES)
 
@@ -16,16 +16,12 @@ MODELS: list[str] = list(SENSOR_MODEL_NAMES)
 FUSIONS: list[str] = list(FUSION_MODES)
 
 
-def _default_first(m: SensorModel) -> bool:
-    return m.name != "uncertainty"
-
-
 def add_mapping_flags(p: argparse.ArgumentParser) -> None:
     """The mapper's flags, shared by ``serve`` and ``mapper``."""
     p.add_argument("--resolution", type=float, default=0.05, help="cell size of new maps in metres (default 0.05)")
     p.add_argument("--model", choices=MODELS, default="uncertainty",
                    help="sensor model of new maps: "
-                   + ", ".join(f"{m.name} ({m.summary})" for m in sorted(SENSOR_MODELS.values(), key=_default_first))
+                   + ", ".join(f"{m.name} ({m.summary})" for m in SENSOR_MODELS.values())
                    + "; docs/sensor_model.md (default uncertainty)")
     p.add_argument("--map-model", action="append", default=[], metavar="MAP_ID=MODEL",
                    help="model of one map, overriding --model, repeatable (e.g. lab=uncertainty)")

@@ -60,24 +60,37 @@ def atan_small(t: float) -> float:
 
 
 @kernel
-def log_pos(x: float) -> float:
-    """ln x for 2^-31 < x < 2^31 to 1e-15: binary range reduction into (1/sqrt2, sqrt2], then atanh series."""
+def log_up(x: float) -> tuple[float, float]:
+    """(m, k) with x = m 2^k and m > 1/sqrt2: the upward half of log_pos's range reduction (enough for x <= 1)."""
     m = x
     k = 0.0
     for j, sc, _inv in _LOG_STAGES:
         up = m * sc <= _SQRT2
         m = m * sc if up else m
         k = k - j if up else k
-    for j, _sc, inv in _LOG_STAGES:
-        down = m * inv > 0.5 * _SQRT2
-        m = m * inv if down else m
-        k = k + j if down else k
+    return m, k
+
+
+@kernel
+def log_reduced(m: float, k: float) -> float:
+    """ln(m 2^k) for m in (1/sqrt2, sqrt2]: the atanh series of m, plus k ln 2."""
     w = (m - 1.0) / (m + 1.0)
     w2 = w * w
     p = 1.0 / 19.0
     for c in (17.0, 15.0, 13.0, 11.0, 9.0, 7.0, 5.0, 3.0, 1.0):
         p = p * w2 + 1.0 / c
     return 2.0 * w * p + k * _LN2
+
+
+@kernel
+def log_pos(x: float) -> float:
+    """ln x for 2^-31 < x < 2^31 to 1e-15: binary range reduction into (1/sqrt2, sqrt2], then atanh series."""
+    m, k = log_up(x)
+    for j, _sc, inv in _LOG_STAGES:
+        down = m * inv > 0.5 * _SQRT2
+        m = m * inv if down else m
+        k = k + j if down else k
+    return log_reduced(m, k)
 
 
 @kernel

@@ -50,6 +50,8 @@ from services.mapper.kernels_common import (
     inv_sigma_phi2_band,
     kernel,
     log_lambda,
+    log_reduced,
+    log_up,
     row_slices,
     row_span,
     sector_cells,
@@ -90,10 +92,7 @@ _MAX_RINGS = 32
 _RING_RATIO = 1.5
 _MARGIN = 1e-9  # spans and boxes slightly outside the exact test, so rounding never loses a cell
 _TAN_3PI_8 = 2.414213562373095
-_SQRT2 = math.sqrt(2.0)
-_SQRT1_2 = 1.0 / _SQRT2
-_LN2 = math.log(2.0)
-_UP_STAGES = ((16.0, 65536.0), (8.0, 256.0), (4.0, 16.0), (2.0, 4.0), (1.0, 2.0))
+_SQRT1_2 = 1.0 / math.sqrt(2.0)
 # Range of the rational arctangent without reduction: |phi| = 2 atan(t) <= 2 atan(0.66) = 66.8 deg.
 _ATAN_T_MAX = 0.66
 _PHI_NARROW = 2.0 * math.atan(_ATAN_T_MAX) - 1e-6
@@ -175,18 +174,8 @@ def _atan_pos(t: float) -> float:
 @kernel
 def _log_unit(x: float) -> float:
     """ln x for 2^-31 < x <= 1 to 1e-15: kernels_common.log_pos without its downward stages (x never exceeds 1)."""
-    m = x
-    k = 0.0
-    for j, sc in _UP_STAGES:
-        up = m * sc <= _SQRT2
-        m = m * sc if up else m
-        k = k - j if up else k
-    w = (m - 1.0) / (m + 1.0)
-    w2 = w * w
-    p = 1.0 / 19.0
-    for c in (17.0, 15.0, 13.0, 11.0, 9.0, 7.0, 5.0, 3.0, 1.0):
-        p = p * w2 + 1.0 / c
-    return 2.0 * w * p + k * _LN2
+    m, k = log_up(x)
+    return log_reduced(m, k)
 
 
 @kernel

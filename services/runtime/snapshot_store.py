@@ -55,9 +55,10 @@ _NAME = re.compile(r"^snapshot-(\d{12})\.pkl$")
 
 # Modules renamed since snapshots were first written (old dotted name -> new). A snapshot pickles objects
 # by module path, so one written before a rename must have its classes looked up at their new homes.
+# (services.commands, services.embedded and services.quality were modules too, and are packages now: no
+# class of theirs was ever in a snapshot, so their names keep meaning the package.)
 RENAMED_MODULES = {
     "services.cli": "services.commands.cli",
-    "services.commands": "services.commands.run",
     "services.flags": "services.commands.flags",
     "services.keys_cli": "services.commands.keys",
     "services.status": "services.commands.status",
@@ -75,10 +76,8 @@ RENAMED_MODULES = {
     "services.progress": "services.runtime.progress",
     "services.geometry": "services.runtime.geometry",
     "services.server": "services.embedded.server",
-    "services.embedded": "services.embedded.backend",
     "services.snapshot": "services.embedded.snapshot",
     "services.settings": "services.embedded.settings",
-    "services.quality": "services.quality.scores",
     "services.truth_io": "services.quality.truth_io",
     "services.mapper.features": "services.mapper.map_features",
     "services.mapper.fusion": "services.mapper.sensor_fusion",
