@@ -14,8 +14,11 @@ the simulator's sonar ring (clients/sim/sonar.py). Every tick of simulated time 
 
 Collisions are checked against the world's geometry (the ground truth) in steps of at most 2 cm: a step
 that would bring the body closer than ``body_radius_m`` to a surface is not taken and the robot stops for
-good. The loop runs in lock-step simulated time (each tick waits for the server's answers), paced to
-``speedup`` times real time at most, so a slow server slows the run down instead of changing it.
+good. The loop runs in lock-step simulated time, paced to ``speedup`` times real time at most: each tick waits
+until the map holds every scan sent so far (``sync``, the map summary's ``scans_integrated``) before it
+plans or steers, and then for the server's answers. So what a robot sees at each tick does not depend on
+how fast the server integrates, a slow server slows the run down instead of changing it, and the same
+settings drive the same run (the map is the same for the same scans: the fixed-point fusion is order-free).
 """
 
 from __future__ import annotations
@@ -86,6 +89,8 @@ class NavSettings:
     robot_prefix: str = "nav"
     localiser_sigma: tuple[float, float] = (0.01, 0.0025)
     http_timeout_s: float = 60.0  # the first plan on a fresh server may compile the planner's kernels
+    sync: bool = True  # wait each tick until the map holds every scan sent (module docstring)
+    sync_timeout_s: float = 30.0  # longest wait for one tick's scans before going on without them
 
 
 @dataclass
@@ -276,6 +281,29 @@ def progress_line(now_s: float, navigators: list[Navigator], goal_xy_m: tuple[fl
     return f"t={now_s:.0f} s: " + ", ".join(parts)
 
 
+def scans_integrated(planner: PlannerClient, map_id: str) -> int:
+    """The map summary's count of integrated scans; 0 for a map that does not exist yet."""
+    try:
+        return planner.map(map_id).scans_integrated
+    except ApiError as error:
+        if error.status != 404:
+            raise
+        return 0
+
+
+def wait_integrated(planner: PlannerClient, map_id: str, scans: int, timeout_s: float) -> bool:
+    """Wait (bounded by timeout_s) until the map counts at least ``scans`` integrated scans; False on timeout."""
+    deadline = time.monotonic() + timeout_s
+    pause_s = 0.001
+    while True:
+        if scans_integrated(planner, map_id) >= scans:
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(pause_s)
+        pause_s = min(2.0 * pause_s, 0.05)
+
+
 def run_navigation(settings: NavSettings, progress: Callable[[str], None] | None = None) -> list[NavResult]:
     """Drive every start to the goal (module docstring); results per robot, in the order of the starts.
 
@@ -291,12 +319,18 @@ def run_navigation(settings: NavSettings, progress: Callable[[str], None] | None
         clients = [RobotClient(session, nav.config, keys=KeySpace(settings.key_prefix)) for nav in navigators]
         start_wall = time.monotonic()
         tick = 0
+        # Scans already in the map (a map id used before) count toward the wait's target from the start.
+        sent = scans_integrated(planner, settings.map_id) if settings.sync else 0
         active = list(range(len(navigators)))
         while active and tick * dt_s < settings.duration_s:
             now_s = tick * dt_s
             for k in active:
                 pose, ranges, cov = navigators[k].scan_message()
                 clients[k].send(pose, ranges, stamp_ns=round(now_s * 1e9), pose_covariance=cov)
+                sent += 1
+            if settings.sync and not wait_integrated(planner, settings.map_id, sent, settings.sync_timeout_s):
+                log.warning("the map holds fewer than the %d scans sent after %.0f s; going on without them", sent,
+                            settings.sync_timeout_s)
             for k in active:
                 nav = navigators[k]
                 try:

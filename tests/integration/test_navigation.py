@@ -134,7 +134,8 @@ def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: 
         assert result.reached and not result.collided, result.summary()
         assert result.time_s is not None and result.time_s < 150.0
         # A plan asked for while the robot stands in a band the map has just inflated can fail; the navigator
-        # keeps its last plan and asks again (measured: 0-4 of some 20 plans, depending on the timing).
+        # keeps its last plan and asks again (measured: 3 of 18 and 1 of 17; the run is lock-step with the
+        # mapper, so these do not depend on the machine's load).
         assert result.plans >= 2 and result.steers > 0 and result.plan_failures <= result.plans // 3
         trajectory = np.array(result.trajectory)
         assert math.dist(trajectory[-1, :2], DEFAULT_GOAL) <= settings.goal_tolerance_m
@@ -145,6 +146,12 @@ def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: 
         assert clearance >= BODY_RADIUS_M
     summary = server.get_json("/v1/maps/nav")
     assert summary["robots"] == ["nav1", "nav2"] and summary["scans_integrated"] > 0
+    _IN_PROCESS_SUMMARIES[:] = [result.summary().removeprefix(result.robot_id) for result in results]
+
+
+# The in-process run's summaries (without the robot ids), for the command's run to be compared with: the same
+# settings must drive the same run, whatever the machine's load.
+_IN_PROCESS_SUMMARIES: list[str] = []
 
 
 def test_sim_navigate_command(server: ServeProcess) -> None:
@@ -155,6 +162,8 @@ def test_sim_navigate_command(server: ServeProcess) -> None:
     lines = [line for line in out.stdout.splitlines() if line.startswith("sonarmap sim: cli")]
     assert out.returncode == 0, out.stdout + out.stderr[-2000:]
     assert len(lines) == 2 and all("reached the goal" in line for line in lines), lines
+    if _IN_PROCESS_SUMMARIES:  # the in-process test ran first, in this module's server, on a map of its own
+        assert [line.removeprefix(f"sonarmap sim: cli{k + 1}") for k, line in enumerate(lines)] == _IN_PROCESS_SUMMARIES
     # Progress while it runs: where each robot is, every 10 simulated seconds and when one arrives.
     progress = [line for line in out.stdout.splitlines() if line.startswith("sonarmap sim: t=")]
     assert progress and "m to go" in progress[0] and "reached the goal" in progress[-1], out.stdout
