@@ -139,7 +139,7 @@ def _check_readings(
 @vec_kernel
 def _seg_classify(
     n: int, ev: np.ndarray, rr: np.ndarray, pp: np.ndarray, ee: np.ndarray, dx0: float, res_m: float,
-    dy: float, c: float, s: float, cosh: float, half: float, hw: float, rin2: float, r_empty: float,
+    dy: float, c: float, s: float, half: float, hw: float, rin2: float, r_empty: float,
     r_band: float, u_scale: float, umax: float,
 ) -> None:  # fmt: skip
     """Vector part of a halting-model row segment. Per cell: ev = the table coordinate u of its empty-region
@@ -155,12 +155,14 @@ def _seg_classify(
         r2 = dx * dx + dy * dy
         r = math.sqrt(r2)
         den = r + dot
-        t = min(abs(crs) / den if den > 0.0 else 0.0, 1.0)
+        t = min(abs(crs) / den if den > 0.0 else 1.0, 1.0)
         phi = 2.0 * atan_small(t)
         e = bm.cell_extent(dx, dy, r, half_cell)
         sd = bm.angular_sd(e, r, 0.0)
         near = r2 >= rin2
-        cone = (dot >= r * cosh) & near
+        # The cone test on phi itself, not on dot >= r cos(half): a centre on the cone's edge must fall on
+        # the same side as in the uncertainty-aware kernel, which reduces to this one at zero covariance.
+        cone = (phi <= half) & near
         empty = cone & (r + e < r_empty)
         band = near & (phi <= min(half + 2.0 * sd, hw)) & (r + e >= r_empty) & (r - e <= r_band)
         ev[k] = min(phi * u_scale, umax) if empty else (-2.0 if band else -1.0)
@@ -262,7 +264,7 @@ def _update_halting(
         if reach < 0.0:
             continue
         has_echo = echo[k] != 0 and rng < rmax[k]
-        c, s, cosh = math.cos(th), math.sin(th), math.cos(half)
+        c, s = math.cos(th), math.sin(th)
         isp2 = inv_sigma_phi2_band(params, beam_width_rad[k])
         e1, k1, e2, k2 = wedge(th, hw)
         rin2 = max(rmin[k] * rmin[k], 1e-300)  # a centre at the transducer has no direction
@@ -313,7 +315,7 @@ def _update_halting(
             ly = iy - iy // tc * tc
             for q in range(row_slices(iy, lo, hi, sx, inv_res, lut, tx0, ty0, tc, slices)):
                 slot, a, bb, ixa = slices[q, 0], slices[q, 1], slices[q, 2], slices[q, 3]
-                _seg_classify(bb - a + 1, sev, srr, spp, see, (ixa + 0.5) * res_m - sx, res_m, dy, c, s, cosh,
+                _seg_classify(bb - a + 1, sev, srr, spp, see, (ixa + 0.5) * res_m - sx, res_m, dy, c, s,
                               half, hw, rin2, r_empty, r_band, u_scale, umax)  # fmt: skip
                 base = (slot * tc + ly) * tc + a
                 for j in range(bb - a + 1):

@@ -201,3 +201,23 @@ def test_every_registered_model_maps_and_the_command_line_offers_exactly_them() 
     serve = parser._subparsers._group_actions[0].choices["serve"]  # type: ignore[union-attr]
     model_flag = next(a for a in serve._actions if "--model" in a.option_strings)
     assert tuple(model_flag.choices) == SENSOR_MODEL_NAMES
+
+
+def test_uncertainty_at_zero_covariance_maps_as_halting_through_the_mapper() -> None:
+    """The mission's update reduces to the conventional one at zero pose covariance (docs/sensor_model.md
+    §4), through the whole mapper: local grids, fusion and all. The office stream puts sensors at exact
+    multiples of 15 deg, so cell centres fall on the cone's edge; the two kernels must put such a cell on
+    the same side (they once disagreed in 958 cells by up to 0.10 log-odds after 300 scans)."""
+    sim = SimRobot("r1", "office", sensors="p3dx16", map_id="m", seed=1)
+    config = sim.config()
+    zero = {"pose_covariance": [0.0] * 9}
+    obs = [Observation(k + 1, "r1", "m", config, sim.next_scan().model_copy(update=zero)) for k in range(300)]
+    grids = []
+    for model in ("halting", "uncertainty"):
+        service = MapperService(MapperSettings(model=model))  # type: ignore[arg-type]
+        service.apply(obs)
+        grids.append(service.get_map("m").read_region((0.0, 0.0, 12.0, 9.0), 10**6)[0].astype(np.float64))
+    halting, uncertain = grids
+    assert (np.abs(halting) > 1.0).sum() > 1000  # walls and free space to compare
+    # What is left is float rounding: the two kernels order the same arithmetic differently.
+    assert np.abs(halting - uncertain).max() < 0.01
