@@ -14,7 +14,7 @@ import logging
 import math
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Literal, cast
 
@@ -40,6 +40,8 @@ from services.runtime.observation import Observation
 log = logging.getLogger("sonarmap.mapper")
 
 # Upper edges (seconds) of the per-scan mapper time histogram exported at /metrics (last: +inf).
+# Kernel tasks per pool thread in a batch (ScanIntegrator._integrate_and_fuse).
+_CHUNKS_PER_THREAD = 4
 SCAN_SECONDS_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.1, math.inf)
 
 
@@ -202,10 +204,8 @@ class ScanIntegrator:
             pending = [(state.locals[robot_id], g) for robot_id, g in groups.items()]
             # Each robot's readings go into its own local grid: those kernel calls run side by side (they
             # release the GIL); the fusions into the shared map follow one by one, in first-seen order (the
-            # fixed-point sums are order-free anyway).
-            self._integrate_groups(state, pending)
-            for grid, g in pending:
-                self._flush_group(state, grid, g)
+            # fixed-point sums are order-free anyway), each as soon as its robot's kernels are done.
+            self._integrate_and_fuse(state, pending)
             self.scan_seconds_total += time.perf_counter() - t0
             state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
@@ -465,27 +465,52 @@ class ScanIntegrator:
         self._integrate_sonar(state, grid, cat[0], cat[1], np.asarray(cat[2], dtype=bool), cat[3], cat[4], cat[5], covs)
         return len(cat[1])
 
-    def _integrate_groups(self, state: MapState, pending: list[tuple[LocalGrid, _Group]]) -> None:
-        """Integrate several robots' groups, on MapperSettings.integrate_threads threads when more than one
-        has readings (the kernels release the GIL); the first error is raised after all have run."""
-        work = [(grid, g) for grid, g in pending if g.parts]
+    def _integrate_and_fuse(self, state: MapState, pending: list[tuple[LocalGrid, _Group]]) -> None:
+        """Integrate the robots' groups and fuse each, in the order of ``pending``.
+
+        With more than one group of readings, the kernels run on MapperSettings.integrate_threads pool
+        threads (they release the GIL), in chunks of consecutive robots, while this thread fuses each robot
+        as soon as its chunk is done: the fusions of the first robots overlap the kernels of the later ones.
+        Every grid sees the same calls in the same order as serially, so the map is the same bit for bit. A
+        chunk that fails leaves its robots unfused; the others are fused, and the first error is raised
+        after all have run."""
+        work = [k for k, (_, g) in enumerate(pending) if g.parts]
         threads = min(self.settings.integrate_threads, len(work))
         if threads <= 1:
-            for grid, g in work:
-                self._integrate_group(state, grid, g)
+            for grid, g in pending:
+                self._flush_group(state, grid, g)
             return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.settings.integrate_threads, thread_name_prefix="mapper-kernel")
 
-        def run(share: list[tuple[LocalGrid, _Group]]) -> int:
-            return sum(self._integrate_parts(state, grid, g) for grid, g in share)
+        def run(share: list[int]) -> int:
+            return sum(self._integrate_parts(state, *pending[k]) for k in share)
 
-        # One task per thread (robots dealt round-robin), not one per robot: a task costs tens of us.
-        futures = [self._pool.submit(run, work[t::threads]) for t in range(threads)]
-        errors = [e for f in futures if (e := f.exception()) is not None]  # waits for every task
+        # A few chunks per thread: a task costs tens of us, and the first chunks must be done early for their
+        # fusions to overlap the rest.
+        n_chunks = min(len(work), _CHUNKS_PER_THREAD * threads)
+        size = -(-len(work) // n_chunks)
+        chunk_of: dict[int, Future[int]] = {}
+        futures = []
+        for lo in range(0, len(work), size):
+            share = work[lo : lo + size]
+            future = self._pool.submit(run, share)
+            futures.append(future)
+            chunk_of.update(dict.fromkeys(share, future))
+        errors: list[BaseException] = []
+        for k, (grid, g) in enumerate(pending):
+            chunk = chunk_of.get(k)
+            if chunk is not None and chunk.exception() is not None:  # waits for the robot's chunk
+                continue
+            self._flush_group(state, grid, g)
+        for future in futures:
+            error = future.exception()
+            if error is None:
+                state.readings_integrated += future.result()
+            elif not errors:
+                errors.append(error)
         if errors:
             raise errors[0]
-        state.readings_integrated += sum(f.result() for f in futures)
 
     def _flush_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
         """Integrate the group and fuse it at its last scan's anchor."""

@@ -221,3 +221,26 @@ def test_uncertainty_at_zero_covariance_maps_as_halting_through_the_mapper() -> 
     assert (np.abs(halting) > 1.0).sum() > 1000  # walls and free space to compare
     # What is left is float rounding: the two kernels order the same arithmetic differently.
     assert np.abs(halting - uncertain).max() < 0.01
+
+
+def test_a_failing_kernel_chunk_leaves_its_robots_unfused_and_the_others_fused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fusions overlap the kernels (ScanIntegrator._integrate_and_fuse): when one robot's kernels fail,
+    the robots of other chunks are still fused, that robot is not, and the error reaches the caller."""
+    from services.mapper.integration import ScanIntegrator
+
+    obs = [o for k in range(4) for o in observations("a", f"r{k}", 3, 20 + k)]
+    obs.sort(key=lambda o: (o.scan.seq, o.robot_id))
+    service = MapperService(MapperSettings(model="halting", integrate_threads=2))
+    real = ScanIntegrator._integrate_parts
+
+    def failing(self: ScanIntegrator, state: object, grid: object, g: object) -> int:
+        if getattr(grid, "robot_id", None) == "r2" and getattr(g, "parts", None):
+            raise RuntimeError("kernel failed")
+        return real(self, state, grid, g)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ScanIntegrator, "_integrate_parts", failing)
+    with pytest.raises(RuntimeError, match="kernel failed"):
+        service.apply(obs)
+    fused = {rid: grid.stats.fusions for rid, grid in service.get_map("a").locals.items()}
+    assert fused["r2"] == 0 and all(fused[r] > 0 for r in ("r0", "r1", "r3")), fused
+    service.stop()
