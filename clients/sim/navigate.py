@@ -320,7 +320,8 @@ def run_navigation(settings: NavSettings, progress: Callable[[str], None] | None
         start_wall = time.monotonic()
         tick = 0
         # Scans already in the map (a map id used before) count toward the wait's target from the start.
-        sent = scans_integrated(planner, settings.map_id) if settings.sync else 0
+        sync = settings.sync
+        sent = scans_integrated(planner, settings.map_id) if sync else 0
         active = list(range(len(navigators)))
         while active and tick * dt_s < settings.duration_s:
             now_s = tick * dt_s
@@ -328,9 +329,12 @@ def run_navigation(settings: NavSettings, progress: Callable[[str], None] | None
                 pose, ranges, cov = navigators[k].scan_message()
                 clients[k].send(pose, ranges, stamp_ns=round(now_s * 1e9), pose_covariance=cov)
                 sent += 1
-            if settings.sync and not wait_integrated(planner, settings.map_id, sent, settings.sync_timeout_s):
-                log.warning("the map holds fewer than the %d scans sent after %.0f s; going on without them", sent,
-                            settings.sync_timeout_s)
+            if sync and not wait_integrated(planner, settings.map_id, sent, settings.sync_timeout_s):
+                # Scans refused or lost on the way (a server that wants credentials for writes, say): waiting
+                # again every tick would only stall the run.
+                log.warning("the map %s holds fewer than the %d scans sent after %.0f s: going on without waiting "
+                            "for the map from now on", settings.map_id, sent, settings.sync_timeout_s)
+                sync = False
             for k in active:
                 nav = navigators[k]
                 try:

@@ -39,9 +39,9 @@ from services.runtime.observation import Observation
 
 log = logging.getLogger("sonarmap.mapper")
 
-# Upper edges (seconds) of the per-scan mapper time histogram exported at /metrics (last: +inf).
 # Kernel tasks per pool thread in a batch (ScanIntegrator._integrate_and_fuse).
 _CHUNKS_PER_THREAD = 4
+# Upper edges (seconds) of the per-scan mapper time histogram exported at /metrics (last: +inf).
 SCAN_SECONDS_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.1, math.inf)
 
 

@@ -5,6 +5,7 @@ with nothing but the server's /plan and /steer)."""
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 import subprocess
 import sys
@@ -23,6 +24,11 @@ pytestmark = pytest.mark.integration
 ROBOT_RADIUS_M = 0.25
 BODY_RADIUS_M = 0.2
 SPEEDUP = 8.0
+
+
+# The in-process run's summaries (without the robot ids), for the command's run to be compared with: the same
+# settings must drive the same run, whatever the machine's load.
+_IN_PROCESS_SUMMARIES: list[str] = []
 
 
 @pytest.fixture(scope="module")
@@ -149,10 +155,6 @@ def test_navigation_while_mapping_reaches_the_goal(server: ServeProcess, truth: 
     _IN_PROCESS_SUMMARIES[:] = [result.summary().removeprefix(result.robot_id) for result in results]
 
 
-# The in-process run's summaries (without the robot ids), for the command's run to be compared with: the same
-# settings must drive the same run, whatever the machine's load.
-_IN_PROCESS_SUMMARIES: list[str] = []
-
 
 def test_sim_navigate_command(server: ServeProcess) -> None:
     cmd = [sys.executable, "-m", "services.commands.cli", "sim", "--connect", server.zenoh_endpoint, "--api-key",
@@ -179,3 +181,18 @@ def test_start_inside_a_wall_is_refused() -> None:
     settings = NavSettings(connect=("tcp/127.0.0.1:1",), api_url="http://127.0.0.1:1", starts=((5.0, 0.8, 2.1),))
     with pytest.raises(ValueError, match="under the radius"):
         run_navigation(settings)
+
+
+def test_scans_that_never_reach_the_map_stall_the_run_once(server: ServeProcess, caplog: pytest.LogCaptureFixture
+                                                           ) -> None:
+    """Scans published under another key prefix never reach this server's map: the first tick waits its
+    sync_timeout_s, says so once, and the run goes on without waiting."""
+    settings = NavSettings(connect=(server.zenoh_endpoint,), api_url=server.base_url, api_key=server.admin_key,
+                           map_id="nav-lost", robot_prefix="lost", key_prefix="elsewhere", speedup=50.0,
+                           duration_s=2.0, sync_timeout_s=1.0)
+    with caplog.at_level(logging.WARNING, logger="sonarmap.navigate"):
+        results = run_navigation(settings)
+    assert len(results) == 2 and not any(r.reached for r in results)
+    assert all(len(r.trajectory) == 20 for r in results)  # every tick of the 2 simulated s ran
+    waits = [rec for rec in caplog.records if "going on without waiting" in rec.getMessage()]
+    assert len(waits) == 1, [rec.getMessage() for rec in caplog.records]
