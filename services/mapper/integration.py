@@ -497,20 +497,20 @@ class ScanIntegrator:
             future = self._pool.submit(run, share)
             futures.append(future)
             chunk_of.update(dict.fromkeys(share, future))
-        errors: list[BaseException] = []
         for k, (grid, g) in enumerate(pending):
             chunk = chunk_of.get(k)
             if chunk is not None and chunk.exception() is not None:  # waits for the robot's chunk
                 continue
             self._flush_group(state, grid, g)
+        first_error: BaseException | None = None
         for future in futures:
             error = future.exception()
             if error is None:
                 state.readings_integrated += future.result()
-            elif not errors:
-                errors.append(error)
-        if errors:
-            raise errors[0]
+            elif first_error is None:
+                first_error = error
+        if first_error is not None:
+            raise first_error
 
     def _flush_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
         """Integrate the group and fuse it at its last scan's anchor."""
