@@ -11,7 +11,8 @@ observable walls within 0.2 m, F1, false-free share (observable walls read p < 0
 axis-only baseline (clients/sim/naive.py) is built from the same scans on the same grid and scored the same
 way. Models: ``default`` is ``MapperSettings()`` as shipped (at each resolution); the others name
 ``MapperSettings(model=...)``; ``truth_poses`` (opt-in) is the default mapper fed every scan at the robot's
-true pose while the naive map keeps the odometry: the bound on what correcting the drift could buy. Figures
+true pose while the naive map keeps the odometry: the bound on what correcting the drift could buy;
+``long_echo_rule`` (opt-in) the default mapper with ``multipath_neighbour_deg=45``. Figures
 are medians over seeds; ``F1/naive`` is the median of the per-seed ratios.
 
 Targets (issue 13), judged on the ``default`` model at each resolution measured: F1 >= 1.5 x the naive F1
@@ -55,6 +56,9 @@ MODELS = ("default", "halting", "simplified", "uncertainty", "case4")
 # Opt-in row: the default mapper fed each scan at the robot's TRUE pose (the naive baseline keeps the
 # odometry): what a perfect localiser would give, the bound on what correcting drift can buy.
 TRUTH_POSES = "truth_poses"
+# Opt-in row: the default mapper with the long-echo rule on (MapperSettings.multipath_neighbour_deg = 45,
+# docs/sensor_model.md §3).
+LONG_ECHO_RULE = "long_echo_rule"
 RESOLUTIONS_M = (0.05, 0.10)
 SEEDS = (0, 1, 2)
 BATCH = 64
@@ -63,6 +67,8 @@ BATCH = 64
 def settings_for(model: str, resolution_m: float) -> MapperSettings:
     """``default``: MapperSettings() as shipped at that resolution; else that model with the defaults."""
     base = replace(MapperSettings(), resolution_m=resolution_m)
+    if model == LONG_ECHO_RULE:
+        return replace(base, multipath_neighbour_deg=45.0)
     return base if model == "default" else replace(base, model=model)  # type: ignore[arg-type]
 
 
@@ -181,7 +187,7 @@ def summarise(results: list[Result]) -> list[dict[str, Any]]:
     """One row per (scenario, resolution, model): medians over seeds, the F1 ratio to the same seed's naive."""
     naive = {(r.scenario, r.seed, r.resolution_m): r.scores.f1 for r in results if r.model == "naive"}
     order = {name: k for k, name in enumerate(dict.fromkeys(r.scenario for r in results))}
-    rank = {m: k for k, m in enumerate(("naive", *MODELS, TRUTH_POSES))}
+    rank = {m: k for k, m in enumerate(("naive", *MODELS, TRUTH_POSES, LONG_ECHO_RULE))}
     keys = sorted({(r.scenario, r.resolution_m, r.model) for r in results},
                   key=lambda k: (order[k[0]], k[1], rank[k[2]]))  # fmt: skip
     rows = []
@@ -200,7 +206,7 @@ def summarise(results: list[Result]) -> list[dict[str, Any]]:
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
-    head = f"{'model':<12} {'res m':>5} {'prec':>6} {'recall':>6} {'F1':>6} {'f-free':>6} {'cover':>6} {'F1/naive':>8}"
+    head = f"{'model':<14} {'res m':>5} {'prec':>6} {'recall':>6} {'F1':>6} {'f-free':>6} {'cover':>6} {'F1/naive':>8}"
     for scen in dict.fromkeys(r["scenario"] for r in rows):
         sub = [r for r in rows if r["scenario"] == scen]
         walls = ", ".join(f"{r['n_walls']:.0f} at {r['resolution_m']:.2f} m" for r in sub if r["model"] == "naive")
@@ -208,7 +214,7 @@ def print_table(rows: list[dict[str, Any]]) -> None:
         print(head)
         print("-" * len(head))
         for r in sub:
-            print(f"{r['model']:<12} {r['resolution_m']:5.2f} {r['precision']:6.3f} {r['recall']:6.3f} {r['f1']:6.3f} "
+            print(f"{r['model']:<14} {r['resolution_m']:5.2f} {r['precision']:6.3f} {r['recall']:6.3f} {r['f1']:6.3f} "
                   f"{r['false_free']:6.3f} {r['coverage']:6.3f} {r['f1_ratio']:7.2f}x")
 
 
@@ -257,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated (default: all)")
     ap.add_argument("--seeds", default=",".join(map(str, SEEDS)))
     ap.add_argument("--models", default=",".join(MODELS),
-                    help=f"of {', '.join(MODELS)}, and {TRUTH_POSES} (the default mapper at the true poses)")
+                    help=f"of {', '.join(MODELS)}, and {TRUTH_POSES} (the default mapper at the true poses) and "
+                    f"{LONG_ECHO_RULE} (the default mapper with the long-echo rule on)")
     ap.add_argument("--resolutions", default=",".join(map(str, RESOLUTIONS_M)), help="metres")
     ap.add_argument("--json", type=Path, default=None, help="also write results and verdicts as JSON")
     ap.add_argument("--png", type=Path, default=None, help="write map | naive | truth images to this folder")
@@ -267,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         if n not in SCENARIOS:
             ap.error(f"unknown scenario {n!r}; known: {', '.join(SCENARIOS)}")
     for m in models:
-        if m not in (*MODELS, TRUTH_POSES):
+        if m not in (*MODELS, TRUTH_POSES, LONG_ECHO_RULE):
             ap.error(f"unknown model {m!r}; known: {', '.join(MODELS)}")
     seeds = [int(v) for v in _csv(args.seeds)]
     resolutions = [float(v) for v in _csv(args.resolutions)]

@@ -98,9 +98,10 @@ class RobotState(ApiModel):
         description="readings that did not reach the map when they arrived, by reason: rate_limit (the sensor "
         "moved less than a cell and turned less than 5 deg since its last used reading), repeated_pose (the "
         "same at exactly the previous scan's pose), no_echo (no-echo readings the sensor model skips), "
-        "too_uncertain (pose too uncertain for the uncertainty-aware update), held (kept in the robot's local "
-        "grid while its anchor pose is more uncertain than half a cell; readings_held_then_fused of them "
-        "reached the map later)",
+        "multipath (with the opt-in long-echo rule: an echo more than 0.5 m longer than a neighbouring sonar's in "
+        "the same scan, taken as specular or multipath), too_uncertain (pose too uncertain for the "
+        "uncertainty-aware update), held (kept in the robot's local grid while its anchor pose is more uncertain "
+        "than half a cell; readings_held_then_fused of them reached the map later)",
     )
     readings_held_then_fused: int = Field(default=0, description="held readings that reached the map later")
     localiser: bool | None = Field(

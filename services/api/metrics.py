@@ -68,7 +68,7 @@ def _robot_metrics(robots: list[Any]) -> Iterator[Metric]:
                                  labels=["robot"])
     not_mapped = CounterMetricFamily(
         "sonarmap_readings_not_mapped", "readings that did not reach the map when they arrived, by reason "
-        "(rate_limit, repeated_pose, no_echo, too_uncertain, held)", labels=["robot", "reason"])
+        "(rate_limit, repeated_pose, no_echo, multipath, too_uncertain, held)", labels=["robot", "reason"])
     held_fused = CounterMetricFamily("sonarmap_readings_held_then_fused", "held readings that reached the map later",
                                      labels=["robot"])
     conflict = GaugeMetricFamily("sonarmap_robot_id_conflict", "1 for a robot id two sources seem to use "

@@ -46,6 +46,13 @@ def add_mapping_flags(p: argparse.ArgumentParser) -> None:
                    "for robots with a localiser (a pose_covariance in their last 30 s) and insert it for "
                    "odometry-only robots, whose pose never becomes certain again (default auto; maps with the "
                    "uncertainty model account for the pose error per reading)")
+    p.add_argument("--multipath-neighbour-deg", type=float, default=0.0, metavar="DEG",
+                   help="skip a sonar echo as specular or multipath when a sonar whose axis lies within DEG of "
+                   "its own heard an echo more than --multipath-step-m nearer in the same scan (counted as "
+                   "multipath). 45 reads far fewer walls free where smooth walls bounce the sound, but it also "
+                   "skips echoes through doorways (docs/sensor_model.md §3; default 0: off)")
+    p.add_argument("--multipath-step-m", type=float, default=0.5, metavar="M",
+                   help="how much longer than its neighbour's an echo must be to be skipped (default 0.5)")
 
 
 def add_auth_flags(p: argparse.ArgumentParser) -> None:

@@ -10,20 +10,27 @@ from schemas.keys import KeySpace
 from services.commands.flags import FUSIONS, MODELS, per_map_values
 from services.commands.roles import open_session, wait_for_signal
 from services.mapper.service import MapperSettings
+from services.runtime.errors import BadRequestError
 from services.runtime.logs import setup_logging
 
 log = logging.getLogger("sonarmap")
 
 
 def mapper_settings(args: argparse.Namespace) -> MapperSettings:
-    return MapperSettings(
-        resolution_m=args.resolution, model=args.model,
-        map_models=per_map_values(args.map_model, MODELS, "--map-model"),  # type: ignore[arg-type]
-        ordering=args.ordering, fusion=args.fusion,
-        map_fusion=per_map_values(args.map_fusion, FUSIONS, "--map-fusion"),  # type: ignore[arg-type]
-        dynamic_maps=tuple(args.dynamic_map), local_resolution_m=args.local_resolution,
-        local_size_cells=args.local_size, anchor_policy=args.anchor_policy,
-    )
+    """The mapper's settings from its flags; a value out of range stops the command with its message, not a
+    traceback."""
+    try:
+        return MapperSettings(
+            resolution_m=args.resolution, model=args.model,
+            map_models=per_map_values(args.map_model, MODELS, "--map-model"),  # type: ignore[arg-type]
+            ordering=args.ordering, fusion=args.fusion,
+            map_fusion=per_map_values(args.map_fusion, FUSIONS, "--map-fusion"),  # type: ignore[arg-type]
+            dynamic_maps=tuple(args.dynamic_map), local_resolution_m=args.local_resolution,
+            local_size_cells=args.local_size, anchor_policy=args.anchor_policy,
+            multipath_neighbour_deg=args.multipath_neighbour_deg, multipath_step_m=args.multipath_step_m,
+        )
+    except BadRequestError as error:
+        raise SystemExit(f"sonarmap: {error}") from None
 
 
 def cmd_mapper(args: argparse.Namespace) -> int:

@@ -9,6 +9,9 @@ the global map:
   (docs/algorithms.md §2.6: not independent evidence);
 - ``repeated_pose``: the same, at exactly the pose of the robot's previous scan (it stands still);
 - ``no_echo``: a sonar no-echo reading, which the sensor model skips (``no_echo="skip"``);
+- ``multipath``: a sonar echo more than ``MapperSettings.multipath_step_m`` longer than the echo of a sonar
+  within ``multipath_neighbour_deg`` of its axis in the same scan, taken as specular or multipath
+  (docs/sensor_model.md §3);
 - ``too_uncertain``: the pose is too uncertain for the uncertainty-aware update (its 90% ellipse or
   heading sigma over the mapper's limits);
 - ``held``: integrated into the robot's local grid but held there by the anchor policy (10.4: the anchor
@@ -24,8 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-NotMappedReason = Literal["rate_limit", "repeated_pose", "no_echo", "too_uncertain", "held"]
-REASONS: tuple[NotMappedReason, ...] = ("rate_limit", "repeated_pose", "no_echo", "too_uncertain", "held")
+NotMappedReason = Literal["rate_limit", "repeated_pose", "no_echo", "multipath", "too_uncertain", "held"]
+REASONS: tuple[NotMappedReason, ...] = ("rate_limit", "repeated_pose", "no_echo", "multipath", "too_uncertain", "held")
 
 
 def _zeros() -> dict[str, int]:
@@ -48,7 +51,8 @@ class RobotAccount:
 
     def skip(self, reason: NotMappedReason, n: int) -> None:
         if n:
-            self.not_mapped[reason] += n
+            # .get: an account restored from a snapshot older than a reason has no entry for it.
+            self.not_mapped[reason] = self.not_mapped.get(reason, 0) + n
 
     def integrated(self, n: int, *, held: bool) -> int:
         """A scan's ``n`` readings integrated into the local grid: held there, or fused into the map with

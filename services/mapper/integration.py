@@ -29,7 +29,14 @@ from services.mapper.kernels_ir import IRModelParams, integrate_ir
 from services.mapper.local_grid import LocalGrid
 from services.mapper.map_state import MapState
 from services.mapper.pose import MotionModel, PoseTracker
-from services.mapper.scan_prep import major_axis_90, prepare_scan, relative_covariance, uncertain_scan
+from services.mapper.scan_prep import (
+    major_axis_90,
+    mark_long_echoes,
+    prepare_scan,
+    relative_covariance,
+    sonar_neighbours,
+    uncertain_scan,
+)
 from services.mapper.sensor_fusion import SensorLayout, integrate_scan
 from services.mapper.settings import MapperSettings
 from services.mapper.update import integrate_readings, sensor_world_poses
@@ -82,6 +89,12 @@ class _SensorTable:
     # Reference pose and its covariance for the relative pose error (MapperSettings.ref_ellipse_m); None
     # until the first odometry-only scan on an uncertainty-aware map.
     ref: tuple[np.ndarray, np.ndarray] | None = None
+    # (m, m) sonar pairs the long-echo rule compares (scan_prep.sonar_neighbours) within neighbours_deg;
+    # None until first needed (and in tables pickled before the rule existed). Made again when a restart
+    # changes MapperSettings.multipath_neighbour_deg.
+    neighbours: np.ndarray | None = None
+    neighbours_deg: float = -1.0
+    any_neighbours: bool = False
 
 
 class ScanIntegrator:
@@ -165,6 +178,21 @@ class ScanIntegrator:
             self._poses[obs.robot_id] = (np.array(odom), cov)
         return cov
 
+    def _mark_multipath(self, table: _SensorTable, ranges: np.ndarray) -> int:
+        """Apply the long-echo rule (MapperSettings.multipath_neighbour_deg) to one scan's ranges in place:
+        the echoes it takes as specular or multipath become NaN (no echo); returns how many."""
+        cfg = self.settings
+        if not cfg.multipath_rule:
+            return 0
+        if table.neighbours is None or table.neighbours_deg != cfg.multipath_neighbour_deg:
+            table.neighbours = sonar_neighbours(table.mounts[:, 2], table.is_sonar,
+                                                math.radians(cfg.multipath_neighbour_deg))  # fmt: skip
+            table.neighbours_deg = cfg.multipath_neighbour_deg
+            table.any_neighbours = bool(table.neighbours.any())
+        if not table.any_neighbours:
+            return 0
+        return int(mark_long_echoes(ranges, table.neighbours, cfg.multipath_step_m))
+
     def _relative_cov(self, table: _SensorTable, pose: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """The pose error accumulated since the robot's reference pose x_a: C - J C_a J^T with J the Jacobian
         of x = x_a (+) u in x_a (docs/algorithms.md §1.2), to first order; the reference moves on to this pose (and the
@@ -232,6 +260,7 @@ class ScanIntegrator:
         pose = np.array(odom)
         state.trajectories.note(obs.robot_id, pose)
         ranges = np.array(scan.ranges_m, dtype=np.float64)  # None (no echo) becomes NaN
+        n_multipath = self._mark_multipath(table, ranges)
         # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
         residual = None if uncertain else cov
         anchor_certain = state.anchor_is_certain(residual)
@@ -252,7 +281,7 @@ class ScanIntegrator:
         if no_echo_free:
             n_no_echo = 0
         elif table.has_ir:
-            n_no_echo = int((table.is_sonar & np.isnan(ranges)).sum())
+            n_no_echo = int((table.is_sonar & np.isnan(ranges)).sum()) - n_multipath
         else:
             n_no_echo = scan.ranges_m.count(None)  # all sonars: a list count costs less than numpy here
         if not uncertain and (table.has_ir or state.dynamic is not None):
@@ -264,14 +293,16 @@ class ScanIntegrator:
                 self._feed_lines(state, obs.robot_id, sensor_world_poses(pose, table.mounts), ranges, sonar_echo,
                                  table)
             n_used = 0
+            n_absent = n_no_echo + n_multipath
             if self._scan_is_fresh(table, pose, min_move, min_turn):
                 self._integrate_scan(state, grid, table.layout, pose, ranges, scan.stamp_ns)
-                self.readings_skipped += n_no_echo
-                n_used = len(ranges) - n_no_echo
+                self.readings_skipped += n_absent
+                n_used = len(ranges) - n_absent
             else:
                 self.readings_skipped += len(ranges)
-                self._skipped(acc, obs.robot_id, stale_reason, len(ranges) - n_no_echo)
+                self._skipped(acc, obs.robot_id, stale_reason, len(ranges) - n_absent)
             self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
+            self._skipped(acc, obs.robot_id, "multipath", n_multipath)
             self._decided(state, acc, obs.robot_id, n_used, residual, anchor_certain, hold)
             self._fuse(state, grid, pose, residual, hold)
             return
@@ -294,9 +325,10 @@ class ScanIntegrator:
                 table.rmax, min_move, min_turn, no_echo_free, cfg.max_position_ellipse_m,
                 cfg.max_heading_sigma_rad**2, K2_90)  # fmt: skip
             n_use, n_ir = int(np.count_nonzero(use)), int(np.count_nonzero(ir))
-            n_stale = len(ranges) - n_fresh - n_ir - n_no_echo
-            self.readings_skipped += n_stale + n_no_echo
+            n_stale = len(ranges) - n_fresh - n_ir - n_no_echo - n_multipath
+            self.readings_skipped += n_stale + n_no_echo + n_multipath
             self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
+            self._skipped(acc, obs.robot_id, "multipath", n_multipath)
             self._skipped(acc, obs.robot_id, stale_reason, n_stale)
             if n_fresh and not n_use:  # too uncertain in position or heading: the footprint would cover everything
                 self.readings_too_uncertain += n_fresh
@@ -307,9 +339,10 @@ class ScanIntegrator:
             poses, use, ir, echo = prepare_scan(pose, table.mounts, table.last_pose, ranges, table.is_sonar,
                                                 min_move, min_turn, no_echo_free, True)  # fmt: skip
             n_use, n_ir = int(np.count_nonzero(use)), int(np.count_nonzero(ir))
-            n_stale = len(ranges) - n_use - n_ir - n_no_echo
-            self.readings_skipped += n_stale + n_no_echo
+            n_stale = len(ranges) - n_use - n_ir - n_no_echo - n_multipath
+            self.readings_skipped += n_stale + n_no_echo + n_multipath
             self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
+            self._skipped(acc, obs.robot_id, "multipath", n_multipath)
             self._skipped(acc, obs.robot_id, stale_reason, n_stale)
             if n_use:
                 part = [poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
@@ -371,7 +404,7 @@ class ScanIntegrator:
         return True
 
     def _skipped(self, acc: RobotAccount, robot_id: str, reason: Literal[  # noqa: PLR0917
-        "rate_limit", "repeated_pose", "no_echo", "too_uncertain"], n: int, major_m: float = 0.0,
+        "rate_limit", "repeated_pose", "no_echo", "multipath", "too_uncertain"], n: int, major_m: float = 0.0,
         heading_sigma_rad: float = 0.0,
     ) -> None:
         """Count readings that do not reach the map and say why, once per robot and reason."""
@@ -393,6 +426,10 @@ class ScanIntegrator:
         elif reason == "no_echo":
             log.info("robot %s: no-echo readings skipped: the sensor model does not use them (counted as no_echo)",
                      robot_id, extra=extra)
+        elif reason == "multipath":
+            log.info("robot %s: echoes skipped as specular or multipath: more than %g m longer than the echo of a "
+                     "sonar within %g deg of their axis in the same scan (docs/sensor_model.md §3; counted as "
+                     "multipath)", robot_id, cfg.multipath_step_m, cfg.multipath_neighbour_deg, extra=extra)
         else:
             log.warning("robot %s: readings skipped: its pose is too uncertain for the uncertainty-aware update "
                         "(90%% ellipse %.2f m, limit %.2f m; heading sigma %.3f rad, limit %.3f rad); send a "

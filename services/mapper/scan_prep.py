@@ -239,3 +239,40 @@ def random_walk_update(  # noqa: PLR0917 (the tracker's arrays)
     chord = math.hypot(step[0], step[1])
     path = chord if half < 1e-9 else chord * half / math.sin(half)
     return random_walk_step(x, cov, step, c_move, c_turn, path)
+
+
+def sonar_neighbours(yaw_rad: np.ndarray, is_sonar: np.ndarray, within_rad: float) -> np.ndarray:
+    """(m, m) bool: sonars j whose axis lies within ``within_rad`` of sonar k's (k itself excluded), from
+    the mounts' yaws in the robot frame: the pairs ``mark_long_echoes`` compares."""
+    d = np.abs((yaw_rad[:, None] - yaw_rad[None, :] + math.pi) % (2.0 * math.pi) - math.pi)
+    nb = (d <= within_rad) & is_sonar[:, None] & is_sonar[None, :]
+    np.fill_diagonal(nb, False)
+    return np.ascontiguousarray(nb)
+
+
+@numba.njit(cache=True, nogil=True)
+def mark_long_echoes(ranges: np.ndarray, neighbours: np.ndarray, step_m: float) -> int:
+    """Set to NaN (no echo) every sonar echo longer by more than ``step_m`` than the echo of one of its
+    ``neighbours`` in the same scan; return how many. All are decided on the ranges as they came.
+
+    docs/sensor_model.md §3 ("Long echoes and the ring"): a beam that meets a smooth wall beyond the
+    specular angle returns late, from a farther surface after a bounce, or not at all, while the
+    neighbouring beam that meets the same wall nearer its normal hears it: the long echo's free cone and
+    its arc would both be wrong.
+    """
+    m = ranges.shape[0]
+    drop = np.zeros(m, dtype=np.bool_)
+    n = 0
+    for k in range(m):
+        rk = ranges[k]
+        if not math.isfinite(rk):
+            continue
+        for j in range(m):
+            if neighbours[k, j] and ranges[j] < rk - step_m:  # NaN compares False
+                drop[k] = True
+                n += 1
+                break
+    for k in range(m):
+        if drop[k]:
+            ranges[k] = np.nan
+    return n

@@ -39,6 +39,13 @@ class MapperSettings:
     # reference itself is common to all the readings taken from it, so it moves them together).
     ref_ellipse_m: float = 0.15
     ref_heading_sigma_deg: float = 3.0
+    # Long echoes and the ring (docs/sensor_model.md §3), opt-in: a sonar echo more than multipath_step_m
+    # longer than the echo of a sonar whose axis lies within multipath_neighbour_deg of its own, in the same
+    # scan, is taken as specular or multipath and skipped (reason "multipath"). 0 deg (the default): off,
+    # because it also skips the echoes through doorways; off as well with params.no_echo == "free", where a
+    # skipped echo would read as free space. 45 deg suits multipath-heavy places (smooth walls, glass).
+    multipath_neighbour_deg: float = 0.0
+    multipath_step_m: float = 0.5
     # Sonar + IR fusion of docs/algorithms.md §8.4 (robots with IR sensors): independent evidence summed in
     # log-odds, or co-located pairs passing the gate fused first ("gated"; "ci": covariance intersection).
     fusion: FusionMode = "independent"
@@ -68,9 +75,20 @@ class MapperSettings:
         if not 1 <= self.integrate_threads <= 64:
             msg = f"integrate_threads must be within [1, 64], got {self.integrate_threads}"
             raise BadRequestError(msg)
+        if not 0.0 <= self.multipath_neighbour_deg <= 180.0:
+            msg = f"multipath_neighbour_deg must be within [0, 180], got {self.multipath_neighbour_deg}"
+            raise BadRequestError(msg)
+        if not 0.0 < self.multipath_step_m <= 100.0:
+            msg = f"multipath_step_m must be within (0, 100], got {self.multipath_step_m}"
+            raise BadRequestError(msg)
         if not 20 <= self.local_size_cells <= 4000:
             msg = f"local_size_cells must be within [20, 4000], got {self.local_size_cells}"
             raise BadRequestError(msg)
+
+    @property
+    def multipath_rule(self) -> bool:
+        """Whether long echoes are checked against their neighbours (``multipath_neighbour_deg``)."""
+        return self.multipath_neighbour_deg > 0.0 and self.params.no_echo == "skip"
 
     def model_for(self, map_id: str) -> SensorModelName:
         return dict(self.map_models).get(map_id, self.model)

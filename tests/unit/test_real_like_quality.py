@@ -102,3 +102,15 @@ def test_default_settings_against_the_naive_baseline(scored: Scored) -> None:
     assert d.false_free <= n.false_free, f"false-free {d.false_free:.3f} vs naive {n.false_free:.3f}"
     if scored.name == "multipath":  # perfect odometry: the sonar's own errors only
         assert ratio >= 1.15 and d.false_free <= 0.5 * n.false_free and d.precision >= 0.8, d
+
+
+def test_long_echoes_skipped_by_the_ring_keep_the_walls_of_the_multipath_lobby() -> None:
+    """Issue 13 point 4 on scenario (b): the opt-in long-echo rule (MapperSettings.multipath_neighbour_deg =
+    45, docs/sensor_model.md §3) against the default mapper. Without it 19 % of the lobby's walls read free
+    (multipath echoes clear cones through them) and a sixth of the occupied cells are phantoms beyond the
+    walls; with it 1.3 % and 2 %."""
+    on = score("multipath", MapperSettings(multipath_neighbour_deg=45.0)).default
+    off = score("multipath", MapperSettings()).default
+    assert off.false_free >= 0.1 and on.false_free <= 0.03 and on.false_free <= 0.3 * off.false_free, (on, off)
+    assert on.precision >= off.precision + 0.08, (on, off)
+    assert on.recall >= off.recall - 0.02, (on, off)
