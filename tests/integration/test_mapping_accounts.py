@@ -93,9 +93,23 @@ def test_serve_maps_an_odometry_only_robot_and_counts_what_it_skips(tmp_path: Pa
     assert logged(srv.lines, "readings fused although its pose is uncertain") == 1
 
 
+def test_serve_with_the_long_echo_rule_counts_the_echoes_it_skips(tmp_path: Path) -> None:
+    """``--multipath-neighbour-deg 45`` (docs/sensor_model.md §3): echoes more than 0.5 m longer than a
+    neighbouring sonar's are skipped, counted as multipath at GET /v1/robots/{id} and /metrics, logged once."""
+    with serving(tmp_path / "data", extra=["--multipath-neighbour-deg", "45"]) as srv:
+        run_odometry_robot(srv.zenoh_endpoint)
+        robot = wait_robot(srv)
+        assert_metrics_match(srv, robot)
+    skipped = robot["readings_not_mapped"]
+    assert 0.02 * READINGS < skipped["multipath"] < 0.5 * READINGS, skipped
+    assert logged(srv.lines, "echoes skipped as specular or multipath") == 1
+
+
 def test_topology_with_hold_shows_the_held_readings(tmp_path: Path) -> None:
+    # The mappers take the long-echo rule's flag too.
     with Topology(tmp_path / "data", mappers={"m1": "default"}, apis=1,
-                  mapper_args=["--model", "halting", "--anchor-policy", "hold"]) as topo:
+                  mapper_args=["--model", "halting", "--anchor-policy", "hold", "--multipath-neighbour-deg", "45"],
+                  ) as topo:
         run_odometry_robot(topo.endpoint)
         api = topo.apis[0]
         robot = wait_robot(api)
@@ -104,6 +118,7 @@ def test_topology_with_hold_shows_the_held_readings(tmp_path: Path) -> None:
     assert robot["localiser"] is False
     skipped = robot["readings_not_mapped"]
     assert skipped["held"] > robot["readings_mapped"] > 0 and skipped["rate_limit"] > 0
+    assert skipped["multipath"] > 0
     assert robot["readings_held_then_fused"] == 0  # it never reports a certain pose
     assert logged(mapper_lines, "readings held in its local grid") == 1
     assert logged(mapper_lines, "sends no pose_covariance") == 1
