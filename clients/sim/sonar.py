@@ -76,8 +76,8 @@ import numpy as np
 from clients.sim.sonar_kernels import (
     SOURCE_NONE,
     SOURCE_SPURIOUS,
-    _beam_echoes,
-    _cast_rays,
+    beam_echoes_kernel,
+    cast_rays_kernel,
 )
 from schemas.wire import SensorSpec
 
@@ -204,7 +204,7 @@ def cast_rays(
     if bounces not in range(_MAX_BOUNCES + 1):
         msg = f"bounces must be 0, 1 or 2, got {bounces!r}"
         raise ValueError(msg)
-    return _cast_rays(o, a, _as_segments(segments), _cos_min(max_incidence_deg), int(bounces))
+    return cast_rays_kernel(o, a, _as_segments(segments), _cos_min(max_incidence_deg), int(bounces))
 
 
 def simulate_echoes(
@@ -238,8 +238,8 @@ def simulate_echoes(
     n_rays = np.array([m.n_rays(math.degrees(w)) for w in width], dtype=np.int64)
     half = np.ascontiguousarray(0.5 * width)
     verts, edge, corner = _point_targets(m, vertices, r_max)
-    r, source, weak = _beam_echoes(poses, half, n_rays, _as_segments(segments), _cos_min(m.max_incidence_deg),
-                                   verts, edge, corner, m.bounces)  # fmt: skip
+    r, source, weak = beam_echoes_kernel(poses, half, n_rays, _as_segments(segments),
+                                         _cos_min(m.max_incidence_deg), verts, edge, corner, m.bounces)  # fmt: skip
     return finish_echoes(r, source, weak, r_min, r_max, m, rng, aux_rng=aux_rng, sound_speed_scale=sound_speed_scale)
 
 
@@ -379,8 +379,9 @@ class SonarRing:
         """Readings and their sources for a robot at ``robot_pose`` (x, y, yaw); spurious echoes drawn from
         ``aux_rng`` (else ``rng``)."""
         poses = sensor_world_poses(robot_pose, self.mounts)
-        r, source, weak = _beam_echoes(poses, self._half, self._n_rays, self.segments, self._cos_min, self._verts,
-                                       self._edge_range, self._corner_range, self.model.bounces)  # fmt: skip
+        r, source, weak = beam_echoes_kernel(poses, self._half, self._n_rays, self.segments, self._cos_min,
+                                             self._verts, self._edge_range, self._corner_range,
+                                             self.model.bounces)  # fmt: skip
         return finish_echoes(r, source, weak, self.min_range_m, self.max_range_m, self.model, rng, aux_rng=aux_rng,
                              sound_speed_scale=self.sound_speed_scale)  # fmt: skip
 

@@ -191,7 +191,9 @@ def _mirror_vertex_echo(  # noqa: PLR0917
 
 
 @numba.njit(cache=True, nogil=True)
-def _cast_rays(origins: np.ndarray, angles: np.ndarray, seg: np.ndarray, cos_min: float, bounces: int) -> np.ndarray:
+def cast_rays_kernel(
+    origins: np.ndarray, angles: np.ndarray, seg: np.ndarray, cos_min: float, bounces: int
+) -> np.ndarray:
     """``(n, 2)`` origins and ``(n,)`` angles against ``(m, 4)`` segments: ``(n,)`` ranges, inf = none."""
     n = angles.shape[0]
     out = np.empty(n, dtype=np.float64)
@@ -202,7 +204,7 @@ def _cast_rays(origins: np.ndarray, angles: np.ndarray, seg: np.ndarray, cos_min
 
 
 @numba.njit(cache=True, nogil=True)
-def _beam_echoes(  # noqa: PLR0917
+def beam_echoes_kernel(  # noqa: PLR0917
     poses: np.ndarray, half_width: np.ndarray, n_rays: np.ndarray, seg: np.ndarray, cos_min: float,
     verts: np.ndarray, edge_range: float, corner_range: np.ndarray, bounces: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip

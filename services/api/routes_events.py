@@ -49,7 +49,7 @@ from schemas.api import (
 from services.api.backend import MapBackend
 from services.api.deps import BackendDep, MapIdPath, lazy_state
 from services.api.routes_planning import PlanningDep
-from services.api.routes_tiles import _tile_versions  # the snapshot of /updates, shared
+from services.api.routes_tiles import tile_versions  # the snapshot of /updates, shared
 from services.runtime.errors import BadRequestError
 
 router = APIRouter(prefix="/v1/maps", tags=["events"])
@@ -143,7 +143,7 @@ def snapshot(backend: MapBackend, map_id: str, reason: str | None = None) -> Sna
     """Every tile with data and its version, consistent with the change log at the summary's version:
     the mapper publishes a summary only after its change record, so no change up to it is missed."""
     summary = backend.map_summary(map_id)
-    tiles = [TileRef(**t) for t in _tile_versions(backend, map_id)]
+    tiles = [TileRef(**t) for t in tile_versions(backend, map_id)]
     return SnapshotEvent(map_id=map_id, version=summary.version, summary=summary, tiles=tiles, reason=reason)
 
 

@@ -115,7 +115,7 @@ async def _stream(  # noqa: PLR0917 (one call site)
     if start is None:
         summary = await run_in_threadpool(backend.map_summary, map_id)
         batch = await run_in_threadpool(backend.changes_since, map_id, summary.version)
-        versions = await run_in_threadpool(_tile_versions, backend, map_id)
+        versions = await run_in_threadpool(tile_versions, backend, map_id)
         start = batch.version
         yield _event("snapshot", {"map_id": map_id, "version": start, "tiles": versions}, start)
         sent += 1
@@ -143,7 +143,7 @@ async def _stream(  # noqa: PLR0917 (one call site)
         await asyncio.sleep(POLL_S)
 
 
-def _tile_versions(backend: MapBackend, map_id: str) -> list[dict[str, int]]:
+def tile_versions(backend: MapBackend, map_id: str) -> list[dict[str, int]]:
     """Every tile of the map and its version (from the summary's bounds and tile reads' versions)."""
     summary = backend.map_summary(map_id)
     b, t, res = summary.bounds, summary.tile_cells, summary.resolution_m

@@ -62,7 +62,7 @@ from services.mapper.sensor_model import (
     packed_params,
 )
 from services.mapper.tiles import TileMap
-from services.mapper.update import MAX_REACH_CELLS, _echo_u8, _float_array, check_positions, run_windows
+from services.mapper.update import MAX_REACH_CELLS, as_echo_u8, as_float_array, check_positions, run_windows
 from services.runtime.errors import BadRequestError
 
 # Layout of the packed IR parameters (services.mapper.sensor_fusion.IRModelParams).
@@ -390,9 +390,9 @@ def integrate_ir(
         raise BadRequestError(msg)
     poses = _poses(sensor_poses, tilemap.resolution_m)
     n = poses.shape[0]
-    echo_u8 = _echo_u8(echo, n)
-    ranges = _float_array("ranges_m", ranges_m, n)
-    rmax = _float_array("max_range_m", max_range_m, n)
+    echo_u8 = as_echo_u8(echo, n)
+    ranges = as_float_array("ranges_m", ranges_m, n)
+    rmax = as_float_array("max_range_m", max_range_m, n)
     res = tilemap.resolution_m
     ranges = np.where(echo_u8 != 0, ranges, 0.0)
     if not (np.isfinite(ranges).all() and (ranges >= 0.0).all()):
@@ -473,10 +473,10 @@ def integrate_fused(
     poses = _poses(sensor_poses, tilemap.resolution_m)
     n = poses.shape[0]
     return _halting_readings(
-        tilemap, poses, _float_array("fused_range_m", fused_range_m, n),
-        _float_array("fused_sigma_m", fused_sigma_m, n), _float_array("sonar_beam_rad", sonar_beam_rad, n),
-        _float_array("ir_beam_rad", ir_beam_rad, n),
-        _float_array("min_range_m", min_range_m, n), _float_array("max_range_m", max_range_m, n), np.full(n, -1.0),
+        tilemap, poses, as_float_array("fused_range_m", fused_range_m, n),
+        as_float_array("fused_sigma_m", fused_sigma_m, n), as_float_array("sonar_beam_rad", sonar_beam_rad, n),
+        as_float_array("ir_beam_rad", ir_beam_rad, n),
+        as_float_array("min_range_m", min_range_m, n), as_float_array("max_range_m", max_range_m, n), np.full(n, -1.0),
         params,
     )  # fmt: skip
 
@@ -502,14 +502,14 @@ def integrate_cleared(
     _check_params(params)
     poses = _poses(sensor_poses, tilemap.resolution_m)
     n = poses.shape[0]
-    rng = _float_array("ranges_m", ranges_m, n)
-    clear = _float_array("ir_clear_m", ir_clear_m, n)
+    rng = as_float_array("ranges_m", ranges_m, n)
+    clear = as_float_array("ir_clear_m", ir_clear_m, n)
     if not np.all(clear >= 0.0):
         msg = "ir_clear_m must be >= 0"
         raise BadRequestError(msg)
     sig = params.sigma_r_rel * np.abs(rng) + params.sigma_r_abs_m
     return _halting_readings(
-        tilemap, poses, rng, np.maximum(sig, 1e-12), _float_array("sonar_beam_rad", sonar_beam_rad, n),
-        _float_array("ir_beam_rad", ir_beam_rad, n), _float_array("min_range_m", min_range_m, n),
-        _float_array("max_range_m", max_range_m, n), clear, params,
+        tilemap, poses, rng, np.maximum(sig, 1e-12), as_float_array("sonar_beam_rad", sonar_beam_rad, n),
+        as_float_array("ir_beam_rad", ir_beam_rad, n), as_float_array("min_range_m", min_range_m, n),
+        as_float_array("max_range_m", max_range_m, n), clear, params,
     )  # fmt: skip

@@ -34,7 +34,7 @@ _CHECKS = {
 }
 
 
-def _float_array(name: str, value: ArrayLike, n: int) -> np.ndarray:
+def as_float_array(name: str, value: ArrayLike, n: int) -> np.ndarray:
     """(n,) C-contiguous float64 from a scalar or an (n,) array."""
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -49,7 +49,7 @@ def _float_array(name: str, value: ArrayLike, n: int) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def _echo_u8(echo: ArrayLike, n: int) -> np.ndarray:
+def as_echo_u8(echo: ArrayLike, n: int) -> np.ndarray:
     arr = np.asarray(echo)
     if arr.shape != (n,):
         msg = f"echo must have shape ({n},), got {arr.shape}"
@@ -97,11 +97,11 @@ def validated_readings(  # noqa: PLR0917 (the wrappers pass their arguments thro
         msg = f"sensor_poses must have shape (n, 3) [x_m, y_m, yaw_rad], got {poses.shape}"
         raise BadRequestError(msg)
     n = poses.shape[0]
-    echo_u8 = _echo_u8(echo, n)
-    raw_ranges = _float_array("ranges_m", ranges_m, n)
-    beam = _float_array("beam_width_rad", beam_width_rad, n)
-    rmin = _float_array("min_range_m", min_range_m, n)
-    rmax = _float_array("max_range_m", max_range_m, n)
+    echo_u8 = as_echo_u8(echo, n)
+    raw_ranges = as_float_array("ranges_m", ranges_m, n)
+    beam = as_float_array("beam_width_rad", beam_width_rad, n)
+    rmin = as_float_array("min_range_m", min_range_m, n)
+    rmax = as_float_array("max_range_m", max_range_m, n)
     ranges = np.empty(n)
     failed = kernels._check_readings(poses, raw_ranges, echo_u8, beam, rmin, rmax, MAX_BEAM_WIDTH_RAD,
                                      MAX_REACH_CELLS * tilemap.resolution_m, ranges)  # fmt: skip

@@ -130,3 +130,22 @@ def test_every_subcommand_names_a_function_that_exists() -> None:
         defs = {n.name for n in ast.parse(path.read_text()).body if isinstance(n, ast.FunctionDef)}
         assert func in defs, (name, target)
     assert all(callable(f) for f in named.values() if not isinstance(f, str))
+
+
+def test_no_module_imports_another_modules_private_names() -> None:
+    """What one module needs of another is public (the kernels' shared helpers live in kernels_common.py);
+    a leading underscore means "this module's own"."""
+    import ast
+
+    from tests.import_graph import module_file
+
+    strays = []
+    for module in (m for p in ("services", "schemas", "clients") for m in local_modules(p)):
+        path = module_file(module)
+        assert path is not None
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in (
+                    "services", "schemas", "clients"):  # fmt: skip
+                strays += [f"{module}: {node.module}.{a.name}" for a in node.names
+                           if a.name.startswith("_") and not a.name.startswith("__")]  # fmt: skip
+    assert not strays, strays
