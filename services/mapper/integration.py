@@ -94,7 +94,6 @@ class _SensorTable:
     # changes MapperSettings.multipath_neighbour_deg.
     neighbours: np.ndarray | None = None
     neighbours_deg: float = -1.0
-    any_neighbours: bool = False
 
 
 class ScanIntegrator:
@@ -115,6 +114,7 @@ class ScanIntegrator:
         # (robot, reason) already logged: each is logged once per process, not once per scan.
         self._told: set[tuple[str, str]] = set()
         self._localiser_timeout_ns = round(settings.localiser_timeout_s * 1e9)
+        self._multipath_rule = settings.multipath_rule  # read once: _apply_one runs per scan
         self._pool: ThreadPoolExecutor | None = None  # made at the first batch with two robots to integrate
 
     def close(self) -> None:
@@ -179,18 +179,13 @@ class ScanIntegrator:
         return cov
 
     def _mark_multipath(self, table: _SensorTable, ranges: np.ndarray) -> int:
-        """Apply the long-echo rule (MapperSettings.multipath_neighbour_deg) to one scan's ranges in place:
-        the echoes it takes as specular or multipath become NaN (no echo); returns how many."""
+        """Apply the long-echo rule (MapperSettings.multipath_neighbour_deg, when it is on) to one scan's ranges
+        in place: the echoes it takes as specular or multipath become NaN (no echo); returns how many."""
         cfg = self.settings
-        if not cfg.multipath_rule:
-            return 0
         if table.neighbours is None or table.neighbours_deg != cfg.multipath_neighbour_deg:
             table.neighbours = sonar_neighbours(table.mounts[:, 2], table.is_sonar,
                                                 math.radians(cfg.multipath_neighbour_deg))  # fmt: skip
             table.neighbours_deg = cfg.multipath_neighbour_deg
-            table.any_neighbours = bool(table.neighbours.any())
-        if not table.any_neighbours:
-            return 0
         return int(mark_long_echoes(ranges, table.neighbours, cfg.multipath_step_m))
 
     def _relative_cov(self, table: _SensorTable, pose: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -260,7 +255,6 @@ class ScanIntegrator:
         pose = np.array(odom)
         state.trajectories.note(obs.robot_id, pose)
         ranges = np.array(scan.ranges_m, dtype=np.float64)  # None (no echo) becomes NaN
-        n_multipath = self._mark_multipath(table, ranges)
         # The uncertainty-aware models spread each reading over the pose error already (Min et al.).
         residual = None if uncertain else cov
         anchor_certain = state.anchor_is_certain(residual)
@@ -281,9 +275,11 @@ class ScanIntegrator:
         if no_echo_free:
             n_no_echo = 0
         elif table.has_ir:
-            n_no_echo = int((table.is_sonar & np.isnan(ranges)).sum()) - n_multipath
+            n_no_echo = int((table.is_sonar & np.isnan(ranges)).sum())
         else:
             n_no_echo = scan.ranges_m.count(None)  # all sonars: a list count costs less than numpy here
+        # After the no-echo count: the echoes the rule skips become NaN and are counted apart.
+        n_multipath = self._mark_multipath(table, ranges) if self._multipath_rule else 0
         if not uncertain and (table.has_ir or state.dynamic is not None):
             # The per-scan fusion path: everything before it first, then this scan alone. Its sonar echoes
             # feed the line extractor as on every other path (the features must not depend on map options).
