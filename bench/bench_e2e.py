@@ -6,6 +6,7 @@ simulator driving the office world) publish over zenoh with BLOCK for a fixed ti
 integrated and measures latency from publish (stamp_ns, same machine clock) to integrated.
 
     .venv/bin/python bench/bench_e2e.py [--rates 1000,2000,3000] [--seconds 10] [--model uncertainty]
+        [--python-gc] [--batch-max 512]  (compare with Python's collector settings, an older batch size)
 
 The default model is the server's (MapperSettings.model).
 """
@@ -29,6 +30,16 @@ sys.path.insert(0, str(ROOT))
 
 ROBOT_HZ = 16.0
 SWITCH_S: list[float] = []  # --switch-interval
+PYTHON_GC: list[bool] = []  # --python-gc: keep Python's collector settings instead of the server's
+BATCH_MAX: list[int] = []  # --batch-max: the mapper's MapperSettings.batch_max instead of its default
+GC_SECONDS = [0.0, 0.0]  # time in collections, start of the current one
+
+
+def _time_gc(phase: str, _info: dict[str, int]) -> None:
+    if phase == "start":
+        GC_SECONDS[1] = time.perf_counter()
+    else:
+        GC_SECONDS[0] += time.perf_counter() - GC_SECONDS[1]
 
 
 def free_port() -> int:
@@ -114,8 +125,9 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
             first_last[0] = time.monotonic()
         first_last[1] = time.monotonic()
 
-    settings = MapperSettings(model=model) if rate_limit else MapperSettings(model=model, min_move_cells=0.0,
-                                                                             min_turn_deg=0.0)
+    extra = {"batch_max": BATCH_MAX[0]} if BATCH_MAX else {}
+    settings = MapperSettings(model=model, **extra) if rate_limit else MapperSettings(
+        model=model, min_move_cells=0.0, min_turn_deg=0.0, **extra)
     with tempfile.TemporaryDirectory() as tmp:
         session = zenoh.open(zenoh.Config.from_json5(zenoh_config_json5("peer", listen=[endpoint])))
         mapper = MapperService(settings, on_applied=on_applied)
@@ -123,6 +135,11 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
         journal = Journal(Path(tmp) / "journal.sqlite3")
         ingest = IngestService(session, KeySpace(), journal, mapper.submit)
         ingest.start()
+        if not PYTHON_GC:
+            from services.runtime.heap import settle_heap
+
+            settle_heap()  # as `sonarmap serve` does once it has started
+        gc0 = GC_SECONDS[0]
         cpu0 = time.process_time()
         proc = subprocess.run(
             [sys.executable, __file__, "--publisher", endpoint, "--rate", str(rate), "--seconds", str(seconds)],
@@ -135,6 +152,7 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
             time.sleep(0.05)
         mapper.wait_idle(60)
         cpu = time.process_time() - cpu0
+        gc_s = GC_SECONDS[0] - gc0
         totals = ingest.totals()
         ingest.stop()
         mapper.stop()
@@ -150,7 +168,8 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
         "journal_scans": journal_rows - sent["robots"], "integrated": integrated,
         "lost": sent["sent"] - integrated, "sustained": integrated / span,
         "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-        "server_cpu_s_per_s": cpu / span, "readings_skipped": mapper.integrator.readings_skipped,
+        "server_cpu_s_per_s": cpu / span, "gc_s_per_s": gc_s / span,
+        "readings_skipped": mapper.integrator.readings_skipped,
         "refused": totals.get("refused", 0), "overloaded": totals.get("overloaded", 0),
         "duplicates": totals.get("duplicates", 0),
     }
@@ -166,6 +185,9 @@ def main() -> None:
                         choices=["halting", "simplified", "uncertainty", "case4"])
     parser.add_argument("--no-rate-limit", action="store_true", help="integrate every reading (worst case)")
     parser.add_argument("--switch-interval", type=float, help="sys.setswitchinterval of the server side (s)")
+    parser.add_argument("--python-gc", action="store_true",
+                        help="keep Python's garbage collector settings (compare with services/runtime/heap.py)")
+    parser.add_argument("--batch-max", type=int, help="the mapper's batch_max (default: MapperSettings')")
     parser.add_argument("--publisher", help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -174,6 +196,13 @@ def main() -> None:
         return
     if args.switch_interval is not None:
         SWITCH_S.append(args.switch_interval)
+    if args.python_gc:
+        PYTHON_GC.append(True)
+    if args.batch_max is not None:
+        BATCH_MAX.append(args.batch_max)
+    import gc
+
+    gc.callbacks.append(_time_gc)
     # Warm the kernels (compile or load the cache) outside the measurement.
     from services.mapper.sensor_model import SonarModelParams
     from services.mapper.tiles import TileMap
@@ -188,15 +217,17 @@ def main() -> None:
                            0.5, 0.15, 5.0, SonarModelParams())
     print(f"model={args.model} rate_limit={'off' if args.no_rate_limit else 'on (1 cell / 5 deg)'}"
           f" switch_interval={SWITCH_S[0] if SWITCH_S else 'as sonarmap serve'}"
+          f" gc={'python defaults' if PYTHON_GC else 'as sonarmap serve'}"
+          f" batch_max={BATCH_MAX[0] if BATCH_MAX else MapperSettings().batch_max}"
           f" robots at {ROBOT_HZ:.0f} Hz x 16 sonars, {args.seconds:.0f} s per rate, cores={os.cpu_count()}")
     header = f"{'offered':>8} {'robots':>6} {'sent':>7} {'integr.':>7} {'lost':>5} {'sustained':>9} " \
-             f"{'p50 ms':>7} {'p99 ms':>7} {'cpu/s':>6} {'skipped':>8} {'refused':>7} {'overl.':>6}"
+             f"{'p50 ms':>7} {'p99 ms':>7} {'cpu/s':>6} {'gc/s':>5} {'skipped':>8} {'refused':>7} {'overl.':>6}"
     print(header)
     for rate in (float(r) for r in args.rates.split(",")):
         r = run_rate(rate, args.seconds, args.model, not args.no_rate_limit)
         print(f"{r['offered']:8.0f} {r['robots']:6d} {r['sent']:7d} {r['integrated']:7d} {r['lost']:5d} "
               f"{r['sustained']:9.0f} {r['p50_ms']:7.1f} {r['p99_ms']:7.1f} {r['server_cpu_s_per_s']:6.2f} "
-              f"{r['readings_skipped']:8d} {r['refused']:7d} {r['overloaded']:6d}", flush=True)
+              f"{r['gc_s_per_s']:5.3f} {r['readings_skipped']:8d} {r['refused']:7d} {r['overloaded']:6d}", flush=True)
 
 
 if __name__ == "__main__":

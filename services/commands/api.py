@@ -19,6 +19,7 @@ def cmd_api(args: argparse.Namespace) -> int:
     from services.api.app import ApiSettings, create_app
     from services.api.auth import AuthSettings, ensure_store
     from services.api.remote_backend import RemoteBackend
+    from services.runtime.heap import settle_heap
 
     setup_logging(args.log_json)
     session = open_session(args)
@@ -43,6 +44,7 @@ def cmd_api(args: argparse.Namespace) -> int:
             threading.Event().wait(0.05)
 
     threading.Thread(target=announce, daemon=True).start()
+    settle_heap()
     try:
         server.run()
     finally:

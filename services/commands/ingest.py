@@ -15,6 +15,7 @@ log = logging.getLogger("sonarmap")
 def cmd_ingest(args: argparse.Namespace) -> int:
     from services.ingest.journal import Journal
     from services.ingest.node import IngestNode
+    from services.runtime.heap import settle_heap
 
     setup_logging(args.log_json)
     session = open_session(args)
@@ -27,6 +28,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     log.info("ingest up: %s%d journal entries replayed, maps %s",
              f"snapshot at journal position {node.restored_jseq} loaded, " if node.restored_jseq else "", replayed,
              node.releases.counts())  # fmt: skip
+    settle_heap()
     print("sonarmap ingest: ready", flush=True)
     try:
         wait_for_signal()

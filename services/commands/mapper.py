@@ -36,6 +36,7 @@ def mapper_settings(args: argparse.Namespace) -> MapperSettings:
 def cmd_mapper(args: argparse.Namespace) -> int:
     from services.mapper.node import MapperNode
     from services.runtime.datadir import private_dir
+    from services.runtime.heap import settle_heap
 
     setup_logging(args.log_json)
     private_dir(args.data_dir)  # its snapshots hold the maps: 0700, as the ingest's and the server's
@@ -48,6 +49,7 @@ def cmd_mapper(args: argparse.Namespace) -> int:
     node.start()
     log.info("mapper %s up, owning %s%s", args.node_id, ", ".join(owned),
              f" (from a snapshot of {node.restored_from} observations)" if node.restored_from else "")
+    settle_heap()
     print("sonarmap mapper: ready", flush=True)
     try:
         wait_for_signal()

@@ -35,6 +35,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     setup_logging(settings.log_json)
     server = EmbeddedServer(settings)
 
+    from services.runtime.heap import settle_heap
     from services.runtime.progress import Progress
 
     bar = Progress("journal replay (entries)")
@@ -78,6 +79,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_sigterm)
+    settle_heap()  # after the replay and the app: what start-up built is not visited again
     try:
         http.run()
     finally:

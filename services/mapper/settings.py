@@ -21,7 +21,12 @@ class MapperSettings:
     min_move_cells: float = 1.0
     min_turn_deg: float = 5.0
     queue_capacity: int = 100_000
-    batch_max: int = 512
+    # Observations the mapper thread takes from its queue at once, at most (it takes only what is queued, so
+    # batches stay small while it keeps up). Under load a robot's scans of one batch share one kernel call and
+    # one fusion: at 188 robots, 2,048 against 512 took the mapper from 515 to 481 us a scan, and its time holding
+    # the GIL from 274 to 235 us (bench/bench_stages.py --batch; assembly 81 to 35 us). The map does not depend
+    # on it (docs/performance.md). The map's lock is held for a batch: about 1 s at most on this 2-core machine.
+    batch_max: int = 2048
     # Robots' kernel calls of one batch run on this many threads (each writes its own local grid; the
     # kernels release the GIL). 1: all on the mapper thread.
     integrate_threads: int = 2
