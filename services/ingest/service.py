@@ -35,6 +35,11 @@ from services.runtime.snapshot_store import loads as snapshot_loads
 log = logging.getLogger("sonarmap.ingest")
 
 ObservationSink = Callable[[list[Observation]], None]
+# Samples a receiver takes without waiting, at most, before it waits on its channel again.
+RECEIVE_BURST = 256
+# After the first sample of a burst, a receiver waits this long (without the GIL) for the rest to arrive: at
+# 3,000 scans/s it then takes some six at a time. A sample waits at most this long for its receiver.
+RECEIVE_PAUSE_S = 0.002
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,10 @@ class IngestSettings:
     refusal_summary_s: float = 5.0
     # A robot silent this long is logged as gone (robot clients also hold a liveliness token).
     silent_after_s: float = 15.0
+    # Samples zenoh holds for each receiver thread (config, scan) before its network threads wait (and TCP
+    # pushes back on the robots): the receivers drain it every RECEIVE_PAUSE_S, so it fills only while they
+    # wait for the GIL. At most 32 MiB of valid payloads (512 x MAX_PAYLOAD_BYTES).
+    receive_channel: int = 512
 
 
 def overloaded_reject(robot_id: str, n: int, share_bytes: int) -> Reject:
@@ -85,6 +94,7 @@ class IngestService:
         self._dropped_ids = 0
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
+        self._receivers: list[threading.Thread] = []
         self._subscribers: list[object] = []
         self._overloaded = 0
         # Set when a journal write failed: nothing more is acked until an operator restarts.
@@ -118,9 +128,17 @@ class IngestService:
         return done
 
     def start(self) -> None:
+        # Configs and scans come through zenoh channels, drained by our own threads: a Python callback would
+        # take the GIL from zenoh's network threads once per message, and each take makes the ingest and
+        # mapper threads hand it over (docs/performance.md, "Receiving").
         for kind in ("config", "scan"):
-            sub = self._session.declare_subscriber(self._keys.all_robots(kind), self._on_sample)
+            sub = self._session.declare_subscriber(self._keys.all_robots(kind),
+                                                   zenoh.handlers.FifoChannel(self._settings.receive_channel))
             self._subscribers.append(sub)
+            receiver = threading.Thread(target=self._receive, args=(sub.handler,), name=f"ingest-receive-{kind}",
+                                        daemon=True)
+            self._receivers.append(receiver)
+            receiver.start()
         alive = self._session.liveliness().declare_subscriber(
             self._keys.all_robots("alive"), self._on_alive, history=True
         )
@@ -132,11 +150,33 @@ class IngestService:
         for sub in self._subscribers:
             sub.undeclare()  # type: ignore[attr-defined]
         self._subscribers.clear()
+        for receiver in self._receivers:  # undeclaring closed their channels: they return
+            receiver.join(timeout=10.0)
+        self._receivers.clear()
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=10.0)
 
-    # ------------------------------------------------------------------ zenoh callbacks (no blocking)
+    # ------------------------------------------------------------------ receiving (no blocking)
+
+    def _receive(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
+        """One subscriber's samples into the fair queue, until its channel closes: wait for one without the
+        GIL, then take the samples already there without waiting (at most RECEIVE_BURST), so the GIL is taken
+        once a burst rather than once a message."""
+        while True:
+            try:
+                sample: zenoh.Sample | None = channel.recv()
+                self._on_sample(sample)  # type: ignore[arg-type]
+                time.sleep(RECEIVE_PAUSE_S)  # let the burst gather, without the GIL
+                for _ in range(RECEIVE_BURST):
+                    sample = channel.try_recv()
+                    if sample is None:
+                        break
+                    self._on_sample(sample)
+            except zenoh.ZError:
+                return  # undeclared (stop): the channel is empty and closed
+            except Exception:
+                log.exception("ingest receiver failed on a sample; it goes on with the next")
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
