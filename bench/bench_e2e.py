@@ -7,6 +7,7 @@ integrated and measures latency from publish (stamp_ns, same machine clock) to i
 
     .venv/bin/python bench/bench_e2e.py [--rates 1000,2000,3000] [--seconds 10] [--model uncertainty]
         [--python-gc] [--batch-max 512]  (compare with Python's collector settings, an older batch size)
+        [--threads]  (each server thread's CPU per scan: where the time goes with every thread running)
 
 The default model is the server's (MapperSettings.model).
 """
@@ -33,6 +34,33 @@ SWITCH_S: list[float] = []  # --switch-interval
 PYTHON_GC: list[bool] = []  # --python-gc: keep Python's collector settings instead of the server's
 BATCH_MAX: list[int] = []  # --batch-max: the mapper's MapperSettings.batch_max instead of its default
 GC_SECONDS = [0.0, 0.0]  # time in collections, start of the current one
+
+
+def thread_cpu_s() -> dict[int, tuple[str, float]]:
+    """CPU seconds (user + system) of each live thread of this process, by native id, with its OS name
+    (zenoh's threads name themselves; Python's are named in ``thread_names``), from /proc (Linux)."""
+    out: dict[int, tuple[str, float]] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                comm = f.read().strip()
+        except OSError:
+            continue  # ended meanwhile
+        out[int(tid)] = (comm, (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def thread_names() -> dict[int, str]:
+    import threading
+
+    return {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
 
 
 def _time_gc(phase: str, _info: dict[str, int]) -> None:
@@ -140,6 +168,7 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
 
             settle_heap()  # as `sonarmap serve` does once it has started
         gc0 = GC_SECONDS[0]
+        threads0 = thread_cpu_s()
         cpu0 = time.process_time()
         proc = subprocess.run(
             [sys.executable, __file__, "--publisher", endpoint, "--rate", str(rate), "--seconds", str(seconds)],
@@ -153,6 +182,10 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
         mapper.wait_idle(60)
         cpu = time.process_time() - cpu0
         gc_s = GC_SECONDS[0] - gc0
+        # Before the services stop, while their threads are alive: CPU per thread over the run.
+        names = thread_names()
+        per_thread = {f"{names.get(tid, comm)}": s - threads0.get(tid, (comm, 0.0))[1]
+                      for tid, (comm, s) in thread_cpu_s().items()}
         totals = ingest.totals()
         ingest.stop()
         mapper.stop()
@@ -171,7 +204,7 @@ def run_rate(rate: float, seconds: float, model: str, rate_limit: bool) -> dict[
         "server_cpu_s_per_s": cpu / span, "gc_s_per_s": gc_s / span,
         "readings_skipped": mapper.integrator.readings_skipped,
         "refused": totals.get("refused", 0), "overloaded": totals.get("overloaded", 0),
-        "duplicates": totals.get("duplicates", 0),
+        "duplicates": totals.get("duplicates", 0), "threads_cpu_s": per_thread,  # type: ignore[dict-item]
     }
 
 
@@ -188,6 +221,8 @@ def main() -> None:
     parser.add_argument("--python-gc", action="store_true",
                         help="keep Python's garbage collector settings (compare with services/runtime/heap.py)")
     parser.add_argument("--batch-max", type=int, help="the mapper's batch_max (default: MapperSettings')")
+    parser.add_argument("--threads", action="store_true",
+                        help="also print each server thread's CPU per integrated scan (Linux /proc)")
     parser.add_argument("--publisher", help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -228,6 +263,13 @@ def main() -> None:
         print(f"{r['offered']:8.0f} {r['robots']:6d} {r['sent']:7d} {r['integrated']:7d} {r['lost']:5d} "
               f"{r['sustained']:9.0f} {r['p50_ms']:7.1f} {r['p99_ms']:7.1f} {r['server_cpu_s_per_s']:6.2f} "
               f"{r['gc_s_per_s']:5.3f} {r['readings_skipped']:8d} {r['refused']:7d} {r['overloaded']:6d}", flush=True)
+        if args.threads:
+            threads = r["threads_cpu_s"]
+            per_scan = 1e6 / max(r["integrated"], 1)
+            print(f"    server threads, CPU us per integrated scan (sum {sum(threads.values()) * per_scan:.0f}):")
+            for name, cpu_s in sorted(threads.items(), key=lambda kv: -kv[1]):
+                if cpu_s * per_scan >= 1.0:
+                    print(f"      {cpu_s * per_scan:7.0f}  {name}")
 
 
 if __name__ == "__main__":
