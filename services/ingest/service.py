@@ -160,23 +160,31 @@ class IngestService:
     # ------------------------------------------------------------------ receiving (no blocking)
 
     def _receive(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
-        """One subscriber's samples into the fair queue, until its channel closes: wait for one without the
-        GIL, then take the samples already there without waiting (at most RECEIVE_BURST), so the GIL is taken
-        once a burst rather than once a message."""
+        """One subscriber's samples into the fair queue, until its channel closes. Wait for a sample without
+        the GIL and queue it; sleep RECEIVE_PAUSE_S (without the GIL) while the burst gathers; then queue what
+        has arrived, without waiting (at most RECEIVE_BURST). So the GIL is taken once a burst, not once a
+        message. Only the channel's own ZError (closed by undeclaring, at stop) ends the thread."""
         while True:
             try:
-                sample: zenoh.Sample | None = channel.recv()
-                self._on_sample(sample)  # type: ignore[arg-type]
-                time.sleep(RECEIVE_PAUSE_S)  # let the burst gather, without the GIL
-                for _ in range(RECEIVE_BURST):
-                    sample = channel.try_recv()
-                    if sample is None:
-                        break
-                    self._on_sample(sample)
+                first = channel.recv()
             except zenoh.ZError:
-                return  # undeclared (stop): the channel is empty and closed
-            except Exception:
-                log.exception("ingest receiver failed on a sample; it goes on with the next")
+                return  # the channel is empty and closed
+            self._queue_sample(first)
+            time.sleep(RECEIVE_PAUSE_S)
+            for _ in range(RECEIVE_BURST):
+                try:
+                    sample = channel.try_recv()
+                except zenoh.ZError:
+                    return
+                if sample is None:
+                    break
+                self._queue_sample(sample)
+
+    def _queue_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._on_sample(sample)
+        except Exception:  # one bad sample must not stop the others (it is not acked: the robot resends it)
+            log.exception("ingest receiver failed on a sample; it goes on with the next")
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
