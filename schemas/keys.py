@@ -41,6 +41,11 @@ class KeySpace:
         """Wildcard over every robot, e.g. the ingest's subscription to all scans."""
         return f"{self.root}/robots/*/{kind}"
 
+    def all_robot_keys(self) -> str:
+        """Wildcard over every key of every robot (each kind): the ingest takes configs and scans through one
+        subscriber, so that it sees them in the order they arrived."""
+        return f"{self.root}/robots/*/*"
+
     def tile(self, map_id: str, tx: int, ty: int) -> str:
         return f"{self.root}/maps/{map_id}/tiles/{tx}/{ty}"
 

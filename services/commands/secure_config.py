@@ -42,10 +42,13 @@ Rule = tuple[Literal["ingress", "egress"], tuple[str, ...], tuple[str, ...]]  # 
 # has told it (egress declare_subscriber) that a subscriber exists, and the rule must include the
 # declared key expression itself (e.g. ``robots/*/scan``), not just the keys it matches.
 _ROBOT_DATA = ("robots/*/config", "robots/*/scan")
+# The ingest takes configs and scans through one subscriber on every robot key, so that they keep the order they
+# were sent in (services/ingest/service.py); the declarations of older ingests are kept allowed.
+_INGEST_SUBSCRIPTIONS = ("robots/*/*", *_ROBOT_DATA)
 _MAPPER_QUERYABLES = ("maps/*/q/*", "robots/*/q/*", "mappers/*/q/*")
 ROLE_RULES: dict[Role, tuple[Rule, ...]] = {
     "ingest": (
-        ("ingress", ("declare_subscriber",), _ROBOT_DATA),
+        ("ingress", ("declare_subscriber",), _INGEST_SUBSCRIPTIONS),
         ("egress", ("put",), _ROBOT_DATA),
         ("ingress", ("declare_liveliness_subscriber", "liveliness_query"), ("robots/*/alive",)),
         ("egress", ("liveliness_token", "reply"), ("robots/*/alive",)),
@@ -87,7 +90,7 @@ def robot_rules(robot_id: str) -> tuple[Rule, ...]:
         ("ingress", ("declare_subscriber",), (f"{own}/ack", f"{own}/reject")),
         ("egress", ("put",), (f"{own}/ack", f"{own}/reject")),
         # The ingest's subscriptions are declared as robots/*/...: without this, nothing flows (docs/zenoh.md).
-        ("egress", ("declare_subscriber",), ("robots/*/config", "robots/*/scan", "robots/*/odom")),
+        ("egress", ("declare_subscriber",), (*_INGEST_SUBSCRIPTIONS, "robots/*/odom")),
     )
 
 

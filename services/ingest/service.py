@@ -59,9 +59,9 @@ class IngestSettings:
     refusal_summary_s: float = 5.0
     # A robot silent this long is logged as gone (robot clients also hold a liveliness token).
     silent_after_s: float = 15.0
-    # Samples zenoh holds for each receiver thread (config, scan) before its network threads wait (and TCP
-    # pushes back on the robots): the receivers drain it every RECEIVE_PAUSE_S, so it fills only while they
-    # wait for the GIL. At most 32 MiB of valid payloads (512 x MAX_PAYLOAD_BYTES).
+    # Samples zenoh holds for the receiver thread (configs and scans) before its network threads wait (and TCP
+    # pushes back on the robots): the receiver drains it every RECEIVE_PAUSE_S, so it fills only while it
+    # waits for the GIL. At most 32 MiB of valid payloads (512 x MAX_PAYLOAD_BYTES).
     receive_channel: int = 512
 
 
@@ -128,17 +128,19 @@ class IngestService:
         return done
 
     def start(self) -> None:
-        # Configs and scans come through zenoh channels, drained by our own threads: a Python callback would
-        # take the GIL from zenoh's network threads once per message, and each take makes the ingest and
-        # mapper threads hand it over (docs/performance.md, "Receiving").
-        for kind in ("config", "scan"):
-            sub = self._session.declare_subscriber(self._keys.all_robots(kind),
-                                                   zenoh.handlers.FifoChannel(self._settings.receive_channel))
-            self._subscribers.append(sub)
-            receiver = threading.Thread(target=self._receive, args=(sub.handler,), name=f"ingest-receive-{kind}",
-                                        daemon=True)
-            self._receivers.append(receiver)
-            receiver.start()
+        # Configs and scans come through one zenoh channel, drained by a thread of our own: a Python callback
+        # would take the GIL from zenoh's network threads once per message, and each take makes the ingest
+        # and mapper threads hand it over (docs/performance.md, "Receiving"). One subscriber for both kinds,
+        # so a robot's config and scans reach the fair queue in the order they arrived (a scan sent after a
+        # new config is checked against it). Remote samples only: this session's own acks and rejects match
+        # the wildcard too.
+        sub = self._session.declare_subscriber(self._keys.all_robot_keys(),
+                                               zenoh.handlers.FifoChannel(self._settings.receive_channel),
+                                               allowed_origin=zenoh.Locality.REMOTE)
+        self._subscribers.append(sub)
+        receiver = threading.Thread(target=self._receive, args=(sub.handler,), name="ingest-receive", daemon=True)
+        self._receivers.append(receiver)
+        receiver.start()
         alive = self._session.liveliness().declare_subscriber(
             self._keys.all_robots("alive"), self._on_alive, history=True
         )
@@ -150,7 +152,7 @@ class IngestService:
         for sub in self._subscribers:
             sub.undeclare()  # type: ignore[attr-defined]
         self._subscribers.clear()
-        for receiver in self._receivers:  # undeclaring closed their channels: they return
+        for receiver in self._receivers:  # undeclaring closed its channel: it returns
             receiver.join(timeout=10.0)
         self._receivers.clear()
         self._stop.set()
@@ -182,12 +184,15 @@ class IngestService:
 
     def _queue_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self._on_sample(sample)
+            key = str(sample.key_expr)
+            # The wildcard also matches what robots do not publish to us (acks and rejects of another server,
+            # odom): not the ingest's business, as when it subscribed to the two kinds apart.
+            if key.endswith(("/config", "/scan")):
+                self._on_sample(sample, key)
         except Exception:  # one bad sample must not stop the others (it is not acked: the robot resends it)
             log.exception("ingest receiver failed on a sample; it goes on with the next")
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
+    def _on_sample(self, sample: zenoh.Sample, key: str) -> None:
         parsed = self._keys.parse_robot_key(key)
         if parsed is None:
             # A robot id outside the documented pattern: no reply is possible (no valid key to answer on).

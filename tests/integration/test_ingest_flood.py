@@ -93,8 +93,8 @@ def test_flood_is_refused_overloaded_and_counted_while_others_are_acked(
             assert ingest.totals()["overloaded"] == state.counts.overloaded
             assert 0 < taken < 100 and len(overloaded) <= state.counts.overloaded
             ingest.stop()
-            # Undeclaring the subscribers closed the receivers' channels: no receiver thread is left.
-            assert not [t.name for t in threading.enumerate() if t.name.startswith("ingest-receive-")]
+            # Undeclaring the subscriber closed the receiver's channel: no receiver thread is left.
+            assert not [t.name for t in threading.enumerate() if t.name.startswith("ingest-receive")]
         lines = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
         # The first of each (robot, reason) at once, then the sums: not a line per refused message.
         assert len(lines) <= 6, lines
