@@ -35,10 +35,10 @@ from services.runtime.snapshot_store import loads as snapshot_loads
 log = logging.getLogger("sonarmap.ingest")
 
 ObservationSink = Callable[[list[Observation]], None]
-# Samples a receiver takes without waiting, at most, before it waits on its channel again.
+# Samples the receiver takes without waiting, at most, before it waits on its channel again.
 RECEIVE_BURST = 256
-# After the first sample of a burst, a receiver waits this long (without the GIL) for the rest to arrive: at
-# 3,000 scans/s it then takes some six at a time. A sample waits at most this long for its receiver.
+# After the first sample of a burst, the receiver waits this long (without the GIL) for the rest to arrive: at
+# 3,000 scans/s it then takes some six at a time. A sample waits at most this long for the receiver.
 RECEIVE_PAUSE_S = 0.002
 
 
@@ -94,7 +94,7 @@ class IngestService:
         self._dropped_ids = 0
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
-        self._receivers: list[threading.Thread] = []
+        self._receiver: threading.Thread | None = None
         self._subscribers: list[object] = []
         self._overloaded = 0
         # Set when a journal write failed: nothing more is acked until an operator restarts.
@@ -138,9 +138,9 @@ class IngestService:
                                                zenoh.handlers.FifoChannel(self._settings.receive_channel),
                                                allowed_origin=zenoh.Locality.REMOTE)
         self._subscribers.append(sub)
-        receiver = threading.Thread(target=self._receive, args=(sub.handler,), name="ingest-receive", daemon=True)
-        self._receivers.append(receiver)
-        receiver.start()
+        self._receiver = threading.Thread(target=self._receive, args=(sub.handler,), name="ingest-receive",
+                                          daemon=True)
+        self._receiver.start()
         alive = self._session.liveliness().declare_subscriber(
             self._keys.all_robots("alive"), self._on_alive, history=True
         )
@@ -152,9 +152,9 @@ class IngestService:
         for sub in self._subscribers:
             sub.undeclare()  # type: ignore[attr-defined]
         self._subscribers.clear()
-        for receiver in self._receivers:  # undeclaring closed its channel: it returns
-            receiver.join(timeout=10.0)
-        self._receivers.clear()
+        if self._receiver is not None:  # undeclaring closed its channel: it returns
+            self._receiver.join(timeout=10.0)
+            self._receiver = None
         self._stop.set()
         if self._worker is not None:
             self._worker.join(timeout=10.0)
@@ -162,7 +162,7 @@ class IngestService:
     # ------------------------------------------------------------------ receiving (no blocking)
 
     def _receive(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
-        """One subscriber's samples into the fair queue, until its channel closes. Wait for a sample without
+        """The subscriber's samples into the fair queue, until its channel closes. Wait for a sample without
         the GIL and queue it; sleep RECEIVE_PAUSE_S (without the GIL) while the burst gathers; then queue what
         has arrived, without waiting (at most RECEIVE_BURST). So the GIL is taken once a burst, not once a
         message. Only the channel's own ZError (closed by undeclaring, at stop) ends the thread."""
