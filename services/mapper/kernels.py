@@ -37,6 +37,7 @@ from services.mapper.kernels_common import (
     inv_sigma_phi2_band,
     kernel,
     log_lambda,
+    release_kernel,
     row_slices,
     row_span,
     sector_cells,
@@ -94,7 +95,7 @@ def _reading_reach(
     return float(range_m + win + e_max), min(half + 2.0 * _INV_SQRT3 * e_max / r_near, HALF_MAX)
 
 
-@kernel
+@release_kernel
 def _footprint_bboxes(
     model: int, res_m: float, poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray,
     beam_width_rad: np.ndarray, rmin: np.ndarray, rmax: np.ndarray, params: np.ndarray,
@@ -227,7 +228,7 @@ def _band_terms(
         w[j] = bm.range_weight(r[j], e[j], rng, isig)
 
 
-@kernel
+@release_kernel
 def _update_halting(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
@@ -357,7 +358,7 @@ def _update_halting(
     return total
 
 
-@kernel
+@release_kernel
 def _update_simplified(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,

@@ -12,7 +12,9 @@ from numba import njit
 
 # ruff: noqa: PLR0917  (numba kernels: arrays and scalars in, positionally, as the wrappers pass them)
 
-_kernel = njit(cache=True, nogil=True, error_model="numpy")
+# The mapper thread fuses under load, where it is the bottleneck: these keep the GIL rather than wait up to
+# a switch interval to get it back (services/mapper/kernels_common.py).
+_kernel = njit(cache=True, nogil=False, error_model="numpy")
 
 
 @_kernel

@@ -20,9 +20,14 @@ from numba import njit
 from services.mapper.sensor_model import P_SIGMA_PHI_BAND_FRAC, P_SIGMA_PHI_FRAC, P_SIGMA_R_ABS, P_SIGMA_R_REL
 
 # error_model="numpy": IEEE division (no ZeroDivisionError branch), which also lets LLVM vectorise.
-kernel = njit(cache=True, nogil=True, error_model="numpy")
+# Called from Python, these keep the GIL: most calls take microseconds, and a thread that lets the GIL go
+# waits up to the switch interval (1 ms under `sonarmap serve`) to get it back from a busy ingest or mapper
+# thread. Entry points whose calls take long (the updates, per-reading footprint passes) are
+# ``release_kernel``: they release it, so the kernel threads run beside the Python ones.
+kernel = njit(cache=True, nogil=False, error_model="numpy")
 # Cell loops also contract to FMA: still one deterministic code path (no reassociation).
-vec_kernel = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+vec_kernel = njit(cache=True, nogil=False, error_model="numpy", fastmath={"contract"})
+release_kernel = njit(cache=True, nogil=True, error_model="numpy")
 # Row segments are padded to multiples of this many cells so the vector loop has no scalar tail.
 _PAD = 8
 _SQRT2 = math.sqrt(2.0)

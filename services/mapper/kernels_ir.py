@@ -47,7 +47,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas.grid import L_MAX
 from services.mapper import beam_model as bm
-from services.mapper.kernels_common import HALF_MAX, halting_lambda_into, inv_sigma_phi2, inv_sigma_phi2_band, kernel
+from services.mapper.kernels_common import (
+    HALF_MAX,
+    halting_lambda_into,
+    inv_sigma_phi2,
+    inv_sigma_phi2_band,
+    kernel,
+    release_kernel,
+)
 from services.mapper.sensor_model import (
     MAX_BEAM_WIDTH_RAD,
     P_A0,
@@ -127,7 +134,7 @@ def _trace(
     return n
 
 
-@kernel
+@release_kernel
 def _update_ir(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, rmax: np.ndarray, params: np.ndarray,
@@ -207,7 +214,7 @@ def _insertion_order(r: np.ndarray, phi: np.ndarray, n: int) -> np.ndarray:
     return perm
 
 
-@kernel
+@release_kernel
 def _update_fused(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, sigmas: np.ndarray, sonar_beam: np.ndarray, ir_beam: np.ndarray,

@@ -52,6 +52,7 @@ from services.mapper.kernels_common import (
     log_lambda,
     log_reduced,
     log_up,
+    release_kernel,
     row_slices,
     row_span,
     sector_cells,
@@ -130,7 +131,7 @@ def _covariances_plainly_valid(covs: np.ndarray, out: np.ndarray) -> bool:
     return True
 
 
-@kernel
+@release_kernel
 def _terms_and_reach(
     case4: bool, covs: np.ndarray, kappa: float, k2_90: float, ranges: np.ndarray, echo: np.ndarray,
     rmax: np.ndarray, sigma_r_rel: float, sigma_r_abs_m: float, window_sigmas: float, res_m: float,
@@ -273,7 +274,7 @@ def _rings_box(sx: float, sy: float, th: float, rad: np.ndarray, hh: np.ndarray,
     return ix0, iy0, ix1, iy1
 
 
-@kernel
+@release_kernel
 def _footprint_bboxes_unc(
     res_m: float, poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,
     rmin: np.ndarray, rmax: np.ndarray, unc: np.ndarray, params: np.ndarray,
@@ -500,7 +501,7 @@ def _soft_lambda_into(
         lam[i] = num / den if den > 0.0 else (np.inf if num > 0.0 else 1.0)
 
 
-@kernel
+@release_kernel
 def _update_uncertain(
     pool: np.ndarray, lut: np.ndarray, tx0: int, ty0: int, tile_cells: int, res_m: float,
     poses: np.ndarray, ranges: np.ndarray, echo: np.ndarray, beam_width_rad: np.ndarray,

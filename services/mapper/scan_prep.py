@@ -14,8 +14,12 @@ import math
 import numba
 import numpy as np
 
+# The mapper thread calls these once a scan, for microseconds: they keep the GIL (a release would make it
+# wait for a busy ingest thread to hand the GIL back; services/mapper/kernels_common.py).
+_scan_kernel = numba.njit(cache=True, nogil=False)
 
-@numba.njit(cache=True, nogil=True)
+
+@_scan_kernel
 def prepare_scan(  # noqa: PLR0917 (the arrays of one scan and one sensor table)
     pose: np.ndarray,
     mounts: np.ndarray,
@@ -66,7 +70,7 @@ def prepare_scan(  # noqa: PLR0917 (the arrays of one scan and one sensor table)
     return poses, use, ir, echo
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def random_walk_step(  # noqa: PLR0917
     x: np.ndarray, cov: np.ndarray, step: np.ndarray, c_move: np.ndarray, c_turn: np.ndarray, path_m: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -88,7 +92,7 @@ def random_walk_step(  # noqa: PLR0917
     return x3, 0.5 * (out + out.T)
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def _sandwich(j: np.ndarray, c: np.ndarray) -> np.ndarray:
     """J C J^T of 3 x 3 matrices (loops: numba's matmul would need SciPy's BLAS)."""
     jc = np.zeros((3, 3))
@@ -104,7 +108,7 @@ def _sandwich(j: np.ndarray, c: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def relative_covariance(
     pose: np.ndarray, cov: np.ndarray, ref_pose: np.ndarray, ref_cov: np.ndarray
 ) -> tuple[np.ndarray, bool]:
@@ -142,7 +146,7 @@ def relative_covariance(
     return rel, ok
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def major_axis_90(cov: np.ndarray, k2_90: float) -> float:
     """The 90% semi-major axis (m) of the position block of a 3 x 3 covariance (pose.ellipse90's first
     value, for a finite symmetric block)."""
@@ -151,7 +155,7 @@ def major_axis_90(cov: np.ndarray, k2_90: float) -> float:
     return math.sqrt(k2_90 * max(mid + rad, 0.0))
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def sensor_covariances_jit(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses: np.ndarray) -> np.ndarray:
     """(m, 3, 3) J1 C J1^T per sensor pose x_s = x_r (+) mount, J1 = [[1, 0, -(y_s - y_r)], [0, 1, x_s - x_r],
     [0, 0, 1]] (the lever arm of the heading error; pose.sensor_covariance for one, docs/algorithms.md §1.5)."""
@@ -165,7 +169,7 @@ def sensor_covariances_jit(robot_pose: np.ndarray, cov: np.ndarray, sensor_poses
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def uncertain_scan(  # noqa: PLR0917 (the arrays of one scan and one sensor table)
     pose: np.ndarray,
     cov: np.ndarray,
@@ -225,7 +229,7 @@ def uncertain_scan(  # noqa: PLR0917 (the arrays of one scan and one sensor tabl
     return poses, use, ir, echo, n_fresh, major, sel, r_out, e_out, b_out, lo_out, hi_out, covs
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def random_walk_update(  # noqa: PLR0917 (the tracker's arrays)
     x: np.ndarray, cov: np.ndarray, o_prev: np.ndarray, o: np.ndarray, c_move: np.ndarray, c_turn: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -250,7 +254,7 @@ def sonar_neighbours(yaw_rad: np.ndarray, is_sonar: np.ndarray, within_rad: floa
     return np.ascontiguousarray(nb)
 
 
-@numba.njit(cache=True, nogil=True)
+@_scan_kernel
 def mark_long_echoes(ranges: np.ndarray, neighbours: np.ndarray, step_m: float) -> int:
     """Set to NaN (no echo) every sonar echo longer by more than ``step_m`` than the echo of one of its
     ``neighbours`` in the same scan; return how many. All are decided on the ranges as they came.
