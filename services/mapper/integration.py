@@ -14,7 +14,7 @@ import logging
 import math
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any, Literal, cast
 
@@ -48,6 +48,9 @@ log = logging.getLogger("sonarmap.mapper")
 
 # Kernel tasks per pool thread in a batch (ScanIntegrator._integrate_and_fuse).
 _CHUNKS_PER_THREAD = 4
+# A robot's scans collected in a batch before its kernels start on a pool thread, while this thread goes on
+# with the batch's later scans (ScanIntegrator._dispatch); fewer calls cost more per reading.
+DISPATCH_PARTS = 4
 # Upper edges (seconds) of the per-scan mapper time histogram exported at /metrics (last: +inf).
 SCAN_SECONDS_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.1, math.inf)
 
@@ -67,6 +70,9 @@ class _Group:
     pending: bool = False
     certain: bool = True  # the anchor is certain, or the policy fuses this robot's evidence anyway
     hold: bool = False  # the anchor policy's verdict for the last scan (see ScanIntegrator._holds)
+    # Kernel tasks running for this group's earlier parts, in order (ScanIntegrator._dispatch): whoever
+    # touches the robot's grid next waits for them first.
+    inflight: list[Future[int]] = field(default_factory=list)
 
     def add(self, part: tuple[Any, ...]) -> None:
         self.parts.append(part)
@@ -218,17 +224,23 @@ class ScanIntegrator:
         """
         with state.lock:
             groups: dict[str, _Group] = {}
-            for obs in group:
-                state.version += 1
+            try:
+                for obs in group:
+                    state.version += 1
+                    t0 = time.perf_counter()
+                    self._apply_one(state, obs, groups)
+                    self._dispatch(state, obs.robot_id, groups)
+                    self._time_scan(time.perf_counter() - t0)
                 t0 = time.perf_counter()
-                self._apply_one(state, obs, groups)
-                self._time_scan(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            pending = [(state.locals[robot_id], g) for robot_id, g in groups.items()]
-            # Each robot's readings go into its own local grid: those kernel calls run side by side (they
-            # release the GIL); the fusions into the shared map follow one by one, in first-seen order (the
-            # fixed-point sums are order-free anyway), each as soon as its robot's kernels are done.
-            self._integrate_and_fuse(state, pending)
+                pending = [(state.locals[robot_id], g) for robot_id, g in groups.items()]
+                # Each robot's readings go into its own local grid: those kernel calls run side by side (they
+                # release the GIL); the fusions into the shared map follow one by one, in first-seen order (the
+                # fixed-point sums are order-free anyway), each as soon as its robot's kernels are done.
+                self._integrate_and_fuse(state, pending)
+            except BaseException:
+                # No kernel task may write a grid once the batch has failed and the lock is released.
+                wait([f for g in groups.values() for f in g.inflight])
+                raise
             self.scan_seconds_total += time.perf_counter() - t0
             state.last_stamp_ns = max(state.last_stamp_ns, *(o.scan.stamp_ns for o in group))
             state.scans_integrated += len(group)
@@ -482,21 +494,51 @@ class ScanIntegrator:
 
     def _integrate_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
         """The group's sonar readings into the robot's local grid, in one kernel call (same result as
-        one call per scan: the kernels apply readings in order)."""
+        one call per scan: the kernels apply readings in order), after its running tasks."""
+        self._drain(state, g)
         state.readings_integrated += self._integrate_parts(state, grid, g)
 
     def _integrate_parts(self, state: MapState, grid: LocalGrid, g: _Group) -> int:
         """_integrate_group without the count: touches the robot's own grid and group only (thread safe
         across robots). Returns the number of readings integrated."""
-        if not g.parts:
+        parts, g.parts = g.parts, []
+        return self._integrate_taken(state, grid, parts)
+
+    def _integrate_taken(self, state: MapState, grid: LocalGrid, parts: list[tuple[Any, ...]]) -> int:
+        """These parts of a group into the robot's grid; the number of readings."""
+        if not parts:
             return 0
-        cat = [np.concatenate([p[k] for p in g.parts]) if len(g.parts) > 1 else g.parts[0][k] for k in range(6)]
+        cat = [np.concatenate([p[k] for p in parts]) if len(parts) > 1 else parts[0][k] for k in range(6)]
         covs = None
-        if g.parts[0][6] is not None:
-            covs = np.concatenate([p[6] for p in g.parts]) if len(g.parts) > 1 else g.parts[0][6]
-        g.parts = []
+        if parts[0][6] is not None:
+            covs = np.concatenate([p[6] for p in parts]) if len(parts) > 1 else parts[0][6]
         self._integrate_sonar(state, grid, cat[0], cat[1], np.asarray(cat[2], dtype=bool), cat[3], cat[4], cat[5], covs)
         return len(cat[1])
+
+    def _executor(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.settings.integrate_threads, thread_name_prefix="mapper-kernel")
+        return self._pool
+
+    def _dispatch(self, state: MapState, robot_id: str, groups: dict[str, _Group]) -> None:
+        """Start the kernels of a robot's collected parts on a pool thread once it has DISPATCH_PARTS of
+        them, so they run while this thread takes the batch's later scans, which would otherwise leave
+        the pool idle until the batch's end. One task per robot at a time, so tasks never wait for each
+        other. The map is the same bit for bit: the robot's readings reach its grid in the same order,
+        and nothing else touches that grid before _drain."""
+        g = groups.get(robot_id)
+        if (g is None or len(g.parts) < DISPATCH_PARTS or self.settings.integrate_threads <= 1
+                or (g.inflight and not g.inflight[-1].done())):
+            return
+        parts, g.parts = g.parts, []
+        g.inflight.append(self._executor().submit(self._integrate_taken, state, state.locals[robot_id], parts))
+
+    @staticmethod
+    def _drain(state: MapState, g: _Group) -> None:
+        """Wait for the group's running kernel tasks and count their readings (raises a task's error)."""
+        futures, g.inflight = g.inflight, []
+        for future in futures:
+            state.readings_integrated += future.result()
 
     def _integrate_and_fuse(self, state: MapState, pending: list[tuple[LocalGrid, _Group]]) -> None:
         """Integrate the robots' groups and fuse each, in the order of ``pending``.
@@ -504,20 +546,33 @@ class ScanIntegrator:
         With more than one group of readings, the kernels run on MapperSettings.integrate_threads pool
         threads (they release the GIL), in chunks of consecutive robots, while this thread fuses each robot
         as soon as its chunk is done: the fusions of the first robots overlap the kernels of the later ones.
-        Every grid sees the same calls in the same order as serially, so the map is the same bit for bit. A
-        chunk that fails leaves its robots unfused; the others are fused, and the first error is raised
-        after all have run."""
+        A robot whose kernels already started during the batch (_dispatch) has the rest of its readings
+        integrated after those tasks. Every grid sees its readings in the same order as serially, so the
+        map is the same bit for bit. A chunk or task that fails leaves its robots unfused; the others are
+        fused, and the first error is raised after all have run."""
         work = [k for k, (_, g) in enumerate(pending) if g.parts]
         threads = min(self.settings.integrate_threads, len(work))
         if threads <= 1:
+            failed: Exception | None = None
             for grid, g in pending:
-                self._flush_group(state, grid, g)
+                try:
+                    self._flush_group(state, grid, g)  # after the robot's tasks, if it has some
+                except Exception as exc:  # raised below, once the others are fused
+                    failed = failed or exc
+            if failed is not None:
+                raise failed
             return
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(self.settings.integrate_threads, thread_name_prefix="mapper-kernel")
+        pool = self._executor()
 
         def run(share: list[int]) -> int:
-            return sum(self._integrate_parts(state, *pending[k]) for k in share)
+            n = 0
+            for k in share:
+                grid, g = pending[k]
+                # After the robot's tasks started during the batch (submitted earlier, so never queued
+                # behind this one); a failed one leaves the rest of its readings out, as a failed chunk does.
+                if all(f.exception() is None for f in g.inflight):
+                    n += self._integrate_parts(state, grid, g)
+            return n
 
         # A few chunks per thread: a task costs tens of us, and the first chunks must be done early for their
         # fusions to overlap the rest.
@@ -527,15 +582,21 @@ class ScanIntegrator:
         futures = []
         for lo in range(0, len(work), size):
             share = work[lo : lo + size]
-            future = self._pool.submit(run, share)
+            future = pool.submit(run, share)
             futures.append(future)
             chunk_of.update(dict.fromkeys(share, future))
+        first_error: BaseException | None = None
         for k, (grid, g) in enumerate(pending):
             chunk = chunk_of.get(k)
             if chunk is not None and chunk.exception() is not None:  # waits for the robot's chunk
                 continue
+            early, g.inflight = g.inflight, []
+            errors = [e for e in (f.exception() for f in early) if e is not None]  # waits for its tasks
+            if errors:
+                first_error = first_error or errors[0]
+                continue
+            state.readings_integrated += sum(f.result() for f in early)
             self._flush_group(state, grid, g)
-        first_error: BaseException | None = None
         for future in futures:
             error = future.exception()
             if error is None:

@@ -178,6 +178,80 @@ def test_kernel_threads_give_the_serial_map_bit_for_bit(model: str) -> None:
         MapperSettings(integrate_threads=0)
 
 
+class _CountingPool:
+    """A pool that records what is submitted to it (by function name), then runs it."""
+
+    def __init__(self, pool: object) -> None:
+        self.pool = pool
+        self.names: list[str] = []
+
+    def submit(self, fn: object, *args: object) -> object:
+        self.names.append(getattr(fn, "__name__", ""))
+        return self.pool.submit(fn, *args)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("model", ["uncertainty", "halting"])
+def test_kernels_started_during_a_batch_give_the_serial_map_bit_for_bit(
+    model: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A robot's kernels start on a pool thread once it has DISPATCH_PARTS scans in the batch, while the
+    mapper thread takes the batch's later scans (ScanIntegrator._dispatch). Large batches of eight
+    interleaved robots: tasks are started before the batch's end, and the maps, local grids and counts are
+    those of one thread, bit for bit."""
+    from services.mapper import integration
+
+    obs = [o for k in range(8) for o in observations("a", f"r{k}", 48, 30 + k)]
+    obs.sort(key=lambda o: (o.scan.seq, o.robot_id))
+    serial = MapperService(MapperSettings(model=model, integrate_threads=1))  # type: ignore[arg-type]
+    threaded = MapperService(MapperSettings(model=model, integrate_threads=2))  # type: ignore[arg-type]
+    real = integration.ScanIntegrator._executor
+    counting: list[_CountingPool] = []
+
+    def executor(self: integration.ScanIntegrator) -> object:
+        if not counting:
+            counting.append(_CountingPool(real(self)))
+        return counting[0]
+
+    monkeypatch.setattr(integration.ScanIntegrator, "_executor", executor)
+    for k in range(0, len(obs), 128):
+        serial.apply(obs[k : k + 128])
+        threaded.apply(obs[k : k + 128])
+    # Each batch holds 16 scans of each robot: its first DISPATCH_PARTS start a task whatever the timing.
+    assert counting and counting[0].names.count("_integrate_taken") >= 8 * (len(obs) // 128)
+    a, b = serial.get_map("a"), threaded.get_map("a")
+    assert a.tiles.digest() == b.tiles.digest()
+    for robot_id in a.locals:
+        assert a.locals[robot_id].tiles.digest() == b.locals[robot_id].tiles.digest()
+        assert a.locals[robot_id].stats.fusions == b.locals[robot_id].stats.fusions
+    assert a.readings_integrated == b.readings_integrated > 0
+    threaded.stop()
+
+
+def test_a_failing_task_started_during_the_batch_leaves_only_its_robot_unfused(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A robot's kernels that fail on a pool thread while the batch goes on: the other robots are fused,
+    that one is not, the error reaches the caller, and no task is left running."""
+    from services.mapper import integration
+
+    obs = [o for k in range(4) for o in observations("a", f"r{k}", 8, 40 + k)]
+    obs.sort(key=lambda o: (o.scan.seq, o.robot_id))
+    service = MapperService(MapperSettings(model="halting", integrate_threads=2))
+    real = integration.ScanIntegrator._integrate_taken
+
+    def failing(self: integration.ScanIntegrator, state: object, grid: object, parts: list[object]) -> int:
+        if getattr(grid, "robot_id", None) == "r2" and parts:
+            raise RuntimeError("kernel failed")
+        return real(self, state, grid, parts)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(integration.ScanIntegrator, "_integrate_taken", failing)
+    with pytest.raises(RuntimeError, match="kernel failed"):
+        service.apply(obs)
+    fused = {rid: grid.stats.fusions for rid, grid in service.get_map("a").locals.items()}
+    assert fused["r2"] == 0 and all(fused[r] > 0 for r in ("r0", "r1", "r3")), fused
+    service.stop()
+
+
 def test_every_registered_model_maps_and_the_command_line_offers_exactly_them() -> None:
     """schemas/models.py is the one list of sensor models: each maps walls and free space from robots that
     report exact poses (a zero pose_covariance), and the parser's --model choices are that list."""
