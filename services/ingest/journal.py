@@ -63,6 +63,15 @@ class PendingEntry:
     payload: bytes
 
 
+# Largest group of rows per INSERT statement: 2^6 rows of 6 parameters, within SQLite's parameter limit.
+_INSERT_GROUP_LOG2 = 6
+_INSERTS = {
+    1 << j: "INSERT INTO journal (jseq, robot_id, kind, epoch, seq, payload) VALUES "
+    + ", ".join(["(?, ?, ?, ?, ?, ?)"] * (1 << j))
+    for j in range(_INSERT_GROUP_LOG2 + 1)
+}
+
+
 class Journal:
     """Append-only journal. Not shared between threads except ``last_jseq`` (read under a lock)."""
 
@@ -137,10 +146,15 @@ class Journal:
             ]
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                self._db.executemany(
-                    "INSERT INTO journal (jseq, robot_id, kind, epoch, seq, payload) VALUES (?, ?, ?, ?, ?, ?)",
-                    rows,
-                )
+                # Rows in power-of-two groups, one statement each: sqlite3 lets the GIL go around every
+                # statement step, and in `sonarmap serve` each of those made the ingest wait for the mapper
+                # thread to hand it back (executemany steps once a row). Fixed group sizes keep the
+                # statement cache small.
+                done = 0
+                while done < len(rows):
+                    k = 1 << min(_INSERT_GROUP_LOG2, (len(rows) - done).bit_length() - 1)
+                    self._db.execute(_INSERTS[k], [v for row in rows[done : done + k] for v in row])
+                    done += k
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")

@@ -177,3 +177,25 @@ def test_a_refused_scan_starts_no_epoch_so_replay_keeps_the_same_epochs(tmp_path
     for entry in journal.entries():
         again.replay(entry)
     assert list(again.robots["r1"].epochs) == list(state.robots["r1"].epochs)
+
+
+def test_journal_batches_of_every_size_keep_their_rows_and_order(tmp_path: Path) -> None:
+    """Journal.append writes a batch in groups of rows per statement (powers of two): batches of 1 to 200
+    entries (configs without epoch and seq among them), each read back in order with its jseq, robot, kind,
+    epoch, seq and payload, after reopening the file."""
+    from services.ingest.journal import Journal, PendingEntry
+
+    journal = Journal(tmp_path / "j.sqlite3")
+    expected = []
+    for size in (1, 2, 3, 7, 64, 65, 127, 200):
+        entries = [PendingEntry(f"r{k % 5}", "scan" if k % 3 else "refused", 1 + k % 2, len(expected) + k,
+                                bytes([size % 256, k % 256]) * (k + 1)) if k % 7
+                   else PendingEntry(f"r{k % 5}", "config", None, None, b"{}") for k in range(size)]
+        jseqs = journal.append(entries)
+        assert jseqs == list(range(len(expected) + 1, len(expected) + size + 1))
+        expected += [(j, e.robot_id, e.kind, e.epoch, e.seq, e.payload) for j, e in zip(jseqs, entries, strict=True)]
+    journal.close()
+    again = Journal(tmp_path / "j.sqlite3")
+    got = [(e.jseq, e.robot_id, e.kind, e.epoch, e.seq, e.payload) for e in again.entries()]
+    assert got == expected and again.last_jseq == len(expected)
+    again.close()
