@@ -13,13 +13,18 @@ is for comparing changes, so keep the command the same:
     .venv/bin/python bench/bench_stages.py [--model default] [--robots 188] [--seconds 4] [--batch 512]
         [--repeat 3] [--dynamic]
 
-Each stage's figure is the median over ``--repeat`` runs of a fresh server state.
+Each stage's figure is the median over ``--repeat`` runs of a fresh server state. The garbage collector
+runs as in the servers (services/runtime/heap.py: start-up state frozen, collections spaced out), also on
+older commits, so the table compares code; ``--python-gc`` keeps Python's settings, under which every
+stage that keeps objects alive pays for collections (the observation decode 26-35 us a scan instead of
+12-14).
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import gc
 import statistics
 import sys
 import tempfile
@@ -271,6 +276,18 @@ def warm(model: str) -> None:
                            0.5, 0.15, 5.0, SonarModelParams())
 
 
+def server_heap() -> None:
+    """The collector settings of the server processes (after start-up, as `sonarmap serve` applies them)."""
+    try:
+        from services.runtime.heap import settle_heap
+    except ImportError:  # a commit from before heap.py: the same settings, so the table compares code
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(20_000, 50, 100)
+    else:
+        settle_heap()
+
+
 def print_table(title: str, rows: dict[str, float], scans: int) -> None:
     whole = sum(rows.values())
     print(f"\n{title}: {whole / scans:8.1f} us/scan ({scans / whole * 1e6:,.0f} scans/s on one core)")
@@ -288,6 +305,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=512, help="messages per ingest batch and mapper apply")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--dynamic", action="store_true", help="maps with the dynamic layer")
+    parser.add_argument("--python-gc", action="store_true", help="keep Python's collector settings")
     args = parser.parse_args()
     from services.mapper.service import MapperSettings
 
@@ -295,8 +313,10 @@ def main() -> None:
     warm(args.model)
     msgs, _ = record_stream(args.robots, args.seconds)
     scans = sum(1 for _, k, _ in msgs if k == "scan")
+    if not args.python_gc:
+        server_heap()
     print(f"model={model}{' +dynamic' if args.dynamic else ''} robots={args.robots} scans={scans} "
-          f"(16 readings each) batch={args.batch} repeat={args.repeat}")
+          f"(16 readings each) batch={args.batch} repeat={args.repeat} gc={'python' if args.python_gc else 'server'}")
     runs: dict[str, list[dict[str, int]]] = defaultdict(list)
     for _ in range(args.repeat):
         with tempfile.TemporaryDirectory() as tmp:
