@@ -422,7 +422,12 @@ class _Cell:
             grown[: self.n] = self.buf[: self.n]
             self.buf = grown
         size = self.buf.shape[0]
-        self.buf[(self.head + self.n + np.arange(k)) % size] = rows
+        # The ring's next k slots (k <= size: they wrap at most once), as two slice copies: numpy's write
+        # through an index array lets the GIL go however few the rows.
+        start = (self.head + self.n) % size
+        first = min(k, size - start)
+        self.buf[start : start + first] = rows[:first]
+        self.buf[: k - first] = rows[first:]
         over = max(0, self.n + k - size)  # the oldest rows overwritten
         self.n = min(size, self.n + k)
         self.head = (self.head + over) % size
@@ -487,16 +492,19 @@ class LineExtractor:
         p, r, half = poses[ok], r[ok], 0.5 * beam[ok]
         rid = self._n_returns + np.arange(r.shape[0], dtype=np.float64)
         self._n_returns += r.shape[0]
-        rows = np.column_stack([p, r, half, np.full(r.shape, float(code)), np.zeros(r.shape), rid])
+        rows = np.column_stack([p, r, half, np.full(r.shape, float(code)), np.full(r.shape, 0.0), rid])
         c = np.ascontiguousarray
         k_all, i_all, v_all = kh._row_cells(c(p[:, 0]), c(p[:, 1]), c(p[:, 2]), c(r), c(half), cfg.reliable_range_m,
                                             cfg.cell_size_m, cfg.cell_margin_m)
         srt = np.lexsort((i_all, k_all[:, 1], k_all[:, 0]))
         k_all, i_all, v_all = k_all[srt], i_all[srt], v_all[srt]
         bounds = np.flatnonzero(np.any(np.diff(k_all, axis=0) != 0, axis=1)) + 1
+        # Every vote's row in cell order, gathered once: numpy's 2-D indexing by an index array lets the
+        # GIL go, and a gather per cell made the mapper thread wait for it once per cell.
+        voted = rows[i_all]
+        voted[:, _VOTER] = v_all
         for a, b in zip(np.r_[0, bounds], np.r_[bounds, len(i_all)], strict=True):
-            block = rows[i_all[a:b]]
-            block[:, _VOTER] = v_all[a:b]
+            block = voted[a:b]
             key = (int(k_all[a, 0]), int(k_all[a, 1]))
             cell = self._cells.get(key)
             if cell is None:  # (setdefault would build a _Cell, and its buffer, for every block)

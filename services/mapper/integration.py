@@ -30,6 +30,7 @@ from services.mapper.local_grid import LocalGrid
 from services.mapper.map_state import MapState
 from services.mapper.pose import MotionModel, PoseTracker
 from services.mapper.scan_prep import (
+    echo_rows,
     major_axis_90,
     mark_long_echoes,
     prepare_scan,
@@ -381,7 +382,7 @@ class ScanIntegrator:
     ) -> None:
         """Every sonar echo of a scan (m,) mask, rate limit or not, to the map's line extractor: the line fit
         wants all returns (docs/algorithms.md §7), whatever the model, fusion mode or dynamic layer."""
-        state.lines.add(robot_id, sensor_poses[sonar_echo], ranges[sonar_echo], table.beam_rad[sonar_echo])
+        state.lines.add(robot_id, *echo_rows(sensor_poses, ranges, table.beam_rad, sonar_echo))
 
     def _holds(self, state: MapState, acc: RobotAccount, obs: Observation) -> bool:
         """The anchor policy's verdict for this scan: hold the robot's evidence while its anchor is uncertain?

@@ -42,7 +42,8 @@ def _nonzero_tiles(block: np.ndarray, ix0: int, iy0: int, tc: int, tx0: int, ty0
 def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.ndarray, dst_lut: np.ndarray,
                       tx0: int, ty0: int, tc: int, ix0: int, iy0: int, scale: float, out: np.ndarray,
                       ftc: int, flags: np.ndarray) -> int:
-    """out = q(src) - q(dst) over the box, q(x) = rint(x * scale) (int64), then dst = src there (both maps
+    """out = q(src) - q(dst) over the box (``out`` and ``flags`` are zeroed first), q(x) = rint(x * scale)
+    (int64), then dst = src there (both maps
     share tile size and window; a missing src tile reads as 0, dst holds every tile src does). Tile by
     tile, so the inner loops run over contiguous rows. Returns the non-zeros of out, and marks in
     ``flags`` (as _nonzero_tiles would of ``out``, for tiles of ``ftc`` cells from the box's first tile)
@@ -53,6 +54,9 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
     when (or in which order across robots) the increments were fused.
     """
     h, w = out.shape
+    # Zeroed here, not by np.zeros: numpy lets the GIL go around calloc for more than 1 KiB.
+    out[:, :] = 0
+    flags[:, :] = 0
     ix1, iy1 = ix0 + w - 1, iy0 + h - 1
     fx0, fy0 = ix0 // ftc, iy0 // ftc
     nnz = 0

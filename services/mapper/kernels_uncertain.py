@@ -137,10 +137,12 @@ def _terms_and_reach(
     rmax: np.ndarray, sigma_r_rel: float, sigma_r_abs_m: float, window_sigmas: float, res_m: float,
     max_reach_m: float, unc: np.ndarray,
 ) -> bool:
-    """update_uncertain.uncertainty_terms into ``unc`` (n, N_UNC), zeroed by the caller, element by element
-    in numpy's order; False if an echo's expanded footprint reaches beyond ``max_reach_m`` (the public
-    wrapper's check). One call instead of some twenty small numpy operations per kernel call."""
+    """update_uncertain.uncertainty_terms into ``unc`` (n, N_UNC), element by element in numpy's order;
+    False if an echo's expanded footprint reaches beyond ``max_reach_m`` (the public wrapper's check). One
+    call instead of some twenty small numpy operations per kernel call. It zeroes ``unc`` first, so the
+    caller allocates it with np.empty (np.zeros of more than 1 KiB lets the GIL go)."""
     k2 = kappa * kappa
+    unc[:, :] = 0.0
     ok = True
     for k in range(covs.shape[0]):
         pxx, pxy, pyy = covs[k, 0, 0], covs[k, 0, 1], covs[k, 1, 1]

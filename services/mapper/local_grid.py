@@ -80,13 +80,15 @@ class LocalGrid:
         ``flag_tile_cells`` cells that hold a non-zero of the increment, in row-major order (found in the
         same pass: the contribution and global maps allocate exactly those)."""
         ix0, iy0, ix1, iy1 = box
-        inc = np.zeros((iy1 - iy0 + 1, ix1 - ix0 + 1), np.int64)
+        # np.empty: the kernel zeroes them (np.zeros of more than 1 KiB would let the GIL go, and the mapper
+        # thread wait to get it back).
+        inc = np.empty((iy1 - iy0 + 1, ix1 - ix0 + 1), np.int64)
         src_pool, src_lut, tx0, ty0 = self.tiles.window(ix0, iy0, ix1, iy1, allocate=False)
         # The snapshot needs a tile wherever the grid has one (and only there).
         dst_pool, dst_lut = self.fused.window_where(tx0, ty0, src_lut)
         ftc = flag_tile_cells
         fx0, fy0 = ix0 // ftc, iy0 // ftc
-        flags = np.zeros((iy1 // ftc - fy0 + 1, ix1 // ftc - fx0 + 1), np.uint8)
+        flags = np.empty((iy1 // ftc - fy0 + 1, ix1 // ftc - fx0 + 1), np.uint8)
         nnz = kernels_assembly._take_increment_q(src_pool, src_lut, dst_pool, dst_lut, tx0, ty0,
                                                  self.tiles.tile_cells, ix0, iy0, FIXED_SCALE, inc, ftc, flags)
         if not nnz:

@@ -280,3 +280,23 @@ def mark_long_echoes(ranges: np.ndarray, neighbours: np.ndarray, step_m: float) 
         if drop[k]:
             ranges[k] = np.nan
     return n
+
+
+@_scan_kernel
+def echo_rows(
+    poses: np.ndarray, ranges: np.ndarray, beam: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(poses[mask], ranges[mask], beam[mask]) of one scan, (m, 3) and (m,) arrays with an (m,) bool mask,
+    without numpy's indexing of a 2-D array by a mask, which lets the GIL go however small the array."""
+    k = 0
+    for j in range(mask.shape[0]):
+        if mask[j]:
+            k += 1
+    p, r, b = np.empty((k, 3)), np.empty(k), np.empty(k)
+    k = 0
+    for j in range(mask.shape[0]):
+        if mask[j]:
+            p[k, 0], p[k, 1], p[k, 2] = poses[j, 0], poses[j, 1], poses[j, 2]
+            r[k], b[k] = ranges[j], beam[j]
+            k += 1
+    return p, r, b

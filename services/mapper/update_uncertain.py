@@ -169,7 +169,7 @@ def _integrate(  # noqa: PLR0917
 ) -> int:
     """The update proper of valid readings (n >= 1): terms, footprints, then the kernel per window."""
     res = tilemap.resolution_m
-    unc = np.zeros((poses.shape[0], ku.N_UNC))
+    unc = np.empty((poses.shape[0], ku.N_UNC))  # zeroed by _terms_and_reach, without letting the GIL go
     # uncertainty_terms and the footprint's reach check, in one jitted pass.
     if not ku._terms_and_reach(model == "case4", covs, kappa, K2_90, ranges, echo_u8, rmax, params.sigma_r_rel,
                                params.sigma_r_abs_m, params.window_sigmas, res, MAX_REACH_CELLS * res, unc):

@@ -528,6 +528,23 @@ def test_ring_buffer_keeps_the_newest_rows_in_order() -> None:
     np.testing.assert_array_equal(cell.rows()[:, 7], np.arange(700, 1000))
 
 
+def test_ring_buffer_matches_a_plain_list_for_any_chunking() -> None:
+    """_Cell's ring writes in two slices; against a plain list of every row kept, for chunks smaller
+    than, equal to and larger than its capacity, wrapping at every offset."""
+    from services.features.lines import _Cell
+
+    rng = np.random.default_rng(3)
+    for cap in (1, 7, 64):
+        cell, kept, row = _Cell(cap), [], 0
+        for k in [*rng.integers(1, 2 * cap + 2, 40), cap, 1, cap + 1]:
+            rows = np.column_stack([np.arange(row, row + k, dtype=np.float64)] * 8)
+            row += k
+            cell.append(rows)
+            kept = (kept + list(rows[:, 0]))[-cap:]
+            np.testing.assert_array_equal(cell.rows()[:, 0], kept)
+            assert cell.n == len(kept)
+
+
 def test_no_echo_and_short_ranges_vote_for_nothing() -> None:
     ex = LineExtractor()
     poses = np.column_stack([np.linspace(0, 2, 50), np.zeros(50), np.full(50, math.pi / 2)])

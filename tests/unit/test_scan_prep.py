@@ -223,3 +223,19 @@ def test_uncertain_scan_matches_the_numpy_steps(sigma_m: float) -> None:
             np.testing.assert_array_equal(got[k], want[k])
         np.testing.assert_array_equal(got_last, want[13])
         last = got_last
+
+
+def test_echo_rows_is_numpy_masking() -> None:
+    """scan_prep.echo_rows (the line returns' selection, without numpy's GIL-releasing 2-D indexing)
+    gives what numpy's masks give, for empty, partial and full masks."""
+    from services.mapper.scan_prep import echo_rows
+
+    rng = np.random.default_rng(5)
+    for m in (0, 1, 16, 24):
+        poses, ranges, beam = rng.normal(size=(m, 3)), rng.uniform(0.2, 5.0, m), rng.uniform(0.1, 0.6, m)
+        for mask in (np.zeros(m, bool), np.ones(m, bool), rng.random(m) < 0.5):
+            p, r, b = echo_rows(poses, ranges, beam, mask)
+            np.testing.assert_array_equal(p, poses[mask])
+            np.testing.assert_array_equal(r, ranges[mask])
+            np.testing.assert_array_equal(b, beam[mask])
+            assert p.shape == (int(mask.sum()), 3)
