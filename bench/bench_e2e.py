@@ -238,18 +238,19 @@ def main() -> None:
     import gc
 
     gc.callbacks.append(_time_gc)
-    # Warm the kernels (compile or load the cache) outside the measurement.
-    from services.mapper.sensor_model import SonarModelParams
-    from services.mapper.tiles import TileMap
-    from services.mapper.update import integrate_readings
-    from services.mapper.update_uncertain import integrate_readings_uncertain
+    # Warm the mapper's jitted code (compile or load the cache) outside the measurement: a few scans of two
+    # interleaved simulated robots through a throwaway mapper, so its kernel threads run too. (Before, only
+    # the kernel was warmed, and the first rate's run loaded the rest of the mapper's code from the cache.)
+    from clients.sim.robot import SimRobot
+    from services.mapper.service import MapperService
+    from services.runtime.observation import Observation
 
-    if args.model in ("uncertainty", "case4"):
-        integrate_readings_uncertain(TileMap(0.05), args.model, np.zeros((1, 3)), np.eye(3)[None] * 1e-4,
-                                     np.array([2.0]), np.array([True]), 0.5, 0.15, 5.0, SonarModelParams())
-    else:
-        integrate_readings(TileMap(0.05), args.model, np.zeros((1, 3)), np.array([2.0]), np.array([True]),
-                           0.5, 0.15, 5.0, SonarModelParams())
+    sims = [SimRobot(f"w{k}", "office", sensors="p3dx16", map_id="warm", seed=k) for k in range(2)]
+    warm = [Observation(2 * j + k + 1, sim.robot_id, "warm", sim.config(), sim.next_scan())
+            for j in range(12) for k, sim in enumerate(sims)]
+    warm_mapper = MapperService(MapperSettings(model=args.model))
+    warm_mapper.apply(warm)
+    warm_mapper.stop()
     print(f"model={args.model} rate_limit={'off' if args.no_rate_limit else 'on (1 cell / 5 deg)'}"
           f" switch_interval={SWITCH_S[0] if SWITCH_S else 'as sonarmap serve'}"
           f" gc={'python defaults' if PYTHON_GC else 'as sonarmap serve'}"
