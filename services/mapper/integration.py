@@ -528,16 +528,19 @@ class ScanIntegrator:
         other. The map is the same bit for bit: the robot's readings reach its grid in the same order,
         and nothing else touches that grid before _drain."""
         g = groups.get(robot_id)
-        if (g is None or len(g.parts) < DISPATCH_PARTS or self.settings.integrate_threads <= 1
-                or (g.inflight and not g.inflight[-1].done())):
+        if g is None or len(g.parts) < DISPATCH_PARTS or self.settings.integrate_threads <= 1:
             return
+        if g.inflight and (not g.inflight[-1].done() or g.inflight[-1].exception() is not None):
+            return  # its task still runs, or failed: the rest of its readings wait for the batch's end
         parts, g.parts = g.parts, []
         g.inflight.append(self._executor().submit(self._integrate_taken, state, state.locals[robot_id], parts))
 
     @staticmethod
     def _drain(state: MapState, g: _Group) -> None:
-        """Wait for the group's running kernel tasks and count their readings (raises a task's error)."""
+        """Wait for the group's running kernel tasks and count their readings (then raises a task's error:
+        all have finished, so none writes the grid afterwards)."""
         futures, g.inflight = g.inflight, []
+        wait(futures)
         for future in futures:
             state.readings_integrated += future.result()
 
