@@ -3,8 +3,8 @@ was mapped, each model's update into the robots' local grids, and the fusion int
 
 ``ScanIntegrator.apply_map`` takes one map's observations in order (MapperService's worker calls it under
 no lock; it takes the map's). Each robot's readings of a batch go to the kernels in one call on its local
-grid, and the grid's increment is fused into the global map right after: the fusion points depend only
-on the observation order, so a replay gives the same map bit for bit. Which update a reading takes comes
+grid (a few under load: ``_dispatch``), and the grid's increment is fused into the global map right
+after: the fusion points depend only on the observation order, so a replay gives the same map bit for bit. Which update a reading takes comes
 from the model registry, schemas/models.py (``needs_covariance``, ``conventional``).
 """
 
@@ -60,7 +60,8 @@ SCAN_SECONDS_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.
 class _Group:
     """A robot's scans of one batch not yet integrated: sonar reading arrays, and the anchor to fuse at.
 
-    Consecutive scans of a robot are integrated with one kernel call and fused once (the fixed-point
+    Consecutive scans of a robot are integrated with one kernel call (or a few: ScanIntegrator._dispatch)
+    and fused once (the fixed-point
     increments telescope, so this gives the same map as one fusion per scan); a scan whose anchor is
     too uncertain, or that takes the per-scan fusion path, flushes the group first.
     """
@@ -494,8 +495,8 @@ class ScanIntegrator:
                         "or send pose_covariance)", robot_id, by_m, 0.5 * state.local_res_m, extra=extra)
 
     def _integrate_group(self, state: MapState, grid: LocalGrid, g: _Group) -> None:
-        """The group's sonar readings into the robot's local grid, in one kernel call (same result as
-        one call per scan: the kernels apply readings in order), after its running tasks."""
+        """The group's remaining sonar readings into the robot's local grid, in one kernel call, after its
+        running tasks (same result as one call per scan: the kernels apply readings in order)."""
         self._drain(state, g)
         state.readings_integrated += self._integrate_parts(state, grid, g)
 

@@ -43,11 +43,10 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
                       tx0: int, ty0: int, tc: int, ix0: int, iy0: int, scale: float, out: np.ndarray,
                       ftc: int, flags: np.ndarray) -> int:
     """out = q(src) - q(dst) over the box (``out`` and ``flags`` are zeroed first), q(x) = rint(x * scale)
-    (int64), then dst = src there (both maps
-    share tile size and window; a missing src tile reads as 0, dst holds every tile src does). Tile by
-    tile, so the inner loops run over contiguous rows. Returns the non-zeros of out, and marks in
-    ``flags`` (as _nonzero_tiles would of ``out``, for tiles of ``ftc`` cells from the box's first tile)
-    every tile holding one.
+    (int64), then dst = src there (both maps share tile size and window; a missing src tile reads as 0,
+    dst holds every tile src does). Tile by tile, so the inner loops run over contiguous rows. Returns the
+    non-zeros of out, and marks in ``flags`` (as _nonzero_tiles would of ``out``, for tiles of ``ftc`` cells
+    from the box's first tile) every tile holding one.
 
     Quantising the cumulative values, not the differences, makes the increments telescope: their sum
     over any sequence of fusions is q(now) - q(start) exactly, so the global map does not depend on
