@@ -4,8 +4,9 @@ was mapped, each model's update into the robots' local grids, and the fusion int
 ``ScanIntegrator.apply_map`` takes one map's observations in order (MapperService's worker calls it under
 no lock; it takes the map's). Each robot's readings of a batch go to the kernels in one call on its local
 grid (a few under load: ``_dispatch``), and the grid's increment is fused into the global map right
-after: the fusion points depend only on the observation order, so a replay gives the same map bit for bit. Which update a reading takes comes
-from the model registry, schemas/models.py (``needs_covariance``, ``conventional``).
+after: the fusion points depend only on the observation order, so a replay gives the same map bit for
+bit. Which update a reading takes comes from the model registry, schemas/models.py
+(``needs_covariance``, ``conventional``).
 """
 
 from __future__ import annotations
