@@ -1,15 +1,16 @@
 """The mapper alone: scans per second of MapperService.apply on one core, and where the time goes.
 
 Recorded scans of ``--robots`` simulated robots (office world, P3-DX rings, 16 Hz, random-walk pose
-tracking as the simulator's configs ask), interleaved robot by robot as a busy ingest releases them,
-applied in batches of ``--batch`` (the mapper takes up to 512 queued observations at once). Printed per
-batch size (medians of ``--runs``): scans/s, the time per scan, and the part of it spent fusing into the
-global map (MapperService's assembly counter) with its share; the rest is the sensor-model kernels and
-the Python around them (pose tracking, the rate limit, bookkeeping). Small batches fuse each robot's
-increment once per scan, large ones once per several scans.
+tracking as the simulator's configs ask; with ``--localised`` each scan carries the robot's pose and its
+covariance from a localiser instead, as in bench/bench_topology.py), interleaved robot by robot as a busy
+ingest releases them, applied in batches of ``--batch`` (the mapper takes up to MapperSettings.batch_max
+queued observations at once). Printed per batch size (medians of ``--runs``): scans/s, the time per scan,
+and the part of it spent fusing into the global map (MapperService's assembly counter) with its share; the
+rest is the sensor-model kernels and the Python around them (pose tracking, the rate limit, bookkeeping).
+Small batches fuse each robot's increment once per scan, large ones once per several scans.
 
     .venv/bin/python bench/bench_mapper.py [--robots 125] [--scans-per-robot 48] [--batch 64,512] [--runs 3]
-                                  [--models uncertainty,halting]
+                                  [--models uncertainty,halting] [--localised]
 """
 
 from __future__ import annotations
@@ -36,14 +37,19 @@ def main() -> None:
     parser.add_argument("--batch", default="64,512")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--models", default="uncertainty,halting",
-                        help="sensor models to compare in the same run (default: %(default)s; the first is the default)")
+                        help="sensor models to compare in the same run (default: %(default)s; the first is the "
+                             "default)")
+    parser.add_argument("--localised", action="store_true",
+                        help="robots report their pose and its covariance with every scan (a localiser, as in "
+                             "bench/bench_topology.py) instead of odometry alone")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
     streams = []
     for k in range(args.robots):
-        sim = SimRobot(f"r{k}", "office", route=k % 3, sensors="p3dx16", seed=k, rate_hz=16.0, start_index=k)
+        sim = SimRobot(f"r{k}", "office", route=k % 3, sensors="p3dx16", seed=k, rate_hz=16.0, start_index=k,
+                       localiser_sigma=(0.01, 0.0025) if args.localised else None)
         cfg = sim.config().model_copy(update={"robot_id": f"r{k}", "map_id": "m"})
         streams.append([Observation(0, f"r{k}", "m", cfg, sim.next_scan()) for _ in range(args.scans_per_robot)])
     obs = [streams[k][i] for i in range(args.scans_per_robot) for k in range(args.robots)]
@@ -60,7 +66,9 @@ def main() -> None:
         n = len(obs) - warm
         return n / wall, (m.integrator.assembly_seconds_total - a0) / n, wall / n
 
-    print(f"{args.robots} robots x {args.scans_per_robot} scans, interleaved; one core; medians of {args.runs} runs")
+    kind = "localised (pose_covariance)" if args.localised else "odometry only"
+    print(f"{args.robots} robots x {args.scans_per_robot} scans, {kind}, interleaved; one core;"
+          f" medians of {args.runs} runs")
     print(f"{'model':>12} {'batch':>6} {'scans/s':>9} {'us/scan':>8} {'assembly us':>12} {'share':>6}")
     for batch in (int(b) for b in args.batch.split(",")):
         for model in args.models.split(","):

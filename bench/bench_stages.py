@@ -182,6 +182,7 @@ MAPPER_STAGES: list[tuple[str, str, str]] = [
     ("services.mapper.integration", "prepare_scan", "scan prep"),
     ("services.mapper.service", "uncertain_scan", "scan prep"),  # also the sensor covariances
     ("services.mapper.integration", "uncertain_scan", "scan prep"),  # also the sensor covariances
+    ("services.mapper.integration", "uncertain_scan_packed", "scan prep"),  # also the line and IR rows
     ("services.mapper.service", "integrate_readings_uncertain", "kernel wrapper"),
     ("services.mapper.integration", "integrate_readings_uncertain", "kernel wrapper"),
     ("services.mapper.service", "integrate_mapper_readings", "kernel wrapper"),

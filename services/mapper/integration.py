@@ -37,7 +37,10 @@ from services.mapper.scan_prep import (
     prepare_scan,
     relative_covariance,
     sonar_neighbours,
-    uncertain_scan,
+    uncertain_scan_packed,
+    unpack_ir,
+    unpack_lines,
+    unpack_part,
 )
 from services.mapper.sensor_fusion import SensorLayout, integrate_scan
 from services.mapper.settings import MapperSettings
@@ -179,8 +182,7 @@ class ScanIntegrator:
         odom = (scan.odom.x_m, scan.odom.y_m, scan.odom.yaw_rad)
         if scan.pose_covariance is not None:
             # The robot's localiser knows better than our odometry model: take it at its word.
-            table.tracker.set_external(odom, np.reshape(scan.pose_covariance, (3, 3)), odom)
-            cov = table.tracker.covariance
+            cov = table.tracker.set_reported(odom, scan.pose_covariance)
         else:
             _, cov = table.tracker.update(odom)
         with self._poses_lock:
@@ -328,14 +330,15 @@ class ScanIntegrator:
             if scan.pose_covariance is None:
                 cov = self._relative_cov(table, pose, cov)
             # Sensor poses, the rate limit per sensor, the too-uncertain test, the used readings compacted with
-            # their sensor covariances and last_pose moved on, in one jitted call (scan_prep.uncertain_scan).
+            # their sensor covariances, the line returns and the IR readings, and last_pose moved on, in one
+            # jitted call returning one array (scan_prep.uncertain_scan_packed).
             cfg = self.settings
-            part: list[np.ndarray | None]
-            poses, use, ir, echo, n_fresh, major_m, *part = uncertain_scan(
+            part: tuple[np.ndarray | None, ...] = ()
+            ir_rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+            n_fresh, n_use, n_ir, n_lines, major_m, pack = uncertain_scan_packed(
                 pose, cov, table.mounts, table.last_pose, ranges, table.is_sonar, table.beam_rad, table.rmin,
                 table.rmax, min_move, min_turn, no_echo_free, cfg.max_position_ellipse_m,
                 cfg.max_heading_sigma_rad**2, K2_90)  # fmt: skip
-            n_use, n_ir = int(np.count_nonzero(use)), int(np.count_nonzero(ir))
             n_stale = len(ranges) - n_fresh - n_ir - n_no_echo - n_multipath
             self.readings_skipped += n_stale + n_no_echo + n_multipath
             self._skipped(acc, obs.robot_id, "no_echo", n_no_echo)
@@ -344,6 +347,12 @@ class ScanIntegrator:
             if n_fresh and not n_use:  # too uncertain in position or heading: the footprint would cover everything
                 self.readings_too_uncertain += n_fresh
                 self._skipped(acc, obs.robot_id, "too_uncertain", n_fresh, major_m, math.sqrt(max(cov[2, 2], 0.0)))
+            if n_lines:
+                state.lines.add(obs.robot_id, *unpack_lines(pack, n_use, n_lines))
+            if n_use:
+                part = unpack_part(pack, n_use)
+            if n_ir:
+                ir_rows = unpack_ir(pack, n_use, n_lines, n_ir)
         else:
             # Sensor poses and the rate limit per sensor (moved at least one cell or turned at least min_turn
             # since its last used reading), last_pose updated, in one jitted call.
@@ -356,11 +365,13 @@ class ScanIntegrator:
             self._skipped(acc, obs.robot_id, "multipath", n_multipath)
             self._skipped(acc, obs.robot_id, stale_reason, n_stale)
             if n_use:
-                part = [poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
-                        table.rmin[use], table.rmax[use], None]
-        sonar_echo = table.is_sonar & echo
-        if sonar_echo.any():
-            self._feed_lines(state, obs.robot_id, poses, ranges, sonar_echo, table)
+                part = (poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
+                        table.rmin[use], table.rmax[use], None)
+            if n_ir:
+                ir_rows = (poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir])
+            sonar_echo = table.is_sonar & echo
+            if sonar_echo.any():
+                self._feed_lines(state, obs.robot_id, poses, ranges, sonar_echo, table)
         certain = anchor_certain or not hold
         if not certain and g.pending and g.certain:
             # Per-scan semantics: the certain scans before this one are fused before its evidence,
@@ -368,13 +379,14 @@ class ScanIntegrator:
             self._flush_group(state, grid, g)
         self._decided(state, acc, obs.robot_id, n_use + n_ir, residual, anchor_certain, hold)
         if n_use:
-            g.add(tuple(part))
+            g.add(part)
         if n_ir:
             # On an uncertainty-aware map IR readings enter independently, with the IR ray model, in
             # the robot's order: its sonar readings so far go first.
             self._integrate_group(state, grid, g)
             state.readings_integrated += n_ir
-            integrate_ir(grid.tiles, poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir], IRModelParams())
+            assert ir_rows is not None
+            integrate_ir(grid.tiles, *ir_rows, IRModelParams())
         g.anchor, g.residual, g.pending, g.certain, g.hold = pose, residual, True, certain, hold
 
     @staticmethod

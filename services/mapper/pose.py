@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
@@ -128,6 +129,10 @@ C_TURN_SIM = _frozen(np.diag([0.0, 0.0, (0.02 / 1.96) ** 2]))
 # Table 3 of [S1], rebuilt from the printed sigmas and correlations (the printed covariances are rounded).
 C_MOVE_REAL = _frozen(covariance_from_sigmas([0.0423, 0.0202, 0.0437], 0.2343, 0.1640, 0.0272))
 C_TURN_REAL = _frozen(covariance_from_sigmas([0.0186, 0.0173, 0.0220], -0.1427, 0.1569, -0.1719))
+# The direction of a segment not yet moving (shared: the tracker replaces its arrays, never writes them).
+_NO_DIRECTION = np.zeros(2)
+_NO_DIRECTION.flags.writeable = False
+
 _PRESETS = {"table1_sim": (C_MOVE_SIM, C_TURN_SIM), "table3_measured": (C_MOVE_REAL, C_TURN_REAL)}
 
 
@@ -225,6 +230,25 @@ class PoseTracker:
         if odom_pose is not None:
             self._o_prev = _pose(odom_pose, "odom_pose").copy()
         self._start_segment(self._o_prev)
+
+    def set_reported(self, odom: tuple[float, float, float], cov9: Sequence[float]) -> np.ndarray:
+        """``set_external(odom, cov9 as 3 x 3, odom)`` for a scan the wire schema has validated (three finite
+        floats, nine finite ones forming a symmetric PSD matrix, schemas/wire.py), without its checks and
+        copies: every scan of a localised robot comes here. The tracker's arrays are never written in
+        place, so pose, odometry and segment start can share one. Returns the covariance the tracker holds
+        (the caller must not write to it)."""
+        c0, c1, c2, c3, c4, c5, c6, c7, c8 = cov9
+        # 0.5 (C + C^T) entry by entry: the floats of set_external's numpy expression (a + a = 2a exactly).
+        u01, u02, u12 = 0.5 * (c1 + c3), 0.5 * (c2 + c6), 0.5 * (c5 + c7)
+        c = np.array(((0.5 * (c0 + c0), u01, u02), (u01, 0.5 * (c4 + c4), u12), (u02, u12, 0.5 * (c8 + c8))))
+        x = np.array(odom)
+        self._x = self._o_prev = self._o0 = self._x0 = x
+        self._c = self._c0 = c
+        self._kind = None
+        self._dir = _NO_DIRECTION
+        self._dist = 0.0
+        self._turn = 0.0
+        return c
 
     def update(self, odom_pose: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Consume the next absolute odometry pose; return copies of (pose (3,), covariance (3, 3))."""

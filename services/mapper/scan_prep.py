@@ -229,6 +229,105 @@ def uncertain_scan(  # noqa: PLR0917 (the arrays of one scan and one sensor tabl
     return poses, use, ir, echo, n_fresh, major, sel, r_out, e_out, b_out, lo_out, hi_out, covs
 
 
+# Rows of one reading in the blocks of uncertain_scan_packed: a used sonar reading (pose 3, range, echo, beam,
+# rmin, rmax, covariance 9), a line return (pose 3, range, beam), an IR reading (pose 3, range, echo, rmax).
+PART_ROW, LINE_ROW, IR_ROW = 17, 5, 6
+_BIG = 1.7976931348623157e308  # np.nan_to_num's stand-in for an infinity
+
+
+@_scan_kernel
+def uncertain_scan_packed(  # noqa: PLR0917 (the arrays of one scan and one sensor table)
+    pose: np.ndarray,
+    cov: np.ndarray,
+    mounts: np.ndarray,
+    last_pose: np.ndarray,
+    ranges: np.ndarray,
+    is_sonar: np.ndarray,
+    beam: np.ndarray,
+    rmin: np.ndarray,
+    rmax: np.ndarray,
+    min_move_m: float,
+    min_turn_rad: float,
+    no_echo_free: bool,
+    max_ellipse_m: float,
+    max_heading_var: float,
+    k2_90: float,
+) -> tuple[int, int, int, int, float, np.ndarray]:
+    """``uncertain_scan`` with everything the mapper thread takes from a scan in one float64 array:
+    (fresh sonar readings, used ones n, IR readings q, line returns k, the 90% semi-major axis, pack).
+
+    Numba boxes every array a call returns, at about a microsecond each (a Python-level unpickle of the
+    array type among it), which made the thirteen-value return of ``uncertain_scan`` cost more than its
+    arithmetic. ``unpack_part``, ``unpack_lines`` and ``unpack_ir`` cut the pack into views: the used
+    readings as ``uncertain_scan`` returns them (echo as 0.0 / 1.0), the line returns as ``echo_rows`` of
+    the sonar echoes, and the IR readings as the mapper hands them to the IR model (no echo as range 0,
+    as ``np.nan_to_num``).
+    """
+    poses, _, ir, echo, n_fresh, major, sel, r_out, e_out, b_out, lo_out, hi_out, covs = uncertain_scan(
+        pose, cov, mounts, last_pose, ranges, is_sonar, beam, rmin, rmax, min_move_m, min_turn_rad, no_echo_free,
+        max_ellipse_m, max_heading_var, k2_90)  # fmt: skip
+    m = mounts.shape[0]
+    n = sel.shape[0]
+    k = q = 0
+    for j in range(m):
+        if is_sonar[j] and echo[j]:
+            k += 1
+        if ir[j]:
+            q += 1
+    pack = np.empty(PART_ROW * n + LINE_ROW * k + IR_ROW * q)
+    for i in range(n):
+        pack[3 * i], pack[3 * i + 1], pack[3 * i + 2] = sel[i, 0], sel[i, 1], sel[i, 2]
+        pack[3 * n + i], pack[4 * n + i], pack[5 * n + i] = r_out[i], 1.0 if e_out[i] else 0.0, b_out[i]
+        pack[6 * n + i], pack[7 * n + i] = lo_out[i], hi_out[i]
+        for a in range(3):
+            for b in range(3):
+                pack[8 * n + 9 * i + 3 * a + b] = covs[i, a, b]
+    base = PART_ROW * n
+    li = qi = 0
+    for j in range(m):
+        if is_sonar[j] and echo[j]:
+            for a in range(3):
+                pack[base + 3 * li + a] = poses[j, a]
+            pack[base + 3 * k + li], pack[base + 4 * k + li] = ranges[j], beam[j]
+            li += 1
+    base += LINE_ROW * k
+    for j in range(m):
+        if ir[j]:
+            for a in range(3):
+                pack[base + 3 * qi + a] = poses[j, a]
+            x = ranges[j]
+            if math.isnan(x):
+                x = 0.0
+            elif math.isinf(x):
+                x = _BIG if x > 0.0 else -_BIG
+            pack[base + 3 * q + qi], pack[base + 4 * q + qi] = x, 1.0 if echo[j] else 0.0
+            pack[base + 5 * q + qi] = rmax[j]
+            qi += 1
+    return n_fresh, n, q, k, major, pack
+
+
+def unpack_part(pack: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
+    """The used readings of ``uncertain_scan_packed``'s pack, as views: poses (n, 3), ranges, echo as 0.0 / 1.0,
+    beam, rmin, rmax (n,), covariances (n, 3, 3). Each view is C-contiguous, so the kernels see the array types
+    they were compiled for."""
+    return (pack[: 3 * n].reshape(n, 3), pack[3 * n : 4 * n], pack[4 * n : 5 * n], pack[5 * n : 6 * n],
+            pack[6 * n : 7 * n], pack[7 * n : 8 * n], pack[8 * n : PART_ROW * n].reshape(n, 3, 3))  # fmt: skip
+
+
+def unpack_lines(pack: np.ndarray, n: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The line returns of the pack (after n used readings), as views: poses (k, 3), ranges, beam (k,)."""
+    o = PART_ROW * n
+    return pack[o : o + 3 * k].reshape(k, 3), pack[o + 3 * k : o + 4 * k], pack[o + 4 * k : o + LINE_ROW * k]
+
+
+def unpack_ir(pack: np.ndarray, n: int, k: int, q: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The IR readings of the pack (after n used readings and k line returns): poses (q, 3), ranges (no echo:
+    0), echo (bool), rmax (q,)."""
+    o = PART_ROW * n + LINE_ROW * k
+    return (pack[o : o + 3 * q].reshape(q, 3), pack[o + 3 * q : o + 4 * q], pack[o + 4 * q : o + 5 * q] != 0.0,
+            pack[o + 5 * q : o + IR_ROW * q])  # fmt: skip
+
+
 @_scan_kernel
 def random_walk_update(  # noqa: PLR0917 (the tracker's arrays)
     x: np.ndarray, cov: np.ndarray, o_prev: np.ndarray, o: np.ndarray, c_move: np.ndarray, c_turn: np.ndarray

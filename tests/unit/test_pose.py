@@ -209,3 +209,34 @@ def test_sensor_covariance_lever_arm() -> None:
     samples = robot + rng.multivariate_normal(np.zeros(3), c_r, 200_000)
     mc = np.cov(compound(samples, mount).T)
     np.testing.assert_allclose(sensor_covariance(robot, c_r, mount), mc, rtol=0.03, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["segment", "random_walk"])
+def test_set_reported_is_set_external_bit_for_bit(kind: str) -> None:
+    """The mapper's lean path for a localised robot's scan leaves the tracker as set_external does: the
+    same covariance (symmetrised from a matrix that is symmetric only within the schema's tolerance), and
+    the same poses and covariances from every later odometry step, whether reports and steps alternate or
+    a report follows a run of steps."""
+    rng = np.random.default_rng(11)
+    model = MotionModel(kind)  # type: ignore[arg-type]
+    slow, fast = PoseTracker(model), PoseTracker(model)
+    odom = np.zeros(3)
+    for step in range(120):
+        odom = compound(odom, [rng.uniform(0.0, 0.08), rng.normal(0.0, 0.005), rng.normal(0.0, 0.05)])
+        o = (float(odom[0]), float(odom[1]), float(odom[2]))
+        if step % 7 in (0, 3):
+            a = rng.normal(size=(3, 3)) * rng.uniform(0.001, 0.3)
+            cov = a @ a.T
+            cov[0, 1] += 1e-12 * rng.normal()  # symmetric to the schema's tolerance, not exactly
+            cov9 = [float(v) for v in cov.ravel()]
+            slow.set_external(o, np.reshape(cov9, (3, 3)), o)
+            got = fast.set_reported(o, cov9)
+            np.testing.assert_array_equal(got, slow.covariance)
+            assert (got == got.T).all()
+        else:
+            p_slow, c_slow = slow.update(o)
+            p_fast, c_fast = fast.update(o)
+            np.testing.assert_array_equal(p_fast, p_slow)
+            np.testing.assert_array_equal(c_fast, c_slow)
+        np.testing.assert_array_equal(fast.pose, slow.pose)
+        np.testing.assert_array_equal(fast.covariance, slow.covariance)

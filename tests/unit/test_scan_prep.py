@@ -19,6 +19,10 @@ from services.mapper.scan_prep import (
     relative_covariance,
     sensor_covariances_jit,
     uncertain_scan,
+    uncertain_scan_packed,
+    unpack_ir,
+    unpack_lines,
+    unpack_part,
 )
 from services.mapper.update import sensor_world_poses
 from services.mapper.update_uncertain import _covariances
@@ -223,6 +227,56 @@ def test_uncertain_scan_matches_the_numpy_steps(sigma_m: float) -> None:
             np.testing.assert_array_equal(got[k], want[k])
         np.testing.assert_array_equal(got_last, want[13])
         last = got_last
+
+
+@pytest.mark.parametrize("sigma_m", [0.0, 0.05, 2.0])
+def test_uncertain_scan_packed_unpacks_to_the_separate_arrays(sigma_m: float) -> None:
+    """The mapper's one-array form of a scan gives, through its unpackers, exactly what uncertain_scan, the
+    line returns' masks and the IR selection give: the used readings (echo as 0.0 / 1.0), the sonar echoes,
+    and the IR readings with no echo as range 0 (np.nan_to_num); last_pose moves on alike. Mounts with IR
+    rangers among the sonars, ranges without echoes, repeated poses, too-uncertain poses (sigma 2 m)."""
+    rng = np.random.default_rng(23)
+    m = 16
+    mounts = np.column_stack([rng.uniform(-0.2, 0.2, m), rng.uniform(-0.2, 0.2, m), rng.uniform(-np.pi, np.pi, m)])
+    is_sonar = rng.random(m) < 0.75
+    beam, rmin, rmax = rng.uniform(0.1, 0.6, m), np.full(m, 0.15), np.where(is_sonar, 5.0, 0.8)
+    last_a, last_b = np.full((m, 3), np.nan), np.full((m, 3), np.nan)
+    seen = {"part": 0, "lines": 0, "ir": 0, "empty": 0}
+    pose = np.zeros(3)
+    for step in range(40):
+        if step % 4 or not step:  # every fourth scan repeats the last: the rate limit leaves nothing to use
+            pose = rng.uniform(-3, 3, 3)
+            ranges = np.where(rng.random(m) < 0.3, np.nan, rng.uniform(0.2, 4.9, m))
+        a = rng.normal(size=(3, 3)) * sigma_m
+        cov = a @ a.T
+        args = (pose, cov, mounts)
+        rest = (ranges, is_sonar, beam, rmin, rmax, 0.05, math.radians(5.0), False, 1.0, 0.5**2, K2_90)
+        want = uncertain_scan(*args, last_a, *rest)
+        poses, _, ir, echo, n_fresh, major, *part = want
+        n_fresh_p, n, q, k, major_p, pack = uncertain_scan_packed(*args, last_b, *rest)
+        np.testing.assert_array_equal(last_b, last_a)
+        assert (n_fresh_p, n, q) == (n_fresh, len(part[1]), int(ir.sum()))
+        assert major_p == major or (math.isnan(major_p) and math.isnan(major))
+        got = unpack_part(pack, n)
+        for g, w in zip(got, part, strict=True):
+            np.testing.assert_array_equal(g, w)
+            assert g.flags.c_contiguous
+        mask = is_sonar & echo
+        assert k == int(mask.sum())
+        for g, w in zip(unpack_lines(pack, n, k), (poses[mask], ranges[mask], beam[mask]), strict=True):
+            np.testing.assert_array_equal(g, w)
+            assert g.flags.c_contiguous
+        ir_want = (poses[ir], np.nan_to_num(ranges[ir]), echo[ir], rmax[ir])
+        for g, w in zip(unpack_ir(pack, n, k, q), ir_want, strict=True):
+            np.testing.assert_array_equal(g, w)
+            assert g.dtype == w.dtype
+        assert len(pack) == 17 * n + 5 * k + 6 * q
+        seen["part"] += n > 0
+        seen["lines"] += k > 0
+        seen["ir"] += q > 0
+        seen["empty"] += n == 0
+    assert seen["lines"] and seen["ir"] and seen["empty"]
+    assert seen["part"] or sigma_m > 1.0
 
 
 def test_echo_rows_is_numpy_masking() -> None:
