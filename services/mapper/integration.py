@@ -184,7 +184,7 @@ class ScanIntegrator:
             # The robot's localiser knows better than our odometry model: take it at its word.
             cov = table.tracker.set_reported(odom, scan.pose_covariance)
         else:
-            _, cov = table.tracker.update(odom)
+            cov = table.tracker.advance(odom)
         with self._poses_lock:
             self._poses[obs.robot_id] = (np.array(odom), cov)
         return cov

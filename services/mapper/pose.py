@@ -16,14 +16,14 @@ A robot that reports its own pose covariance is followed with ``set_external``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from services.mapper.scan_prep import random_walk_update
+from services.mapper.scan_prep import random_walk_update, random_walk_update_packed
 from services.runtime.errors import BadRequestError
 
 MotionKind = Literal["segment", "random_walk"]
@@ -268,6 +268,22 @@ class PoseTracker:
             self._segment(_step_scalar(self._o_prev, o), o)
         self._o_prev = o.copy()
         return self.pose, self.covariance
+
+    def advance(self, odom: tuple[float, float, float]) -> np.ndarray:
+        """``update(odom)`` for a scan's validated odometry (three finite floats, schemas/wire.py) that returns
+        the covariance the tracker holds instead of copies of both (the caller must not write to it): every
+        scan of an odometry-only robot comes here. A random-walk step is one jitted call returning one
+        array, of which pose and covariance are views."""
+        if self._o_prev is None or self.model.kind != "random_walk":
+            self.update(odom)
+            return self._c
+        m = self.model
+        assert self._x is not None
+        o = np.array(odom)
+        xc = random_walk_update_packed(self._x, self._c, self._o_prev, o, m.c_move, m.c_turn)
+        self._x, self._c = xc[0], xc[1:]
+        self._o_prev = o
+        return self._c
 
     def _step_kind(self, step: np.ndarray) -> str | None:
         m = self.model

@@ -344,6 +344,19 @@ def random_walk_update(  # noqa: PLR0917 (the tracker's arrays)
     return random_walk_step(x, cov, step, c_move, c_turn, path)
 
 
+@_scan_kernel
+def random_walk_update_packed(  # noqa: PLR0917 (the tracker's arrays)
+    x: np.ndarray, cov: np.ndarray, o_prev: np.ndarray, o: np.ndarray, c_move: np.ndarray, c_turn: np.ndarray
+) -> np.ndarray:
+    """``random_walk_update`` as one (4, 3) array: the new pose in row 0, its covariance in rows 1-3 (one
+    returned array costs a microsecond less to box than two; ``PoseTracker.advance``)."""
+    x3, c3 = random_walk_update(x, cov, o_prev, o, c_move, c_turn)
+    out = np.empty((4, 3))
+    out[0] = x3
+    out[1:] = c3
+    return out
+
+
 def sonar_neighbours(yaw_rad: np.ndarray, is_sonar: np.ndarray, within_rad: float) -> np.ndarray:
     """(m, m) bool: sonars j whose axis lies within ``within_rad`` of sonar k's (k itself excluded), from
     the mounts' yaws in the robot frame: the pairs ``mark_long_echoes`` compares."""

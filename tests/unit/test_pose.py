@@ -212,11 +212,12 @@ def test_sensor_covariance_lever_arm() -> None:
 
 
 @pytest.mark.parametrize("kind", ["segment", "random_walk"])
-def test_set_reported_is_set_external_bit_for_bit(kind: str) -> None:
-    """The mapper's lean path for a localised robot's scan leaves the tracker as set_external does: the
-    same covariance (symmetrised from a matrix that is symmetric only within the schema's tolerance), and
-    the same poses and covariances from every later odometry step, whether reports and steps alternate or
-    a report follows a run of steps."""
+def test_set_reported_and_advance_are_set_external_and_update_bit_for_bit(kind: str) -> None:
+    """The mapper's lean paths leave the tracker as the checked ones do: set_reported (a localised robot's
+    scan) as set_external, with the same covariance (symmetrised from a matrix that is symmetric only within
+    the schema's tolerance); advance (an odometry-only scan) as update, with the same poses and
+    covariances at every step, whether reports and steps alternate, runs of steps follow a report, or
+    the chain starts with steps."""
     rng = np.random.default_rng(11)
     model = MotionModel(kind)  # type: ignore[arg-type]
     slow, fast = PoseTracker(model), PoseTracker(model)
@@ -224,7 +225,7 @@ def test_set_reported_is_set_external_bit_for_bit(kind: str) -> None:
     for step in range(120):
         odom = compound(odom, [rng.uniform(0.0, 0.08), rng.normal(0.0, 0.005), rng.normal(0.0, 0.05)])
         o = (float(odom[0]), float(odom[1]), float(odom[2]))
-        if step % 7 in (0, 3):
+        if step % 7 in (3, 5) and step > 20:
             a = rng.normal(size=(3, 3)) * rng.uniform(0.001, 0.3)
             cov = a @ a.T
             cov[0, 1] += 1e-12 * rng.normal()  # symmetric to the schema's tolerance, not exactly
@@ -235,8 +236,9 @@ def test_set_reported_is_set_external_bit_for_bit(kind: str) -> None:
             assert (got == got.T).all()
         else:
             p_slow, c_slow = slow.update(o)
-            p_fast, c_fast = fast.update(o)
-            np.testing.assert_array_equal(p_fast, p_slow)
+            c_fast = fast.advance(o)
+            np.testing.assert_array_equal(fast.pose, p_slow)
             np.testing.assert_array_equal(c_fast, c_slow)
+            assert c_fast.flags.c_contiguous
         np.testing.assert_array_equal(fast.pose, slow.pose)
         np.testing.assert_array_equal(fast.covariance, slow.covariance)
