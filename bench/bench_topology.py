@@ -6,7 +6,8 @@ from the simulator in the office world, localised poses) over zenoh with BLOCK, 
 this process polls ``GET /v1/maps/{map}`` every 20 ms and records when each map's version (one per
 integrated scan) first covers a scan: that is the latency from publish to a tile version visible over
 HTTP (including the poll interval). Reports lost scans, p50/p99 latency and CPU seconds per second
-of every process of the topology.
+of every process of the topology, and of the publisher's send loop (load that stands in for other
+machines, but shares this one's cores).
 
     .venv/bin/python bench/bench_topology.py [--robots 50,100,150] [--seconds 20] [--mappers 1]
 """
@@ -75,7 +76,7 @@ def publisher(endpoint: str, robots: int, seconds: float, maps: int, *, out_path
         period = 1.0 / (ROBOT_HZ * robots)
         total = int(ROBOT_HZ * seconds) * robots
         in_map = [0] * maps
-        start = time.monotonic()
+        start, cpu_start = time.monotonic(), time.process_time()
         for sent in range(total):
             due = start + sent * period
             delay = due - time.monotonic()
@@ -90,8 +91,9 @@ def publisher(endpoint: str, robots: int, seconds: float, maps: int, *, out_path
             in_map[m] += 1
             sends.append((m, in_map[m], time.time_ns()))
         elapsed = time.monotonic() - start
+        send_cpu = time.process_time() - cpu_start
         time.sleep(0.5)
-    Path(out_path).write_text(json.dumps({"elapsed_s": elapsed, "sends": sends}))
+    Path(out_path).write_text(json.dumps({"elapsed_s": elapsed, "send_cpu_s": send_cpu, "sends": sends}))
 
 
 # ------------------------------------------------------------------------------------------- measurement
@@ -147,6 +149,9 @@ def run_fleet(topo_pid: int, endpoint: str, api: str, robots: int, *, seconds: f
            "--mappers", str(maps), "--out", out_path, "--epoch", str(epoch)]
     subprocess.run(cmd, check=True, timeout=seconds * 4 + 120, env={**os.environ, "PYTHONPATH": str(ROOT)})
     result = json.loads(Path(out_path).read_text())
+    # The publisher stands in for robots that are other machines: the CPU of its send loop is load the server
+    # would not share in production.
+    publisher_cpu = result["send_cpu_s"] / result["elapsed_s"]
     Path(out_path).unlink()
     per_map = {m: sum(1 for s in result["sends"] if s[0] == m) for m in range(maps)}
     deadline = time.monotonic() + 60
@@ -175,7 +180,8 @@ def run_fleet(topo_pid: int, endpoint: str, api: str, robots: int, *, seconds: f
     return {"robots": robots, "sent": len(result["sends"]), "integrated": integrated,
             "lost": len(result["sends"]) - integrated, "rate": len(result["sends"]) / result["elapsed_s"],
             "p50_ms": float(np.percentile(steady, 50)), "p99_ms": float(np.percentile(steady, 99)),
-            "cpu": cpu, "versions": {m: (seen[m][-1][1] if seen[m] else 0) for m in range(maps)}}
+            "cpu": cpu, "publisher_cpu": publisher_cpu,
+            "versions": {m: (seen[m][-1][1] if seen[m] else 0) for m in range(maps)}}
 
 
 def main() -> None:
@@ -219,7 +225,7 @@ def main() -> None:
                 base = {m: base.get(m, 0) + v for m, v in r["versions"].items()}  # type: ignore[attr-defined]
                 cpu = " ".join(f"{k}={v:.2f}" for k, v in sorted(r["cpu"].items()))  # type: ignore[attr-defined]
                 print(f"{r['robots']:6d} {r['rate']:8.0f} {r['sent']:7d} {r['lost']:5d} {r['p50_ms']:7.1f} "
-                      f"{r['p99_ms']:7.1f}  {cpu}", flush=True)
+                      f"{r['p99_ms']:7.1f}  {cpu}  (publisher={r['publisher_cpu']:.2f})", flush=True)
         finally:
             topo.send_signal(signal.SIGINT)
             topo.wait(60)
