@@ -147,7 +147,7 @@ def integrate_mapper_readings(  # noqa: PLR0917 (positional like integrate_readi
 
     The mapper builds these from wire messages the ingest validated (finite poses, ranges within the
     sensor's limits, beam widths and limits of a checked config): C-contiguous float64 (n, 3) poses,
-    (n,) ranges with 0 where ``echo`` (bool) is False, covariances (n, 3, 3) from ``scan_prep.uncertain_scan``.
+    (n,) ranges with 0 where ``echo`` (bool) is False, covariances (n, 3, 3) from ``scan_prep.uncertain_scan_packed``.
     The covariances are still checked (and symmetrised) in one jitted pass, falling back to the public
     checks; the rest of the update is the same code as the public entry point, so the result is the
     same bit for bit (tests/unit/test_uncertain_kernels.py).
