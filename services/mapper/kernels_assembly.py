@@ -42,19 +42,21 @@ def _nonzero_tiles(block: np.ndarray, ix0: int, iy0: int, tc: int, tx0: int, ty0
 def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.ndarray, dst_lut: np.ndarray,
                       tx0: int, ty0: int, tc: int, ix0: int, iy0: int, scale: float, out: np.ndarray,
                       ftc: int, flags: np.ndarray) -> int:
-    """out = q(src) - q(dst) over the box (``out`` and ``flags`` are zeroed first), q(x) = rint(x * scale)
-    (int64), then dst = src there (both maps share tile size and window; a missing src tile reads as 0,
-    dst holds every tile src does). Tile by tile, so the inner loops run over contiguous rows. Returns the
+    """out = q(src) - q(dst) over the box, q(x) = rint(x * scale) (int64), then dst = src there (both maps
+    share tile size and window; a missing src tile reads as 0, dst holds every tile src does; ``out`` and
+    ``flags`` need not be zeroed). Tile by tile, so the inner loops run over contiguous rows. Returns the
     non-zeros of out, and marks in ``flags`` (as _nonzero_tiles would of ``out``, for tiles of ``ftc`` cells
     from the box's first tile) every tile holding one.
 
     Quantising the cumulative values, not the differences, makes the increments telescope: their sum
     over any sequence of fusions is q(now) - q(start) exactly, so the global map does not depend on
     when (or in which order across robots) the increments were fused.
+
+    The inner loop has no branch: every cell of a src tile is written (an unchanged cell's increment is 0,
+    and dst takes the value it holds), and a row's flag is set once per run of cells in one flag tile.
+    A dense box is most of a fusion's time, and most of its cells change.
     """
     h, w = out.shape
-    # Zeroed here, not by np.zeros: numpy lets the GIL go around calloc for more than 1 KiB.
-    out[:, :] = 0
     flags[:, :] = 0
     ix1, iy1 = ix0 + w - 1, iy0 + h - 1
     fx0, fy0 = ix0 // ftc, iy0 // ftc
@@ -62,26 +64,32 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
     for ty in range(iy0 // tc, iy1 // tc + 1):
         cy0, cy1 = max(iy0, ty * tc), min(iy1, ty * tc + tc - 1)
         for tx in range(ix0 // tc, ix1 // tc + 1):
+            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
             s = src_lut[ty - ty0, tx - tx0]
             if s < 0:
+                # Zeroed here, not by np.zeros: numpy lets the GIL go around calloc for more than 1 KiB.
+                out[cy0 - iy0 : cy1 - iy0 + 1, cx0 - ix0 : cx1 - ix0 + 1] = 0
                 continue
             d = dst_lut[ty - ty0, tx - tx0]
-            cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            src, dst = src_pool[s], dst_pool[d]
             for iy in range(cy0, cy1 + 1):
                 ry = iy - ty * tc
-                oj = iy - iy0
+                row = out[iy - iy0]
                 fr = iy // ftc - fy0
-                for ix in range(cx0, cx1 + 1):
-                    rx = ix - tx * tc
-                    v = src_pool[s, ry, rx]
-                    old = dst_pool[d, ry, rx]
-                    if v != old:
-                        inc = np.int64(np.rint(np.float64(v) * scale)) - np.int64(np.rint(np.float64(old) * scale))
-                        dst_pool[d, ry, rx] = v
-                        if inc != 0:
-                            out[oj, ix - ix0] = inc
-                            nnz += 1
-                            flags[fr, ix // ftc - fx0] = 1
+                for fc in range(cx0 // ftc, cx1 // ftc + 1):
+                    a, b = max(cx0, fc * ftc), min(cx1, fc * ftc + ftc - 1)
+                    run = 0
+                    for ix in range(a, b + 1):
+                        rx = ix - tx * tc
+                        v = src[ry, rx]
+                        q_old = np.int64(np.rint(np.float64(dst[ry, rx]) * scale))
+                        inc = np.int64(np.rint(np.float64(v) * scale)) - q_old
+                        dst[ry, rx] = v
+                        row[ix - ix0] = inc
+                        run += inc != 0
+                    if run:
+                        nnz += run
+                        flags[fr, fc - fx0] = 1
     return nnz
 
 
@@ -90,7 +98,8 @@ def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, weight_a: float, pool
                     weight_b: float, tx0: int, ty0: int, tc: int, ix0: int, iy0: int, block: np.ndarray) -> None:
     """``block`` added into two maps of one tile size and window in one pass, each cell += v, or
     += rint(weight * v) for a weight other than 1 (exact either way); a map whose lut is all -1 is not
-    written."""
+    written. Each tile row is added by a loop without a branch (adding a zero changes nothing), one map
+    after the other."""
     h, w = block.shape
     ix1, iy1 = ix0 + w - 1, iy0 + h - 1
     for ty in range(iy0 // tc, iy1 // tc + 1):
@@ -101,15 +110,20 @@ def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, weight_a: float, pool
             if sa < 0 and sb < 0:
                 continue
             cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
+            n, rx0, bx0 = cx1 - cx0 + 1, cx0 - tx * tc, cx0 - ix0
             for iy in range(cy0, cy1 + 1):
                 ry = iy - ty * tc
-                for ix in range(cx0, cx1 + 1):
-                    v = block[iy - iy0, ix - ix0]
-                    if v != 0:
-                        if sa >= 0:
-                            pool_a[sa, ry, ix - tx * tc] += v if weight_a == 1.0 else np.int64(np.rint(weight_a * v))
-                        if sb >= 0:
-                            pool_b[sb, ry, ix - tx * tc] += v if weight_b == 1.0 else np.int64(np.rint(weight_b * v))
+                row = block[iy - iy0]
+                for slot, pool, weight in ((sa, pool_a, weight_a), (sb, pool_b, weight_b)):
+                    if slot < 0:
+                        continue
+                    cells = pool[slot, ry]
+                    if weight == 1.0:
+                        for k in range(n):
+                            cells[rx0 + k] += row[bx0 + k]
+                    else:
+                        for k in range(n):
+                            cells[rx0 + k] += np.int64(np.rint(weight * row[bx0 + k]))
 
 
 @_kernel

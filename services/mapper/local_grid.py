@@ -80,8 +80,8 @@ class LocalGrid:
         ``flag_tile_cells`` cells that hold a non-zero of the increment, in row-major order (found in the
         same pass: the contribution and global maps allocate exactly those)."""
         ix0, iy0, ix1, iy1 = box
-        # np.empty: the kernel zeroes them (np.zeros of more than 1 KiB would let the GIL go, and the mapper
-        # thread wait to get it back).
+        # np.empty: the kernel writes every cell and flag (np.zeros of more than 1 KiB would let the GIL go, and
+        # the mapper thread wait to get it back).
         inc = np.empty((iy1 - iy0 + 1, ix1 - ix0 + 1), np.int64)
         src_pool, src_lut, tx0, ty0 = self.tiles.window(ix0, iy0, ix1, iy1, allocate=False)
         # The snapshot needs a tile wherever the grid has one (and only there).

@@ -167,3 +167,79 @@ def test_window_where_allocates_exactly_where_the_other_map_has_tiles() -> None:
     assert ((got >= 0) == (lut >= 0)).all()
     _, want, _, _ = dst.window(0, 0, 63, 31, allocate=False)
     np.testing.assert_array_equal(np.where(lut >= 0, want, -1), got)
+
+
+@pytest.mark.parametrize(("tc", "ftc"), [(64, 256), (8, 16), (16, 8), (4, 6)])
+def test_take_increment_q_is_the_quantised_difference(tc: int, ftc: int) -> None:
+    """kernels_assembly._take_increment_q against plain numpy: out = rint(s src) - rint(s dst) cell by cell
+    over the box (0 where src has no tile), dst = src afterwards, the non-zeros counted, and the flag tiles
+    of ftc cells that hold one marked, whatever out and flags held before; boxes off the tile grid, tiles
+    missing from src, cells equal in both, tile sizes that do and do not divide the flag tiles."""
+    rng = np.random.default_rng(3)
+    scale = 1e4
+    for _ in range(25):
+        src, dst = TileMap(0.05, tc), TileMap(0.05, tc)
+        ix0, iy0 = int(rng.integers(-3 * tc, 3 * tc)), int(rng.integers(-3 * tc, 3 * tc))
+        w, h = int(rng.integers(1, 4 * tc)), int(rng.integers(1, 4 * tc))
+        a = rng.normal(size=(h, w)).astype(np.float32)
+        b = np.where(rng.random((h, w)) < 0.3, a, rng.normal(size=(h, w)).astype(np.float32))
+        _fill(src, ix0, iy0, a)
+        _fill(dst, ix0, iy0, b)
+        pool_s, lut_s, tx0, ty0 = src.window(ix0, iy0, ix0 + w - 1, iy0 + h - 1, allocate=False)
+        # Drop some src tiles: they read as 0, and their part of out must be zero however out started.
+        drop = rng.random(lut_s.shape) < 0.25
+        lut_s = np.where(drop, -1, lut_s).astype(lut_s.dtype)
+        pool_d, lut_d = dst.window_where(tx0, ty0, lut_s)
+        before = dst.read_cells(ix0, iy0, w, h)
+        seen = np.zeros((h, w), bool)  # the cells of the src tiles kept
+        for r in range(lut_s.shape[0]):
+            for c in range(lut_s.shape[1]):
+                if lut_s[r, c] >= 0:
+                    y0, x0 = (ty0 + r) * tc - iy0, (tx0 + c) * tc - ix0
+                    seen[max(y0, 0) : max(y0 + tc, 0), max(x0, 0) : max(x0 + tc, 0)] = True
+        want = np.where(seen, np.rint(a.astype(np.float64) * scale).astype(np.int64)
+                        - np.rint(before.astype(np.float64) * scale).astype(np.int64), 0)
+        fx0, fy0 = ix0 // ftc, iy0 // ftc
+        out = np.full((h, w), 77, np.int64)
+        flags = np.full(((iy0 + h - 1) // ftc - fy0 + 1, (ix0 + w - 1) // ftc - fx0 + 1), 9, np.uint8)
+        nnz = kernels_assembly._take_increment_q(pool_s, lut_s, pool_d, lut_d, tx0, ty0, tc, ix0, iy0, scale, out,
+                                                 ftc, flags)
+        np.testing.assert_array_equal(out, want)
+        assert nnz == int(np.count_nonzero(want))
+        want_flags = np.zeros_like(flags)
+        ys, xs = np.nonzero(want)
+        want_flags[(ys + iy0) // ftc - fy0, (xs + ix0) // ftc - fx0] = 1
+        np.testing.assert_array_equal(flags, want_flags)
+        np.testing.assert_array_equal(dst.read_cells(ix0, iy0, w, h), np.where(seen, a, before))
+
+
+@pytest.mark.parametrize(("weight_a", "weight_b"), [(1.0, 1.0), (1.0, 0.37), (0.5, 1.0), (2.5, 0.0)])
+def test_add_block_pair_is_numpy_addition(weight_a: float, weight_b: float) -> None:
+    """kernels_assembly._add_block_pair against numpy: each map's cells += block (or += rint(weight block))
+    over the box where it has a tile, untouched elsewhere; boxes off the tile grid, tiles missing from one
+    map or both, zeros in the block."""
+    rng = np.random.default_rng(8)
+    tc = 16
+    for _ in range(20):
+        maps = [TileMap(0.05, tc, dtype=np.int64), TileMap(0.05, tc, dtype=np.int64)]
+        ix0, iy0 = int(rng.integers(-3 * tc, 3 * tc)), int(rng.integers(-3 * tc, 3 * tc))
+        w, h = int(rng.integers(1, 4 * tc)), int(rng.integers(1, 4 * tc))
+        block = np.where(rng.random((h, w)) < 0.3, 0, rng.integers(-10**9, 10**9, (h, w))).astype(np.int64)
+        luts, pools = [], []
+        for tm in maps:
+            _fill(tm, ix0, iy0, rng.integers(-10**6, 10**6, (h, w)).astype(np.int64))
+            pool, lut, tx0, ty0 = tm.window(ix0, iy0, ix0 + w - 1, iy0 + h - 1, allocate=False)
+            luts.append(np.where(rng.random(lut.shape) < 0.3, -1, lut).astype(lut.dtype))
+            pools.append(pool)
+        before = [tm.read_cells(ix0, iy0, w, h) for tm in maps]
+        kernels_assembly._add_block_pair(pools[0], luts[0], weight_a, pools[1], luts[1], weight_b, tx0, ty0, tc,
+                                         ix0, iy0, block)
+        for tm, lut, weight, old in zip(maps, luts, (weight_a, weight_b), before, strict=True):
+            kept = np.zeros((h, w), bool)
+            for r in range(lut.shape[0]):
+                for c in range(lut.shape[1]):
+                    if lut[r, c] >= 0:
+                        y0, x0 = (ty0 + r) * tc - iy0, (tx0 + c) * tc - ix0
+                        kept[max(y0, 0) : max(y0 + tc, 0), max(x0, 0) : max(x0 + tc, 0)] = True
+            add = block if weight == 1.0 else np.rint(weight * block).astype(np.int64)
+            np.testing.assert_array_equal(tm.read_cells(ix0, iy0, w, h), np.where(kept, old + add, old))
