@@ -10,7 +10,7 @@ rest is the sensor-model kernels and the Python around them (pose tracking, the 
 Small batches fuse each robot's increment once per scan, large ones once per several scans.
 
     .venv/bin/python bench/bench_mapper.py [--robots 125] [--scans-per-robot 48] [--batch 64,512] [--runs 3]
-                                  [--models uncertainty,halting] [--localised]
+                                  [--models uncertainty,halting] [--localised] [--passes]
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -42,7 +43,27 @@ def main() -> None:
     parser.add_argument("--localised", action="store_true",
                         help="robots report their pose and its covariance with every scan (a localiser, as in "
                              "bench/bench_topology.py) instead of odometry alone")
+    parser.add_argument("--passes", action="store_true",
+                        help="also print the median time of each of a fusion's two passes (the increment, "
+                             "_take_increment_q; the sums, _add_block_pair) and its box in cells")
     args = parser.parse_args()
+    passes: dict[str, list[float]] = {"take": [], "add": [], "cells": []}
+    if args.passes:
+        from services.mapper import kernels_assembly
+
+        def timed(name: str, fn: Any, cells_arg: int | None) -> Any:
+            def wrapper(*a: Any) -> Any:
+                t = time.perf_counter()
+                out = fn(*a)
+                passes[name].append(time.perf_counter() - t)
+                if cells_arg is not None:
+                    passes["cells"].append(a[cells_arg].size)
+                return out
+            return wrapper
+
+        # The wrappers call them through the module, so wrapping its attributes times every fusion.
+        kernels_assembly._take_increment_q = timed("take", kernels_assembly._take_increment_q, 10)
+        kernels_assembly._add_block_pair = timed("add", kernels_assembly._add_block_pair, None)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
@@ -77,6 +98,12 @@ def main() -> None:
             per = statistics.median(r[2] for r in runs) * 1e6
             asm = statistics.median(r[1] for r in runs) * 1e6
             print(f"{model:>12} {batch:6d} {rate:9,.0f} {per:8.1f} {asm:12.1f} {asm / per:6.2f}", flush=True)
+            if args.passes:
+                take, add, cells = (statistics.median(passes[k]) for k in ("take", "add", "cells"))
+                print(f"{'':>12} fusion passes (medians of {len(passes['take'])}): increment {take * 1e6:.1f} us, "
+                      f"sums {add * 1e6:.1f} us, box {cells:,.0f} cells", flush=True)
+                for v in passes.values():
+                    v.clear()
 
 
 if __name__ == "__main__":

@@ -98,8 +98,9 @@ def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, weight_a: float, pool
                     weight_b: float, tx0: int, ty0: int, tc: int, ix0: int, iy0: int, block: np.ndarray) -> None:
     """``block`` added into two maps of one tile size and window in one pass, each cell += v, or
     += rint(weight * v) for a weight other than 1 (exact either way); a map whose lut is all -1 is not
-    written. Each tile row is added by a loop without a branch (adding a zero changes nothing), one map
-    after the other."""
+    written. Only the non-zeros are written: the global map is large and cold in the caches, and a loop
+    writing every cell of both maps without a branch was a fifth slower in the mapper (about 40 % of a
+    fusion's cells change), though faster on maps that fit in the caches."""
     h, w = block.shape
     ix1, iy1 = ix0 + w - 1, iy0 + h - 1
     for ty in range(iy0 // tc, iy1 // tc + 1):
@@ -110,20 +111,15 @@ def _add_block_pair(pool_a: np.ndarray, lut_a: np.ndarray, weight_a: float, pool
             if sa < 0 and sb < 0:
                 continue
             cx0, cx1 = max(ix0, tx * tc), min(ix1, tx * tc + tc - 1)
-            n, rx0, bx0 = cx1 - cx0 + 1, cx0 - tx * tc, cx0 - ix0
             for iy in range(cy0, cy1 + 1):
                 ry = iy - ty * tc
-                row = block[iy - iy0]
-                for slot, pool, weight in ((sa, pool_a, weight_a), (sb, pool_b, weight_b)):
-                    if slot < 0:
-                        continue
-                    cells = pool[slot, ry]
-                    if weight == 1.0:
-                        for k in range(n):
-                            cells[rx0 + k] += row[bx0 + k]
-                    else:
-                        for k in range(n):
-                            cells[rx0 + k] += np.int64(np.rint(weight * row[bx0 + k]))
+                for ix in range(cx0, cx1 + 1):
+                    v = block[iy - iy0, ix - ix0]
+                    if v != 0:
+                        if sa >= 0:
+                            pool_a[sa, ry, ix - tx * tc] += v if weight_a == 1.0 else np.int64(np.rint(weight_a * v))
+                        if sb >= 0:
+                            pool_b[sb, ry, ix - tx * tc] += v if weight_b == 1.0 else np.int64(np.rint(weight_b * v))
 
 
 @_kernel
