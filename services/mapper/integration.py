@@ -326,6 +326,8 @@ class ScanIntegrator:
             self._flush_group(state, grid, g)
             integrate_scan_layers(grid.tiles, state.dynamic, scan.stamp_ns, table.layout, pose, ranges, state.fusion,
                                   static_update=False)  # fmt: skip
+        part: tuple[np.ndarray | None, ...] = ()  # the used sonar readings, as the kernels take them
+        ir_rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         if uncertain:
             if scan.pose_covariance is None:
                 cov = self._relative_cov(table, pose, cov)
@@ -333,8 +335,6 @@ class ScanIntegrator:
             # their sensor covariances, the line returns and the IR readings, and last_pose moved on, in one
             # jitted call returning one array (scan_prep.uncertain_scan_packed).
             cfg = self.settings
-            part: tuple[np.ndarray | None, ...] = ()
-            ir_rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
             n_fresh, n_use, n_ir, n_lines, major_m, pack = uncertain_scan_packed(
                 pose, cov, table.mounts, table.last_pose, ranges, table.is_sonar, table.beam_rad, table.rmin,
                 table.rmax, min_move, min_turn, no_echo_free, cfg.max_position_ellipse_m,
