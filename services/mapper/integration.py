@@ -367,8 +367,6 @@ class ScanIntegrator:
             if n_use:
                 part = (poses[use], np.where(echo[use], ranges[use], 0.0), echo[use], table.beam_rad[use],
                         table.rmin[use], table.rmax[use], None)
-            if n_ir:
-                ir_rows = (poses[ir], np.nan_to_num(ranges[ir]), echo[ir], table.rmax[ir])
             sonar_echo = table.is_sonar & echo
             if sonar_echo.any():
                 self._feed_lines(state, obs.robot_id, poses, ranges, sonar_echo, table)

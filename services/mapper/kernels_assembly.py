@@ -54,7 +54,8 @@ def _take_increment_q(src_pool: np.ndarray, src_lut: np.ndarray, dst_pool: np.nd
 
     The inner loop has no branch: every cell of a src tile is written (an unchanged cell's increment is 0,
     and dst takes the value it holds), and a row's flag is set once per run of cells in one flag tile.
-    A dense box is most of a fusion's time, and most of its cells change.
+    A dense box is most of a fusion's time, and about 40 % of its cells change: a test per cell
+    mispredicted often.
     """
     h, w = out.shape
     flags[:, :] = 0

@@ -232,7 +232,6 @@ def uncertain_scan(  # noqa: PLR0917 (the arrays of one scan and one sensor tabl
 # Rows of one reading in the blocks of uncertain_scan_packed: a used sonar reading (pose 3, range, echo, beam,
 # rmin, rmax, covariance 9), a line return (pose 3, range, beam), an IR reading (pose 3, range, echo, rmax).
 PART_ROW, LINE_ROW, IR_ROW = 17, 5, 6
-_BIG = 1.7976931348623157e308  # np.nan_to_num's stand-in for an infinity
 
 
 @_scan_kernel
@@ -260,8 +259,7 @@ def uncertain_scan_packed(  # noqa: PLR0917 (the arrays of one scan and one sens
     array type among it), which made the thirteen-value return of ``uncertain_scan`` cost more than its
     arithmetic. ``unpack_part``, ``unpack_lines`` and ``unpack_ir`` cut the pack into views: the used
     readings as ``uncertain_scan`` returns them (echo as 0.0 / 1.0), the line returns as ``echo_rows`` of
-    the sonar echoes, and the IR readings as the mapper hands them to the IR model (no echo as range 0,
-    as ``np.nan_to_num``).
+    the sonar echoes, and the IR readings as the mapper hands them to the IR model (no echo as range 0).
     """
     poses, _, ir, echo, n_fresh, major, sel, r_out, e_out, b_out, lo_out, hi_out, covs = uncertain_scan(
         pose, cov, mounts, last_pose, ranges, is_sonar, beam, rmin, rmax, min_move_m, min_turn_rad, no_echo_free,
@@ -284,6 +282,7 @@ def uncertain_scan_packed(  # noqa: PLR0917 (the arrays of one scan and one sens
                 pack[8 * n + 9 * i + 3 * a + b] = covs[i, a, b]
     base = PART_ROW * n
     li = qi = 0
+    # The line returns as echo_rows selects them, written straight into the pack (no arrays of their own).
     for j in range(m):
         if is_sonar[j] and echo[j]:
             for a in range(3):
@@ -295,11 +294,8 @@ def uncertain_scan_packed(  # noqa: PLR0917 (the arrays of one scan and one sens
         if ir[j]:
             for a in range(3):
                 pack[base + 3 * qi + a] = poses[j, a]
-            x = ranges[j]
-            if math.isnan(x):
-                x = 0.0
-            elif math.isinf(x):
-                x = _BIG if x > 0.0 else -_BIG
+            # Ranges are finite or NaN (no echo: the wire schema's null); no echo reads as 0.
+            x = 0.0 if math.isnan(ranges[j]) else ranges[j]
             pack[base + 3 * q + qi], pack[base + 4 * q + qi] = x, 1.0 if echo[j] else 0.0
             pack[base + 5 * q + qi] = rmax[j]
             qi += 1
